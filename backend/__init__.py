@@ -1,0 +1,1 @@
+"""Backend: PnP and the gtsam fixed-lag smoother (evvo.backend)."""

@@ -1,0 +1,60 @@
+# evvo default configuration: every tunable of every stage, with the model defaults.
+# Regenerate with: evvo config > configs/default.yaml (tests/test_config.py checks it matches).
+# Units are in the key names (_us, _s, _px, _m); see evvo/config.py for descriptions.
+data:
+  event_camera: prophesee/left
+  frame_camera: ovc/left
+  window_us: 10000
+  t0_s: null
+  t1_s: null
+  max_events_per_window: 20000000
+  fast_io: true
+  rectify_alpha: 0.0
+features:
+  max_features: 64
+  min_distance_px: 12.0
+  quality_level: 0.01
+  harris_k: 0.04
+  grid_cols: 4
+  grid_rows: 3
+  border_px: 16
+tracker:
+  mode: hybrid
+  preset: cpu
+  checkpoint: null
+  patch_size_px: 31
+  num_bins: 5
+  klt_levels: 3
+  klt_window_px: 21
+  klt_fb_threshold_px: 1.0
+  refresh_template: true
+  max_step_px: 15.0
+  device: cpu
+  num_threads: 2
+disparity:
+  method: learned
+  preset: cpu
+  checkpoint: null
+  template_size_px: 63
+  min_disparity_px: 0.0
+  max_disparity_px: 90.0
+  max_track_std_px: 2.0
+backend:
+  smoother: incremental
+  lag_s: 1.0
+  pixel_sigma_px: 1.0
+  huber_k: 1.345
+  pnp_reprojection_px: 2.0
+  pnp_min_inliers: 10
+  pnp_iterations: 100
+  max_reprojection_px: 4.0
+  keyframe_min_parallax_px: 8.0
+  keyframe_min_tracked_fraction: 0.6
+  keyframe_max_interval_s: 0.5
+  min_landmarks: 12
+output:
+  write_landmarks: true
+  write_keyframes: true
+  rerun_path: null
+  progress: true
+

@@ -1,0 +1,205 @@
+"""The ``evvo`` command line: parse arguments, call one library function, print the result.
+
+Exit codes: 0 success; 1 runtime failure or internal error; 2 bad input (file, HDF5 path, config
+key). Errors print one line on stderr; ``--debug`` adds the traceback.
+"""
+
+from __future__ import annotations
+
+import functools
+import json
+import logging
+import sys
+from collections.abc import Callable
+from pathlib import Path
+from typing import Annotated, Any, TypeVar
+
+import typer
+
+from evvo.errors import EvvoError
+
+log = logging.getLogger("evvo")
+
+app = typer.Typer(
+    name="evvo",
+    help=(
+        "Stereo visual odometry for an event camera beside a frame camera.\n\n"
+        "Exit codes: 0 ok, 1 runtime failure, 2 bad input (file, HDF5 path or config key)."
+    ),
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+)
+
+_state = {"debug": False}
+
+F = TypeVar("F", bound=Callable[..., Any])
+
+SequenceOpt = Annotated[
+    str,
+    typer.Option(
+        "--sequence",
+        "-s",
+        help="m3ed/<name> (under --data-root, $EVVO_DATA_ROOT or ./data) or a path to *_data.h5",
+    ),
+]
+DataRootOpt = Annotated[
+    Path | None,
+    typer.Option(
+        "--data-root", help="folder holding M3ED sequences (default $EVVO_DATA_ROOT, ./data)"
+    ),
+]
+JsonOpt = Annotated[bool, typer.Option("--json", help="print machine-readable JSON")]
+ConfigOpt = Annotated[Path | None, typer.Option("--config", "-c", help="YAML config file")]
+SetOpt = Annotated[
+    list[str] | None,
+    typer.Option("--set", help="override a config value: section.key=value (repeatable)"),
+]
+
+
+def _fail(err: BaseException, code: int) -> None:
+    if _state["debug"]:
+        log.exception("traceback")
+    message = str(err).splitlines()[0] if str(err) else type(err).__name__
+    typer.echo(f"error: {message}", err=True)
+    raise typer.Exit(code)
+
+
+def handle_errors(func: F) -> F:
+    """Turn evvo's errors into one line and its exit code; unknown errors exit 1."""
+
+    @functools.wraps(func)
+    def wrapper(*args: Any, **kwargs: Any) -> Any:
+        try:
+            return func(*args, **kwargs)
+        except EvvoError as err:
+            _fail(err, err.exit_code)
+        except KeyboardInterrupt:
+            typer.echo("interrupted", err=True)
+            raise typer.Exit(130) from None
+        except (typer.Exit, typer.Abort):
+            raise
+        except Exception as err:
+            _fail(RuntimeError(f"internal error: {type(err).__name__}: {err}"), 1)
+
+    return wrapper  # type: ignore[return-value]
+
+
+def print_json(data: Any) -> None:
+    typer.echo(json.dumps(data, indent=2, default=str))
+
+
+@app.callback()
+def _main(
+    debug: Annotated[bool, typer.Option("--debug", help="show tracebacks and debug logs")] = False,
+    verbose: Annotated[bool, typer.Option("--verbose", "-v", help="info-level logs")] = False,
+) -> None:
+    _state["debug"] = debug
+    level = logging.DEBUG if debug else logging.INFO if verbose else logging.WARNING
+    logging.basicConfig(level=level, format="%(levelname)s %(name)s: %(message)s", force=True)
+
+
+@app.command()
+@handle_errors
+def info(
+    sequence: SequenceOpt,
+    data_root: DataRootOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Describe a sequence: duration, cameras and calibration, event/frame counts, ground truth."""
+    from evvo.sequence.m3ed import Sequence
+
+    with Sequence.open(sequence, data_root) as seq:
+        summary = seq.info()
+    if json_out:
+        print_json(summary)
+        return
+    typer.echo(format_info(summary))
+
+
+def format_info(summary: dict) -> str:
+    """Human-readable ``evvo info``."""
+    lines = [
+        f"sequence  {summary['name']}  ({summary['data_file']})",
+        f"duration  {summary['duration_s']:.3f} s",
+    ]
+    for name, cam in summary["cameras"].items():
+        w, h = cam["resolution"]
+        fx, fy, cx, cy = cam["intrinsics"]
+        count = (
+            f"{cam['num_events']:,} events"
+            if "num_events" in cam
+            else f"{cam['num_frames']} frames"
+        )
+        t = [row[3] for row in cam["T_to_prophesee_left"][:3]]
+        lines.append(
+            f"{name:<16}{w}x{h}  f=({fx:.1f}, {fy:.1f}) c=({cx:.1f}, {cy:.1f})  {count}  "
+            f"t_to_prophesee_left=({t[0]:+.4f}, {t[1]:+.4f}, {t[2]:+.4f}) m"
+        )
+    gt = (
+        f"poses at {summary['pose_gt_rate_hz']:.1f} Hz ({summary['num_pose_gt']})"
+        if summary["has_pose_gt"]
+        else "no poses"
+    )
+    depth = "depth" if summary["has_depth_gt"] else "no depth"
+    tracks = "tracks" if summary["has_tracks_gt"] else "no tracks"
+    lines.append(f"ground truth  {gt}, {depth}, {tracks}")
+    lines.append(
+        f"imu  {summary['num_imu_samples']} samples" if summary["has_imu"] else "imu  none"
+    )
+    return "\n".join(lines)
+
+
+@app.command()
+@handle_errors
+def config(
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+) -> None:
+    """Print the resolved configuration (defaults + --config + --set) as YAML."""
+    import yaml
+
+    from evvo.config import config_to_dict, load_config
+
+    cfg = load_config(config_file, overrides or [])
+    typer.echo(yaml.safe_dump(config_to_dict(cfg), sort_keys=False).rstrip())
+
+
+@app.command()
+@handle_errors
+def bench(
+    json_out: JsonOpt = False,
+    quick: Annotated[bool, typer.Option("--quick", help="small sizes, for a smoke run")] = False,
+    num_events: Annotated[
+        int | None, typer.Option("--events", help="events in the benchmark file (default 50 M)")
+    ] = None,
+    workdir: Annotated[
+        Path | None, typer.Option("--workdir", help="where the benchmark file is written (cached)")
+    ] = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="also write the figures as JSON to this file")
+    ] = None,
+) -> None:
+    """Measure the data layer: events/s reading LZF time windows, and peak memory."""
+    from evvo.tools.bench.data_io import BenchSettings, format_report, run_data_benchmark
+
+    settings = BenchSettings.quick() if quick else BenchSettings()
+    if num_events is not None:
+        settings = settings.with_events(num_events)
+    result = run_data_benchmark(settings, workdir, progress=not json_out and sys.stderr.isatty())
+    if out is not None:
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps(result, indent=2))
+    if json_out:
+        print_json(result)
+    else:
+        typer.echo(format_report(result))
+
+
+def main() -> None:
+    """Console-script entry point."""
+    app()
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,250 @@
+"""Configuration: one pydantic root model with a section per pipeline stage.
+
+Values come, in increasing priority, from the model defaults (mirrored in ``configs/default.yaml``),
+a YAML file (``--config FILE``) and ``section.key=value`` overrides (``--set``). Every model forbids
+unknown keys, so a typo is an error that names the key. The config actually used is written next to
+every output with :func:`save_config`.
+"""
+
+from __future__ import annotations
+
+import enum
+from collections.abc import Iterable
+from pathlib import Path
+from typing import Any
+
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
+
+from evvo.errors import ConfigError
+
+
+class _Section(BaseModel):
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, use_enum_values=False)
+
+
+class TrackMode(str, enum.Enum):
+    """Which tracker feeds the backend."""
+
+    hybrid = "hybrid"  # learned event tracker between frames, KLT refinement at frames
+    klt = "klt"  # frames only
+    events = "events"  # learned event tracker only
+    gt = "gt"  # simulator ground-truth tracks
+
+
+class DisparityMethod(str, enum.Enum):
+    learned = "learned"
+    classical = "classical"
+    gt = "gt"
+
+
+class NetworkPreset(str, enum.Enum):
+    paper = "paper"  # the paper's widths (about 35 M parameters), for a GPU
+    cpu = "cpu"  # narrow widths, trainable and fast on a 2-core CPU
+
+
+class SmootherKind(str, enum.Enum):
+    incremental = "incremental"  # gtsam.IncrementalFixedLagSmoother (ISAM2)
+    batch = "batch"  # gtsam.BatchFixedLagSmoother (Levenberg-Marquardt)
+
+
+class DataConfig(_Section):
+    """Which sensors to read and how the event stream is cut into windows."""
+
+    event_camera: str = Field("prophesee/left", description="HDF5 group of the event camera")
+    frame_camera: str = Field("ovc/left", description="HDF5 group of the frame camera")
+    window_us: int = Field(
+        10_000, gt=0, le=1_000_000, description="event window per tracker step, us"
+    )
+    t0_s: float | None = Field(None, ge=0, description="first processed time, s (None: start)")
+    t1_s: float | None = Field(None, gt=0, description="last processed time, s (None: end)")
+    max_events_per_window: int = Field(
+        20_000_000, gt=0, description="refuse windows larger than this (bounds memory)"
+    )
+    fast_io: bool = Field(
+        True, description="decode LZF event chunks with liblzf when python-lzf is installed"
+    )
+    rectify_alpha: float = Field(
+        0.0, ge=-1.0, le=1.0, description="cv2.stereoRectify alpha: 0 valid pixels only, 1 all"
+    )
+
+    @model_validator(mode="after")
+    def _check_range(self) -> DataConfig:
+        if self.t0_s is not None and self.t1_s is not None and self.t1_s <= self.t0_s:
+            raise ValueError(f"t1_s ({self.t1_s}) must be greater than t0_s ({self.t0_s})")
+        return self
+
+
+class FeatureConfig(_Section):
+    """Harris corners in frames."""
+
+    max_features: int = Field(64, gt=0, le=4096, description="features kept per image")
+    min_distance_px: float = Field(12.0, gt=0, description="minimum distance between corners, px")
+    quality_level: float = Field(0.01, gt=0, lt=1, description="Harris response relative to best")
+    harris_k: float = Field(0.04, gt=0, lt=0.25, description="Harris detector free parameter")
+    grid_cols: int = Field(4, gt=0, le=64, description="bucketing grid columns")
+    grid_rows: int = Field(3, gt=0, le=64, description="bucketing grid rows")
+    border_px: int = Field(16, ge=0, description="no corners closer than this to the border, px")
+
+
+class TrackerConfig(_Section):
+    """The hybrid event/frame tracker and its network."""
+
+    mode: TrackMode = TrackMode.hybrid
+    preset: NetworkPreset = NetworkPreset.cpu
+    checkpoint: Path | None = Field(None, description="weights file (None: the committed cpu one)")
+    patch_size_px: int = Field(31, gt=4, le=127, description="template and event patch side, px")
+    num_bins: int = Field(5, gt=0, le=32, description="SBT-Max temporal bins (x2 polarities)")
+    klt_levels: int = Field(3, ge=0, le=8, description="KLT pyramid levels above the base")
+    klt_window_px: int = Field(21, gt=2, le=101, description="KLT search window side, px")
+    klt_fb_threshold_px: float = Field(
+        1.0, gt=0, description="forward-backward check threshold, px"
+    )
+    refresh_template: bool = Field(True, description="refresh templates from new frames")
+    max_step_px: float = Field(15.0, gt=0, description="a step larger than this ends the track, px")
+    device: str = Field("cpu", description="torch device for the network")
+    num_threads: int = Field(2, gt=0, le=256, description="torch CPU threads")
+
+
+class DisparityConfig(_Section):
+    """The sparse disparity module between frame camera and event camera."""
+
+    method: DisparityMethod = DisparityMethod.learned
+    preset: NetworkPreset = NetworkPreset.cpu
+    checkpoint: Path | None = None
+    template_size_px: int = Field(63, gt=4, le=255, description="frame template side, px")
+    min_disparity_px: float = Field(0.0, ge=0, description="smallest accepted disparity, px")
+    max_disparity_px: float = Field(90.0, gt=0, description="largest searched disparity, px")
+    max_track_std_px: float = Field(
+        2.0, gt=0, description="reject tracks whose disparity varies more"
+    )
+
+    @model_validator(mode="after")
+    def _check_range(self) -> DisparityConfig:
+        if self.max_disparity_px <= self.min_disparity_px:
+            raise ValueError("max_disparity_px must be greater than min_disparity_px")
+        return self
+
+
+class BackendConfig(_Section):
+    """PnP and the gtsam fixed-lag smoother."""
+
+    smoother: SmootherKind = SmootherKind.incremental
+    lag_s: float = Field(1.0, gt=0, description="fixed-lag window length, s")
+    pixel_sigma_px: float = Field(1.0, gt=0, description="projection factor noise, px")
+    huber_k: float = Field(1.345, gt=0, description="Huber kernel threshold, in sigmas")
+    pnp_reprojection_px: float = Field(2.0, gt=0, description="PnP RANSAC inlier threshold, px")
+    pnp_min_inliers: int = Field(10, ge=4, description="fewer inliers -> constant-velocity prior")
+    pnp_iterations: int = Field(100, gt=0, description="PnP RANSAC iterations")
+    max_reprojection_px: float = Field(4.0, gt=0, description="drop observations above this, px")
+    keyframe_min_parallax_px: float = Field(8.0, ge=0, description="median parallax for a keyframe")
+    keyframe_min_tracked_fraction: float = Field(0.6, gt=0, le=1, description="below -> keyframe")
+    keyframe_max_interval_s: float = Field(
+        0.5, gt=0, description="longest gap between keyframes, s"
+    )
+    min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
+
+
+class OutputConfig(_Section):
+    """What a run writes."""
+
+    write_landmarks: bool = Field(True, description="write landmarks.ply")
+    write_keyframes: bool = Field(True, description="write keyframes.tum")
+    rerun_path: Path | None = Field(None, description="write a rerun recording (.rrd) here")
+    progress: bool = Field(True, description="progress bar on a terminal")
+
+
+class EvvoConfig(_Section):
+    """The root configuration: one section per stage."""
+
+    data: DataConfig = Field(default_factory=DataConfig)
+    features: FeatureConfig = Field(default_factory=FeatureConfig)
+    tracker: TrackerConfig = Field(default_factory=TrackerConfig)
+    disparity: DisparityConfig = Field(default_factory=DisparityConfig)
+    backend: BackendConfig = Field(default_factory=BackendConfig)
+    output: OutputConfig = Field(default_factory=OutputConfig)
+
+
+def _format_validation_error(err: ValidationError, source: str) -> str:
+    first = err.errors()[0]
+    key = ".".join(str(part) for part in first["loc"]) or "<root>"
+    if first["type"] == "extra_forbidden":
+        message = "unknown key"
+    else:
+        message = first["msg"]
+        if "input" in first and not isinstance(first["input"], dict):
+            message += f" (got {first['input']!r})"
+    more = len(err.errors()) - 1
+    suffix = f" (+{more} more)" if more else ""
+    return f"{source}: config key '{key}': {message}{suffix}"
+
+
+def _read_yaml(path: Path) -> dict[str, Any]:
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except OSError as err:
+        raise ConfigError(f"{path}: cannot read config file: {err.strerror}") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as err:
+        mark = getattr(err, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark is not None else ""
+        raise ConfigError(f"{path}: invalid YAML{where}") from None
+    if data is None:
+        return {}
+    if not isinstance(data, dict):
+        raise ConfigError(f"{path}: a config file must hold a mapping of sections")
+    return data
+
+
+def _apply_override(data: dict[str, Any], override: str) -> None:
+    key, sep, raw_value = override.partition("=")
+    key = key.strip()
+    if not sep or not key:
+        raise ConfigError(f"--set '{override}': expected section.key=value")
+    try:
+        value = yaml.safe_load(raw_value) if raw_value.strip() else None
+    except yaml.YAMLError:
+        value = raw_value
+    parts = key.split(".")
+    node = data
+    for part in parts[:-1]:
+        child = node.setdefault(part, {})
+        if not isinstance(child, dict):
+            raise ConfigError(f"--set '{override}': config key '{part}' is not a section")
+        node = child
+    node[parts[-1]] = value
+
+
+def load_config(path: Path | str | None = None, overrides: Iterable[str] = ()) -> EvvoConfig:
+    """Build the configuration from defaults, an optional YAML file and ``key=value`` overrides.
+
+    Raises:
+        ConfigError: one line naming the file and the offending key.
+    """
+    data: dict[str, Any] = _read_yaml(Path(path)) if path is not None else {}
+    source = str(path) if path is not None else "config"
+    overrides = list(overrides)
+    for override in overrides:
+        _apply_override(data, override)
+    if overrides:
+        source = f"{source} with --set" if path is not None else "--set"
+    try:
+        return EvvoConfig.model_validate(data)
+    except ValidationError as err:
+        raise ConfigError(_format_validation_error(err, source)) from None
+
+
+def config_to_dict(config: EvvoConfig) -> dict[str, Any]:
+    """Plain JSON/YAML-ready dict (enums as strings, paths as strings)."""
+    return config.model_dump(mode="json")
+
+
+def save_config(config: EvvoConfig, path: Path | str) -> Path:
+    """Write the config actually used, as YAML that :func:`load_config` reads back."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(yaml.safe_dump(config_to_dict(config), sort_keys=False))
+    return path

@@ -1,0 +1,1 @@
+"""M3ED-layout sequence I/O: reader, calibration, ground truth, rectification."""

@@ -1,0 +1,183 @@
+"""Rectification of an event camera / frame camera pair with OpenCV.
+
+After rectification both cameras share the intrinsics ``K_rect`` and differ by a translation along
+one image axis, so a feature's event-image position and frame-image position differ only by its
+disparity along that axis. On M3ED's rig the frame camera sits above the event camera, so the axis
+is vertical (``v``); the axis is read from the geometry, never assumed.
+
+Disparity sign convention: ``d > 0`` for points in front of the cameras,
+``d = f * baseline_m / Z`` and ``frame_coord = event_coord - disparity_sign * d`` along the axis.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+
+from evvo.errors import CalibrationError
+from evvo.sequence.calib import CameraCalibration, undistort_points
+
+
+class DisparityAxis(enum.IntEnum):
+    """Image axis along which disparity runs in the rectified pair."""
+
+    u = 0  # horizontal: side-by-side cameras
+    v = 1  # vertical: one camera above the other (M3ED)
+
+
+@dataclass
+class RectifiedCamera:
+    """One camera of a rectified pair.
+
+    Attributes:
+        calib: the raw camera.
+        R_rect_cam: (3, 3) rotation of camera points into the rectified frame.
+    """
+
+    calib: CameraCalibration
+    R_rect_cam: np.ndarray
+    K_rect: np.ndarray
+    size: tuple[int, int]
+    _maps: tuple[np.ndarray, np.ndarray] | None = field(default=None, repr=False)
+    _lut: np.ndarray | None = field(default=None, repr=False)
+
+    def rectify_points(self, uv_raw: np.ndarray) -> np.ndarray:
+        """(N, 2) raw (distorted) pixels -> (N, 2) float64 rectified pixels."""
+        return undistort_points(
+            uv_raw, self.calib.K, self.calib.distortion, self.R_rect_cam, self.K_rect
+        )
+
+    def unrectify_points(self, uv_rect: np.ndarray) -> np.ndarray:
+        """(N, 2) rectified pixels -> (N, 2) float64 raw (distorted) pixels."""
+        uv = np.asarray(uv_rect, dtype=np.float64).reshape(-1, 2)
+        if len(uv) == 0:
+            return np.zeros((0, 2))
+        rays_rect = np.linalg.solve(self.K_rect, np.column_stack([uv, np.ones(len(uv))]).T)
+        p_cam = (self.R_rect_cam.T @ rays_rect).T
+        return self.calib.project(p_cam)
+
+    def rectify_image(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+        """Resample a raw image (H, W) onto the rectified grid (size ``self.size``)."""
+        if self._maps is None:
+            self._maps = cv2.initUndistortRectifyMap(
+                self.calib.K,
+                self.calib.distortion,
+                self.R_rect_cam,
+                self.K_rect,
+                self.size,
+                cv2.CV_32FC1,
+            )
+        return cv2.remap(image, self._maps[0], self._maps[1], interpolation)
+
+    def rectify_events(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
+        """Rectified (N, 2) float32 positions of events at integer raw pixels (x, y) uint16.
+
+        A per-pixel lookup table (built once, W*H*2 float32) makes this one gather per event.
+        """
+        width, height = self.calib.resolution
+        if self._lut is None:
+            grid = np.stack(np.meshgrid(np.arange(width), np.arange(height)), -1).reshape(-1, 2)
+            self._lut = self.rectify_points(grid).astype(np.float32)
+        x = np.asarray(x)
+        y = np.asarray(y)
+        if x.size and (int(x.max()) >= width or int(y.max()) >= height):
+            raise CalibrationError(f"{self.calib.name}: event outside the {width}x{height} sensor")
+        return self._lut[y.astype(np.int64) * width + x]
+
+
+@dataclass
+class StereoRectification:
+    """Rectified event camera / frame camera pair.
+
+    Attributes:
+        event, frame: the two rectified cameras (sharing ``K_rect`` and ``size``).
+        baseline_m: distance between the optical centres, m.
+        axis: the image axis along which disparity runs.
+        disparity_sign: +1 or -1, see the module docstring.
+    """
+
+    event: RectifiedCamera
+    frame: RectifiedCamera
+    K_rect: np.ndarray
+    size: tuple[int, int]
+    baseline_m: float
+    axis: DisparityAxis
+    disparity_sign: int
+
+    @property
+    def focal_px(self) -> float:
+        return float(self.K_rect[self.axis, self.axis])
+
+    def depth_to_disparity(self, z_m: np.ndarray) -> np.ndarray:
+        """Depth along the rectified z axis (m) -> disparity (px)."""
+        return self.focal_px * self.baseline_m / np.asarray(z_m, dtype=np.float64)
+
+    def disparity_to_depth(self, disparity_px: np.ndarray) -> np.ndarray:
+        """Disparity (px, > 0) -> depth along the rectified z axis (m)."""
+        return self.focal_px * self.baseline_m / np.asarray(disparity_px, dtype=np.float64)
+
+    def frame_from_event(self, uv_rect_event: np.ndarray, disparity_px: np.ndarray) -> np.ndarray:
+        """Rectified frame-image positions of (N, 2) rectified event positions with disparities."""
+        out = np.array(uv_rect_event, dtype=np.float64, copy=True).reshape(-1, 2)
+        out[:, self.axis] -= self.disparity_sign * np.asarray(disparity_px, dtype=np.float64)
+        return out
+
+    def disparity(self, uv_rect_event: np.ndarray, uv_rect_frame: np.ndarray) -> np.ndarray:
+        """(N,) disparity of corresponding rectified positions in the two cameras."""
+        e = np.asarray(uv_rect_event, dtype=np.float64).reshape(-1, 2)[:, self.axis]
+        f = np.asarray(uv_rect_frame, dtype=np.float64).reshape(-1, 2)[:, self.axis]
+        return self.disparity_sign * (e - f)
+
+
+def rectify_pair(
+    event: CameraCalibration,
+    frame: CameraCalibration,
+    alpha: float = 0.0,
+    size: tuple[int, int] | None = None,
+) -> StereoRectification:
+    """Rectify an event camera / frame camera pair (``cv2.stereoRectify``).
+
+    Args:
+        alpha: 0 keeps only valid pixels, 1 keeps all source pixels (OpenCV's free scaling).
+        size: rectified image size ``(width, height)``; default the event camera's resolution.
+    """
+    T_frame_event = frame.T_this_other(event)
+    R = np.ascontiguousarray(T_frame_event[:3, :3])
+    t = np.ascontiguousarray(T_frame_event[:3, 3]).reshape(3, 1)
+    baseline = float(np.linalg.norm(t))
+    if baseline < 1e-6:
+        raise CalibrationError(
+            f"{event.name} / {frame.name}: the optical centres coincide (aligned rig), "
+            "there is no stereo baseline to rectify"
+        )
+    size = size or event.resolution
+    R1, R2, P1, P2, _, _, _ = cv2.stereoRectify(
+        event.K,
+        event.distortion,
+        frame.K,
+        frame.distortion,
+        event.resolution,
+        R,
+        t,
+        flags=cv2.CALIB_ZERO_DISPARITY,
+        alpha=alpha,
+        newImageSize=size,
+    )
+    K_rect = P1[:, :3].copy()
+    # P2[:, 3] = K_rect @ t_rect: the rectified translation from event to frame camera.
+    t_rect = np.linalg.solve(P2[:, :3], P2[:, 3])
+    axis = DisparityAxis(int(np.argmax(np.abs(t_rect[:2]))))
+    # u_frame = u_event + f * t_axis / Z, so d = f * b / Z when d = -sign(t_axis) * (u_e - u_f).
+    sign = -1 if t_rect[axis] > 0 else 1
+    return StereoRectification(
+        event=RectifiedCamera(event, R1, K_rect, size),
+        frame=RectifiedCamera(frame, R2, K_rect.copy(), size),
+        K_rect=K_rect,
+        size=size,
+        baseline_m=baseline,
+        axis=axis,
+        disparity_sign=sign,
+    )

@@ -1,0 +1,1 @@
+"""Frontend: features, the learned event/frame tracker, disparity and landmarks (evvo.frontend)."""

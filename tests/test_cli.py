@@ -1,0 +1,170 @@
+import json
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from evvo.cli import app
+
+runner = CliRunner()
+
+
+def _info(*args):
+    return runner.invoke(app, ["info", *args])
+
+
+def test_info_json_keys_and_values(make_sequence, rig):
+    path = make_sequence(num_events=12_345, duration_us=400_000, depth_gt=True)
+    result = _info("--sequence", str(path), "--json")
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.stdout)
+    for key in ("duration_s", "cameras", "has_pose_gt", "has_depth_gt", "pose_gt_rate_hz"):
+        assert key in info
+    event, frame = rig
+    ev = info["cameras"]["prophesee/left"]
+    fr = info["cameras"]["ovc/left"]
+    assert ev["num_events"] == 12_345 and "num_frames" not in ev
+    assert fr["num_frames"] == 10 and "num_events" not in fr
+    assert ev["resolution"] == list(event.resolution) and fr["resolution"] == list(frame.resolution)
+    np.testing.assert_allclose(fr["intrinsics"], frame.intrinsics)
+    np.testing.assert_allclose(fr["distortion"], frame.distortion)
+    np.testing.assert_allclose(fr["T_to_prophesee_left"], frame.T_pl_cam)
+    np.testing.assert_allclose(ev["T_to_prophesee_left"], np.eye(4))
+    with h5py.File(path, "r") as f:
+        t = f["prophesee/left/t"][()]
+        ts = f["ovc/ts"][()]
+    assert info["duration_s"] == pytest.approx((max(t[-1], ts[-1]) - min(t[0], ts[0])) / 1e6)
+    assert info["has_pose_gt"] is True and info["has_depth_gt"] is True
+    assert info["pose_gt_rate_hz"] == pytest.approx(10.0)
+    assert info["attributes"]["raw_bag_name"] == "seq.bag"
+
+
+def test_info_by_m3ed_name_and_text_output(make_sequence, tmp_path):
+    make_sequence(name="falcon_indoor_flight_1", root=tmp_path / "root")
+    result = _info("-s", "m3ed/falcon_indoor_flight_1", "--data-root", str(tmp_path / "root"))
+    assert result.exit_code == 0, result.output
+    assert "prophesee/left" in result.stdout and "20,000 events" in result.stdout
+    assert "poses at 10.0 Hz" in result.stdout
+
+
+def test_info_without_gt(make_sequence):
+    result = _info("-s", str(make_sequence(pose_gt=False)), "--json")
+    assert result.exit_code == 0
+    info = json.loads(result.stdout)
+    assert info["has_pose_gt"] is False and info["pose_gt_rate_hz"] is None
+
+
+def test_info_with_empty_event_array(make_sequence):
+    result = _info("-s", str(make_sequence(num_events=0)), "--json")
+    assert result.exit_code == 0
+    assert json.loads(result.stdout)["cameras"]["prophesee/left"]["num_events"] == 0
+
+
+def _replace(f, name, data):
+    del f[name]
+    f.create_dataset(name, data=data)
+
+
+def _corrupt_first_chunk(path, dataset):
+    with h5py.File(path, "r") as f:
+        info = f[dataset].id.get_chunk_info(0)
+    with open(path, "r+b") as fh:
+        fh.seek(info.byte_offset)
+        fh.write(b"\xff" * min(info.size, 64))
+
+
+BAD_EDITS = {
+    "missing dataset": (
+        lambda f: f.__delitem__("prophesee/left/ms_map_idx"),
+        "missing dataset 'ms_map_idx'",
+    ),
+    "missing group": (lambda f: f.__delitem__("ovc/left/calib"), "missing group 'calib'"),
+    "no cameras": (
+        lambda f: (f.__delitem__("prophesee"), f.__delitem__("ovc")),
+        "no camera groups",
+    ),
+    "wrong dtype": (
+        lambda f: _replace(f, "prophesee/left/t", f["prophesee/left/t"][()].astype(np.float64)),
+        "prophesee/left/t: unexpected dtype float64",
+    ),
+    "wrong shape": (
+        lambda f: _replace(f, "prophesee/left/x", np.zeros((5, 2), np.uint16)),
+        r"prophesee/left/x: shape \(5, 2\), expected \(N\)",
+    ),
+    "frame stamps decrease": (
+        lambda f: f["ovc/ts"].__setitem__(slice(3, 4), 0),
+        "ovc/ts: timestamps decrease",
+    ),
+    "frame count": (lambda f: _replace(f, "ovc/ts", f["ovc/ts"][:-2]), "8 stamps for 10 frames"),
+}
+
+
+@pytest.mark.parametrize("case", sorted(BAD_EDITS))
+def test_bad_input_gives_one_line_and_exit_2(make_sequence, edit_h5, case):
+    edit, message = BAD_EDITS[case]
+    path = make_sequence()
+    edit_h5(path, edit)
+    result = _info("-s", str(path))
+    assert result.exit_code == 2, result.output
+    _assert_one_line(result, message)
+
+
+def _assert_one_line(result, message):
+    import re
+
+    err = result.stderr.strip()
+    assert "\n" not in err, err
+    assert err.startswith("error: ")
+    assert re.search(message, err), err
+    assert "Traceback" not in result.output
+
+
+def test_missing_file(tmp_path):
+    result = _info("-s", str(tmp_path / "x_data.h5"))
+    assert result.exit_code == 2
+    _assert_one_line(result, "not found")
+
+
+def test_truncated_file(make_sequence):
+    path = make_sequence()
+    data = path.read_bytes()
+    path.write_bytes(data[: len(data) // 2])
+    result = _info("-s", str(path))
+    assert result.exit_code == 2
+    _assert_one_line(result, "x_data.h5|seq_data.h5")
+
+
+def test_garbage_file(tmp_path):
+    path = tmp_path / "g_data.h5"
+    path.write_bytes(b"not hdf5 at all" * 100)
+    result = _info("-s", str(path))
+    assert result.exit_code == 2
+    _assert_one_line(result, "g_data.h5: not a readable HDF5 file")
+
+
+def test_corrupt_chunk(make_sequence):
+    path = make_sequence()
+    _corrupt_first_chunk(path, "prophesee/left/t")
+    result = _info("-s", str(path))
+    assert result.exit_code == 2
+    _assert_one_line(result, "seq_data.h5:/prophesee/left/t: cannot read data")
+
+
+def test_corrupt_gt_file(make_sequence):
+    path = make_sequence()
+    (path.parent / "seq_pose_gt.h5").write_bytes(b"broken")
+    result = _info("-s", str(path))
+    assert result.exit_code == 2
+    _assert_one_line(result, "seq_pose_gt.h5: not a readable HDF5 file")
+
+
+def test_debug_shows_traceback(tmp_path):
+    result = runner.invoke(app, ["--debug", "info", "-s", str(tmp_path / "x_data.h5")])
+    assert result.exit_code == 2
+    assert "Traceback" in result.output
+
+
+def test_help_documents_exit_codes():
+    result = runner.invoke(app, ["--help"])
+    assert result.exit_code == 0 and "Exit codes" in result.stdout

@@ -1,0 +1,101 @@
+from pathlib import Path
+
+import pytest
+import yaml
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.config import EvvoConfig, TrackMode, config_to_dict, load_config, save_config
+from evvo.errors import ConfigError
+
+CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+
+
+def test_default_yaml_mirrors_model_defaults():
+    assert yaml.safe_load((CONFIGS / "default.yaml").read_text()) == config_to_dict(EvvoConfig())
+    assert load_config(CONFIGS / "default.yaml") == EvvoConfig()
+
+
+def test_every_preset_in_configs_loads():
+    for path in CONFIGS.glob("*.yaml"):
+        load_config(path)
+
+
+def test_file_then_overrides(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_text("tracker:\n  mode: klt\nfeatures:\n  max_features: 100\n")
+    cfg = load_config(path, ["features.max_features=200", "data.t0_s=1.5", "data.t1_s=3"])
+    assert cfg.tracker.mode is TrackMode.klt
+    assert cfg.features.max_features == 200
+    assert cfg.data.t0_s == 1.5 and cfg.data.t1_s == 3.0
+
+
+@pytest.mark.parametrize(
+    ("override", "message"),
+    [
+        ("tracker.mod=klt", "config key 'tracker.mod': unknown key"),
+        ("nope.key=1", "config key 'nope': unknown key"),
+        ("features.max_features=many", "config key 'features.max_features': .*integer"),
+        ("data.window_us=-5", "config key 'data.window_us': .*greater than 0"),
+        ("tracker.mode=fast", "config key 'tracker.mode'"),
+        ("backend.keyframe_min_tracked_fraction=1.5", "keyframe_min_tracked_fraction"),
+        ("data.t0_s=5", None),
+        ("tracker", "expected section.key=value"),
+        ("tracker.mode.x=1", "config key 'tracker.mode'"),
+    ],
+)
+def test_bad_overrides_name_the_key(override, message):
+    if message is None:
+        assert load_config(overrides=[override]).data.t0_s == 5
+        return
+    with pytest.raises(ConfigError, match=message) as info:
+        load_config(overrides=[override])
+    assert "\n" not in str(info.value)
+
+
+def test_cross_field_check():
+    with pytest.raises(ConfigError, match="t1_s .* must be greater than t0_s"):
+        load_config(overrides=["data.t0_s=5", "data.t1_s=2"])
+
+
+@pytest.mark.parametrize(
+    ("text", "message"),
+    [
+        ("tracker: [1, 2", "invalid YAML at line"),
+        ("- a\n- b\n", "must hold a mapping"),
+        ("tracker:\n  patch_size_px: 2\n", "tracker.patch_size_px"),
+    ],
+)
+def test_bad_files(tmp_path, text, message):
+    path = tmp_path / "bad.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=message) as info:
+        load_config(path)
+    assert str(path) in str(info.value)
+
+
+def test_missing_file(tmp_path):
+    with pytest.raises(ConfigError, match="config file not found"):
+        load_config(tmp_path / "none.yaml")
+
+
+def test_empty_file_gives_defaults(tmp_path):
+    path = tmp_path / "empty.yaml"
+    path.write_text("")
+    assert load_config(path) == EvvoConfig()
+
+
+def test_saved_config_round_trips(tmp_path):
+    cfg = load_config(overrides=["tracker.mode=events", "tracker.checkpoint=/w/x.pt"])
+    path = save_config(cfg, tmp_path / "out" / "config.yaml")
+    assert load_config(path) == cfg
+
+
+def test_cli_prints_resolved_config_and_rejects_bad_keys():
+    runner = CliRunner()
+    ok = runner.invoke(app, ["config", "--set", "features.max_features=7"])
+    assert ok.exit_code == 0
+    assert yaml.safe_load(ok.stdout)["features"]["max_features"] == 7
+    bad = runner.invoke(app, ["config", "--set", "features.max_featurs=7"])
+    assert bad.exit_code == 2
+    assert "features.max_featurs" in bad.stderr and "Traceback" not in bad.output

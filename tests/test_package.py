@@ -1,0 +1,58 @@
+"""Packaging: the top-level folders install as evvo subpackages, never as generic names."""
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import tomllib
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def test_folders_map_to_evvo_subpackages():
+    import evvo.backend
+    import evvo.frontend
+    import evvo.tools
+
+    assert Path(evvo.frontend.__file__).parent == ROOT / "frontend"
+    assert Path(evvo.backend.__file__).parent == ROOT / "backend"
+    assert Path(evvo.tools.__file__).parent == ROOT / "tools"
+
+
+def test_every_package_folder_is_listed_in_pyproject():
+    conf = tomllib.loads((ROOT / "pyproject.toml").read_text())["tool"]["setuptools"]
+    listed = set(conf["packages"])
+    dirs = conf["package-dir"]
+    found = set()
+    for name, folder in dirs.items():
+        for init in (ROOT / folder).rglob("__init__.py"):
+            rel = init.parent.relative_to(ROOT / folder)
+            found.add(".".join([name, *rel.parts]))
+    assert found <= listed, f"missing from pyproject packages: {sorted(found - listed)}"
+
+
+def test_generic_names_are_not_installed(tmp_path):
+    """From a folder outside the repository, only ``evvo`` is importable, not ``tools`` etc."""
+    code = (
+        "import importlib.util, json; "
+        "print(json.dumps({n: importlib.util.find_spec(n) is not None "
+        "for n in ('evvo', 'evvo.tools', 'tools', 'frontend', 'backend')}))"
+    )
+    done = subprocess.run(
+        [sys.executable, "-c", code],
+        cwd=tmp_path,
+        capture_output=True,
+        text=True,
+        check=True,
+        env={k: v for k, v in os.environ.items() if k != "PYTHONPATH"},
+    )
+    found = json.loads(done.stdout)
+    assert found == {
+        "evvo": True,
+        "evvo.tools": True,
+        "tools": False,
+        "frontend": False,
+        "backend": False,
+    }

@@ -1,0 +1,1 @@
+"""Tools: evaluation, simulation, training and benchmarks (evvo.tools)."""

@@ -1,0 +1,1 @@
+"""Benchmarks of evvo stages (evvo.tools.bench)."""
