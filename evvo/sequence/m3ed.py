@@ -14,6 +14,8 @@ import logging
 from functools import cached_property
 from pathlib import Path
 
+import numpy as np
+
 from evvo.errors import SequenceError
 from evvo.sequence import h5
 from evvo.sequence.calib import CameraCalibration, read_camera_calibration
@@ -47,6 +49,7 @@ class Sequence:
         self.event_cameras = [c for c in EVENT_CAMERAS if c in self._file]
         self.frame_cameras = [c for c in FRAME_CAMERAS if c in self._file]
         if not self.event_cameras and not self.frame_cameras:
+            self._file.close()
             raise SequenceError(
                 f"{paths.data}: no camera groups (expected /prophesee/left, /ovc/left, ...): "
                 "not an M3ED data file"
@@ -91,6 +94,10 @@ class Sequence:
         if camera not in self.cameras:
             raise SequenceError(f"{self.paths.data}: no camera '{camera}' in the file")
         return self.cameras[camera]
+
+    def transform(self, to_camera: str, from_camera: str) -> np.ndarray:
+        """(4, 4) ``T_to_from``: maps points of ``from_camera`` into ``to_camera``."""
+        return self.calibration(to_camera).T_this_other(self.calibration(from_camera))
 
     def events(self, camera: str = "prophesee/left") -> EventStream:
         if camera not in self.event_cameras:

@@ -28,6 +28,15 @@ def test_transform_between_sensors(rig):
     np.testing.assert_allclose(invert_se3(frame.T_pl_cam) @ frame.T_pl_cam, np.eye(4), atol=1e-12)
 
 
+def test_sequence_transform_between_any_two_sensors(make_sequence, rig):
+    _, frame = rig
+    with Sequence.open(make_sequence()) as seq:
+        T_pl_ovc = seq.transform("prophesee/left", "ovc/left")
+        T_ovc_pl = seq.transform("ovc/left", "prophesee/left")
+    np.testing.assert_allclose(T_pl_ovc, frame.T_pl_cam, atol=1e-12)
+    np.testing.assert_allclose(T_ovc_pl @ T_pl_ovc, np.eye(4), atol=1e-12)
+
+
 def test_project_unproject_round_trip(rig):
     _, frame = rig
     rng = np.random.default_rng(0)

@@ -250,6 +250,8 @@ def format_report(result: dict) -> str:
         "h5py alone (read_direct of whole chunks through the HDF5 LZF filter, no time search): "
         f"{c['events_per_s'] / 1e6:.1f} M events/s"
     )
+    for label, f in result["files"].items():
+        lines.append(f"{label} file: {f['path']} ({f['bytes'] / 1e6:.0f} MB)")
     return "\n".join(lines)
 
 
