@@ -96,6 +96,10 @@ BAD_EDITS = {
         lambda f: f["ovc/ts"].__setitem__(slice(3, 4), 0),
         "ovc/ts: timestamps decrease",
     ),
+    "event stamps decrease": (
+        lambda f: f["prophesee/left/t"].__setitem__(slice(5000, 15000), 0),
+        "ms_map_idx: entry .* does not match",
+    ),
     "frame count": (lambda f: _replace(f, "ovc/ts", f["ovc/ts"][:-2]), "8 stamps for 10 frames"),
 }
 

@@ -115,6 +115,30 @@ class EventStream:
     def __len__(self) -> int:
         return self.num_events
 
+    def check_index(self, samples: int = 16) -> None:
+        """Spot-check ``ms_map_idx`` against ``t`` at ``samples`` milliseconds (cheap).
+
+        Raises SequenceError when an entry does not point at the first event of its millisecond,
+        which also catches timestamps that decrease across the sampled boundaries.
+        """
+        if self.num_events == 0:
+            return
+        last_ms = self.t_last_us // US_PER_MS
+        ms = np.unique(np.linspace(1, max(last_ms, 1), samples).astype(np.int64))
+        idx = self._ms_map[ms]
+        inside = (idx > 0) & (idx < self.num_events)
+        ms, idx = ms[inside], idx[inside]
+        if len(idx) == 0:
+            return
+        wanted = np.unique(np.concatenate([idx - 1, idx]))
+        t_at = dict(zip(wanted.tolist(), h5.read(self._t, np.s_[wanted]).tolist(), strict=True))
+        for k, i in zip(ms.tolist(), idx.tolist(), strict=True):
+            if not t_at[i - 1] < k * US_PER_MS <= t_at[i]:
+                raise SequenceError(
+                    f"{self._ms_map_name}: entry {k} does not match the timestamps in "
+                    f"{h5.describe(self._t)} (unsorted timestamps or a broken index map)"
+                )
+
     @property
     def duration_s(self) -> float:
         return (self.t_last_us - self.t_first_us) / 1e6

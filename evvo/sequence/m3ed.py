@@ -196,6 +196,7 @@ class Sequence:
             entry = calib.to_dict()
             if name in self.event_cameras:
                 stream = self._event_stream(name)
+                stream.check_index()
                 entry["num_events"] = len(stream)
                 if len(stream) == 0:
                     log.warning("%s: /%s holds no events", self.paths.data.name, name)
