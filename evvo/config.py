@@ -20,7 +20,9 @@ from evvo.errors import ConfigError
 
 
 class _Section(BaseModel):
-    model_config = ConfigDict(extra="forbid", validate_assignment=True, use_enum_values=False)
+    # strict: "10000" is not an int, "yes" not a bool, true not a float (enums and paths opt
+    # out below, since YAML gives them as strings)
+    model_config = ConfigDict(extra="forbid", validate_assignment=True, strict=True)
 
 
 class TrackMode(str, enum.Enum):
@@ -90,9 +92,11 @@ class FeatureConfig(_Section):
 class TrackerConfig(_Section):
     """The hybrid event/frame tracker and its network."""
 
-    mode: TrackMode = TrackMode.hybrid
-    preset: NetworkPreset = NetworkPreset.cpu
-    checkpoint: Path | None = Field(None, description="weights file (None: the committed cpu one)")
+    mode: TrackMode = Field(TrackMode.hybrid, strict=False)
+    preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
+    checkpoint: Path | None = Field(
+        None, strict=False, description="weights file (None: the committed cpu one)"
+    )
     patch_size_px: int = Field(31, gt=4, le=127, description="template and event patch side, px")
     num_bins: int = Field(5, gt=0, le=32, description="SBT-Max temporal bins (x2 polarities)")
     klt_levels: int = Field(3, ge=0, le=8, description="KLT pyramid levels above the base")
@@ -109,9 +113,9 @@ class TrackerConfig(_Section):
 class DisparityConfig(_Section):
     """The sparse disparity module between frame camera and event camera."""
 
-    method: DisparityMethod = DisparityMethod.learned
-    preset: NetworkPreset = NetworkPreset.cpu
-    checkpoint: Path | None = None
+    method: DisparityMethod = Field(DisparityMethod.learned, strict=False)
+    preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
+    checkpoint: Path | None = Field(None, strict=False, description="weights file")
     template_size_px: int = Field(63, gt=4, le=255, description="frame template side, px")
     min_disparity_px: float = Field(0.0, ge=0, description="smallest accepted disparity, px")
     max_disparity_px: float = Field(90.0, gt=0, description="largest searched disparity, px")
@@ -129,7 +133,7 @@ class DisparityConfig(_Section):
 class BackendConfig(_Section):
     """PnP and the gtsam fixed-lag smoother."""
 
-    smoother: SmootherKind = SmootherKind.incremental
+    smoother: SmootherKind = Field(SmootherKind.incremental, strict=False)
     lag_s: float = Field(1.0, gt=0, description="fixed-lag window length, s")
     pixel_sigma_px: float = Field(1.0, gt=0, description="projection factor noise, px")
     huber_k: float = Field(1.345, gt=0, description="Huber kernel threshold, in sigmas")
@@ -150,7 +154,9 @@ class OutputConfig(_Section):
 
     write_landmarks: bool = Field(True, description="write landmarks.ply")
     write_keyframes: bool = Field(True, description="write keyframes.tum")
-    rerun_path: Path | None = Field(None, description="write a rerun recording (.rrd) here")
+    rerun_path: Path | None = Field(
+        None, strict=False, description="write a rerun recording (.rrd) here"
+    )
     progress: bool = Field(True, description="progress bar on a terminal")
 
 
@@ -186,6 +192,8 @@ def _read_yaml(path: Path) -> dict[str, Any]:
         raise ConfigError(f"{path}: config file not found") from None
     except OSError as err:
         raise ConfigError(f"{path}: cannot read config file: {err.strerror}") from None
+    except UnicodeDecodeError:
+        raise ConfigError(f"{path}: not a UTF-8 text file") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as err:

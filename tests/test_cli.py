@@ -82,7 +82,35 @@ BAD_EDITS = {
     "missing group": (lambda f: f.__delitem__("ovc/left/calib"), "missing group 'calib'"),
     "no cameras": (
         lambda f: (f.__delitem__("prophesee"), f.__delitem__("ovc")),
-        "no camera groups",
+        "no /prophesee/left group",
+    ),
+    "no event camera": (lambda f: f.__delitem__("prophesee"), "no /prophesee/left group"),
+    "corrupt ms_map entry": (
+        lambda f: f["prophesee/left/ms_map_idx"].__setitem__(slice(100, 101), 3),
+        "ms_map_idx: entry 100 decreases",
+    ),
+    "ms_map entry past the end": (
+        lambda f: f["prophesee/left/ms_map_idx"].__setitem__(slice(100, 101), 2**63),
+        "ms_map_idx: entry 100 points past",
+    ),
+    "camera_model is a group": (
+        lambda f: (
+            f["ovc/left/calib"].__delitem__("camera_model"),
+            f["ovc/left/calib"].create_group("camera_model"),
+        ),
+        "calib/camera_model: expected a dataset, found a group",
+    ),
+    "imu is a dataset": (
+        lambda f: (f.__delitem__("ovc/imu"), f.create_dataset("ovc/imu", data=[1.0])),
+        "ovc/imu: expected a group",
+    ),
+    "nan distortion": (
+        lambda f: f["ovc/left/calib/distortion_coeffs"].__setitem__(slice(0, 1), np.nan),
+        "distortion_coeffs: non-finite",
+    ),
+    "huge resolution": (
+        lambda f: f["ovc/left/calib/resolution"].__setitem__(slice(0, 1), 2**40),
+        "resolution .* outside",
     ),
     "wrong dtype": (
         lambda f: _replace(f, "prophesee/left/t", f["prophesee/left/t"][()].astype(np.float64)),
@@ -94,7 +122,7 @@ BAD_EDITS = {
     ),
     "frame stamps decrease": (
         lambda f: f["ovc/ts"].__setitem__(slice(3, 4), 0),
-        "ovc/ts: timestamps decrease",
+        "seq_data.h5:/ovc/ts: timestamps decrease",
     ),
     "event stamps decrease": (
         lambda f: f["prophesee/left/t"].__setitem__(slice(5000, 15000), 0),
@@ -122,6 +150,28 @@ def _assert_one_line(result, message):
     assert err.startswith("error: ")
     assert re.search(message, err), err
     assert "Traceback" not in result.output
+
+
+def test_one_event_file(make_sequence):
+    path = make_sequence(num_events=1)
+    result = _info("-s", str(path), "--json")
+    assert result.exit_code == 0, result.output
+    assert json.loads(result.stdout)["cameras"]["prophesee/left"]["num_events"] == 1
+
+
+def test_reflected_gt_pose(make_sequence, edit_h5):
+    path = make_sequence()
+    edit_h5(path.parent / "seq_pose_gt.h5", lambda f: f["Cn_T_C0"].__setitem__((3, 0, 0), -1.0))
+    result = _info("-s", str(path))
+    assert result.exit_code == 2
+    _assert_one_line(result, r"Cn_T_C0: not a rigid transform \(pose 3\)")
+
+
+def test_directory_named_like_a_data_file(tmp_path):
+    (tmp_path / "x_data.h5").mkdir()
+    result = _info("-s", str(tmp_path / "x_data.h5"))
+    assert result.exit_code == 2
+    _assert_one_line(result, "is a directory")
 
 
 def test_missing_file(tmp_path):

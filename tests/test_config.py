@@ -53,6 +53,33 @@ def test_bad_overrides_name_the_key(override, message):
     assert "\n" not in str(info.value)
 
 
+@pytest.mark.parametrize(
+    ("text", "key"),
+    [
+        ("data:\n  window_us: '10000'\n", "data.window_us"),
+        ("data:\n  window_us: 1.0\n", "data.window_us"),
+        ("data:\n  fast_io: 'yes'\n", "data.fast_io"),
+        ("data:\n  t0_s: true\n", "data.t0_s"),
+    ],
+)
+def test_wrong_types_are_not_coerced(tmp_path, text, key):
+    path = tmp_path / "c.yaml"
+    path.write_text(text)
+    with pytest.raises(ConfigError, match=key):
+        load_config(path)
+
+
+def test_integers_are_accepted_for_floats():
+    assert load_config(overrides=["data.t0_s=2"]).data.t0_s == 2.0
+
+
+def test_non_utf8_file(tmp_path):
+    path = tmp_path / "c.yaml"
+    path.write_bytes(b"\xff\xfe\x00bad")
+    with pytest.raises(ConfigError, match="not a UTF-8 text file"):
+        load_config(path)
+
+
 def test_cross_field_check():
     with pytest.raises(ConfigError, match="t1_s .* must be greater than t0_s"):
         load_config(overrides=["data.t0_s=5", "data.t1_s=2"])

@@ -16,6 +16,7 @@ from evvo.errors import CalibrationError
 from evvo.sequence import h5
 
 _RIGID_TOL = 1e-4
+MAX_SIDE_PX = 16384
 
 
 @dataclass(frozen=True)
@@ -118,18 +119,22 @@ def invert_se3(T: np.ndarray) -> np.ndarray:
     return out
 
 
-def check_rigid(T: np.ndarray, where: str) -> np.ndarray:
-    """Raise CalibrationError unless ``T`` (4, 4) is a finite rigid transform."""
+def check_rigid(T: np.ndarray, where: str, error: type[Exception] = CalibrationError) -> np.ndarray:
+    """Raise ``error`` unless ``T`` ((4, 4) or (N, 4, 4)) holds finite rigid transforms."""
     T = np.asarray(T, dtype=np.float64)
-    if T.shape != (4, 4) or not np.all(np.isfinite(T)):
-        raise CalibrationError(f"{where}: expected a finite 4x4 transform")
-    R = T[:3, :3]
-    if (
-        not np.allclose(T[3], [0, 0, 0, 1], atol=_RIGID_TOL)
-        or not np.allclose(R @ R.T, np.eye(3), atol=_RIGID_TOL)
-        or np.linalg.det(R) < 0
-    ):
-        raise CalibrationError(f"{where}: not a rigid transform (rotation not orthonormal)")
+    if T.shape[-2:] != (4, 4) or T.ndim not in (2, 3):
+        raise error(f"{where}: expected 4x4 transforms, got shape {T.shape}")
+    batch = T.reshape(-1, 4, 4)
+    R = batch[:, :3, :3]
+    bad = (
+        ~np.all(np.isfinite(batch), axis=(1, 2))
+        | (np.abs(batch[:, 3] - [0, 0, 0, 1]).max(axis=1) > _RIGID_TOL)
+        | (np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2)) > _RIGID_TOL)
+        | (np.linalg.det(np.nan_to_num(R)) < 0)
+    )
+    if np.any(bad):
+        which = f" (pose {int(np.argmax(bad))})" if T.ndim == 3 else ""
+        raise error(f"{where}: not a rigid transform{which}")
     return T
 
 
@@ -141,10 +146,10 @@ def read_camera_calibration(group: h5py.Group, name: str) -> CameraCalibration:
         h5.read_string(calib, "distortion_model") if "distortion_model" in calib else "radtan"
     )
     if model != "pinhole":
-        raise CalibrationError(f"{h5.describe(calib)}/camera_model: unsupported model '{model}'")
+        raise CalibrationError(f"{h5.describe(calib, 'camera_model')}: unsupported model '{model}'")
     if dist_model not in ("radtan", "plumb_bob"):
         raise CalibrationError(
-            f"{h5.describe(calib)}/distortion_model: unsupported model '{dist_model}'"
+            f"{h5.describe(calib, 'distortion_model')}: unsupported model '{dist_model}'"
         )
     intrinsics = h5.read(h5.require_dataset(calib, "intrinsics", "fiu", (4,))).astype(np.float64)
     dist_ds = h5.require_dataset(calib, "distortion_coeffs", "fiu", (None,))
@@ -153,12 +158,18 @@ def read_camera_calibration(group: h5py.Group, name: str) -> CameraCalibration:
         raise CalibrationError(f"{h5.describe(dist_ds)}: expected 4 or 5 radtan coefficients")
     res_ds = h5.require_dataset(calib, "resolution", "iu", (2,))
     width, height = (int(v) for v in h5.read(res_ds))
-    if width <= 0 or height <= 0:
-        raise CalibrationError(f"{h5.describe(res_ds)}: resolution must be positive")
+    if not (0 < width <= MAX_SIDE_PX and 0 < height <= MAX_SIDE_PX):
+        raise CalibrationError(
+            f"{h5.describe(res_ds)}: resolution {width}x{height} outside 1..{MAX_SIDE_PX} px"
+        )
     T_ds = h5.require_dataset(calib, "T_to_prophesee_left", "f", (4, 4))
     T_pl_cam = check_rigid(h5.read(T_ds), h5.describe(T_ds))
     if not np.all(np.isfinite(intrinsics)) or intrinsics[0] <= 0 or intrinsics[1] <= 0:
-        raise CalibrationError(f"{h5.describe(calib)}/intrinsics: focal lengths must be positive")
+        raise CalibrationError(
+            f"{h5.describe(calib, 'intrinsics')}: focal lengths must be positive"
+        )
+    if not np.all(np.isfinite(distortion)):
+        raise CalibrationError(f"{h5.describe(dist_ds)}: non-finite coefficients")
     return CameraCalibration(
         name=name,
         intrinsics=intrinsics,

@@ -50,8 +50,7 @@ class LzfChunkReader:
         self.length = int(dataset.shape[0])
         self.dtype = dataset.dtype
         self._chunk_bytes = self.chunk * self.dtype.itemsize
-        self._cached_index = -1
-        self._cached: np.ndarray | None = None
+        self._cache: dict[int, np.ndarray] = {}  # the two most recent boundary chunks
 
     @staticmethod
     def supports(dataset: h5py.Dataset) -> bool:
@@ -85,10 +84,13 @@ class LzfChunkReader:
         return np.frombuffer(data, dtype=self.dtype)
 
     def _chunk(self, index: int) -> np.ndarray:
-        if index != self._cached_index:
-            self._cached = self._decode(index)
-            self._cached_index = index
-        return self._cached
+        values = self._cache.get(index)
+        if values is None:
+            values = self._decode(index)
+            if len(self._cache) >= 2:
+                self._cache.pop(next(iter(self._cache)))
+            self._cache[index] = values
+        return values
 
     def read_into(self, out: np.ndarray, lo: int, hi: int) -> None:
         if hi <= lo:
@@ -99,7 +101,7 @@ class LzfChunkReader:
         first, last = lo // C, (hi - 1) // C
         for index in range(first, last + 1):
             a, b = max(lo, index * C), min(hi, (index + 1) * C)
-            # Only the chunk holding the window's end is reused by the next window: cache it.
+            # Boundary chunks are reused by the next window (and the time search): cache them.
             values = self._chunk(index) if index in (first, last) else self._decode(index)
             out[a - lo : b - lo] = values[a - index * C : b - index * C]
 

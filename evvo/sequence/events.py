@@ -54,16 +54,22 @@ class EventWindow:
         return np.stack([self.x, self.y], axis=1).astype(np.float32)
 
 
-def _clean_ms_map(raw: np.ndarray, num_events: int) -> np.ndarray:
-    """int64 copy of ``ms_map_idx`` with HDF5 zero fill after the last event replaced by N.
+def _clean_ms_map(raw: np.ndarray, num_events: int, where: str = "ms_map_idx") -> np.ndarray:
+    """int64 copy of ``ms_map_idx`` with the HDF5 zero fill after the last event replaced by N.
 
     Gotchas handled: uint64 arithmetic wraps (cast first); entries after the last event are 0.
+    Only the trailing run of zeros is fill; any other decrease or an entry past N is an error.
     """
+    if raw.size and raw.max() > np.uint64(num_events):
+        bad = int(np.argmax(raw > np.uint64(num_events)))
+        raise SequenceError(f"{where}: entry {bad} points past the {num_events} events")
     ms_map = raw.astype(np.int64)
-    if ms_map.size:
-        running_max = np.maximum.accumulate(ms_map)
-        ms_map[ms_map < running_max] = num_events
-    np.clip(ms_map, 0, num_events, out=ms_map)
+    nonzero = np.flatnonzero(ms_map)
+    if nonzero.size:
+        ms_map[nonzero[-1] + 1 :] = num_events  # trailing zero fill
+    if ms_map.size > 1 and np.any(np.diff(ms_map) < 0):
+        bad = int(np.argmax(np.diff(ms_map) < 0)) + 1
+        raise SequenceError(f"{where}: entry {bad} decreases (corrupt index map)")
     return ms_map
 
 
@@ -74,11 +80,11 @@ class EventStream:
         self,
         group: h5py.Group,
         name: str,
-        max_events_per_read: int = 20_000_000,
+        max_events_per_window: int = 20_000_000,
         fast: bool = True,
     ):
         self.name = name
-        self.max_events_per_read = max_events_per_read
+        self.max_events_per_window = max_events_per_window
         self._x = h5.require_dataset(group, "x", "iu", (None,))
         self._y = h5.require_dataset(group, "y", "iu", (None,))
         self._t = h5.require_dataset(group, "t", "iu", (None,))
@@ -95,11 +101,11 @@ class EventStream:
             for key, ds in (("x", self._x), ("y", self._y), ("t", self._t), ("p", self._p))
         }
         ms_ds = h5.require_dataset(group, "ms_map_idx", "iu", (None,))
-        self._ms_map = _clean_ms_map(h5.read(ms_ds), self.num_events)
         self._ms_map_name = h5.describe(ms_ds)
+        self._ms_map = _clean_ms_map(h5.read(ms_ds), self.num_events, self._ms_map_name)
         if self.num_events:
-            ends = h5.read(self._t, np.s_[[0, self.num_events - 1]]).astype(np.int64)
-            self.t_first_us, self.t_last_us = int(ends[0]), int(ends[1])
+            self.t_first_us = int(h5.read(self._t, np.s_[0]))
+            self.t_last_us = int(h5.read(self._t, np.s_[self.num_events - 1]))
             if self.t_last_us < self.t_first_us:
                 raise SequenceError(f"{h5.describe(self._t)}: timestamps are not sorted")
             if self.t_first_us < 0:
@@ -109,6 +115,8 @@ class EventStream:
                     f"{self._ms_map_name}: {len(self._ms_map)} entries do not cover the events "
                     f"up to t={self.t_last_us} us"
                 )
+            # after the last event's millisecond every entry is N, whatever the file holds
+            self._ms_map[self.t_last_us // US_PER_MS + 1 :] = self.num_events
         else:
             self.t_first_us = self.t_last_us = 0
 
@@ -126,6 +134,10 @@ class EventStream:
         last_ms = self.t_last_us // US_PER_MS
         ms = np.unique(np.linspace(1, max(last_ms, 1), samples).astype(np.int64))
         idx = self._ms_map[ms]
+        if np.any((idx == self.num_events) & (ms * US_PER_MS <= self.t_last_us)):
+            raise SequenceError(
+                f"{self._ms_map_name}: entries end before the last event at {self.t_last_us} us"
+            )
         inside = (idx > 0) & (idx < self.num_events)
         ms, idx = ms[inside], idx[inside]
         if len(idx) == 0:
@@ -165,10 +177,12 @@ class EventStream:
 
     def _read_range(self, lo: int, hi: int, t0_us: int, t1_us: int) -> EventWindow:
         n = hi - lo
-        if n > self.max_events_per_read:
+        if n < 0:
+            raise SequenceError(f"{self._ms_map_name}: inconsistent with the timestamps")
+        if n > self.max_events_per_window:
             raise SequenceError(
                 f"{h5.describe(self._t)}: window [{t0_us}, {t1_us}) us holds {n} events, more than "
-                f"max_events_per_window={self.max_events_per_read}; use shorter windows"
+                f"max_events_per_window={self.max_events_per_window}; use shorter windows"
             )
         x = np.empty(n, np.uint16)
         y = np.empty(n, np.uint16)
@@ -176,9 +190,7 @@ class EventStream:
         p = np.empty(n, np.int8)
         for key, out in (("t", t), ("x", x), ("y", y), ("p", p)):
             self._readers[key].read_into(out, lo, hi)
-        if n > 1 and np.any(t[1:] < t[:-1]):
-            bad = lo + int(np.argmax(t[1:] < t[:-1])) + 1
-            raise SequenceError(f"{h5.describe(self._t)}: timestamps decrease at index {bad}")
+        h5.check_non_decreasing(t, h5.describe(self._t), offset=lo)
         return EventWindow(t0_us, t1_us, x, y, t, p)
 
     def _require_events(self) -> None:

@@ -9,6 +9,7 @@ import numpy as np
 
 from evvo.errors import SequenceError
 from evvo.sequence import h5
+from evvo.sequence.calib import check_rigid
 
 
 @dataclass(frozen=True)
@@ -44,7 +45,7 @@ class FrameStream:
                 f"{h5.describe(self._data)}: expected (F, H, W, 1) uint8 frames, "
                 f"got {shape} {self._data.dtype}"
             )
-        self.ts_us = read_times(ts)
+        self.ts_us = read_times_us(ts)
         if len(self.ts_us) != shape[0]:
             raise SequenceError(
                 f"{h5.describe(ts)}: {len(self.ts_us)} stamps for {shape[0]} frames in "
@@ -91,7 +92,7 @@ class FrameStream:
         return self[self.index_nearest(t_us)]
 
 
-def read_times(ds: h5py.Dataset) -> np.ndarray:
+def read_times_us(ds: h5py.Dataset) -> np.ndarray:
     """(N,) int64 us from an int64 or (older files) float64 dataset; must be non-decreasing."""
     if ds.ndim != 1 or ds.dtype.kind not in "iuf":
         raise SequenceError(
@@ -104,9 +105,7 @@ def read_times(ds: h5py.Dataset) -> np.ndarray:
         times = np.rint(raw).astype(np.int64)
     else:
         times = raw.astype(np.int64)
-    if len(times) > 1 and np.any(np.diff(times) < 0):
-        bad = int(np.argmax(np.diff(times) < 0)) + 1
-        raise SequenceError(f"{h5.describe(ds)}: timestamps decrease at index {bad}")
+    h5.check_non_decreasing(times, h5.describe(ds))
     return times
 
 
@@ -140,6 +139,7 @@ def read_imu(group: h5py.Group) -> ImuData:
         & np.all(np.isfinite(omega), axis=1)
     )
     T = None
-    if "calib" in group and "T_to_prophesee_left" in group["calib"]:
-        T = h5.read(h5.require_dataset(group["calib"], "T_to_prophesee_left", "f", (4, 4)))
+    if "calib" in group and "T_to_prophesee_left" in h5.require_group(group, "calib"):
+        T_ds = h5.require_dataset(group["calib"], "T_to_prophesee_left", "f", (4, 4))
+        T = check_rigid(h5.read(T_ds), h5.describe(T_ds))
     return ImuData(ts[keep], accel[keep].astype(np.float64), omega[keep].astype(np.float64), T)

@@ -8,6 +8,7 @@ gives the pose at any time (linear position, slerp rotation).
 from __future__ import annotations
 
 from dataclasses import dataclass
+from functools import cached_property
 from pathlib import Path
 
 import h5py
@@ -16,10 +17,8 @@ from scipy.spatial.transform import Rotation, Slerp
 
 from evvo.errors import GroundTruthError, SequenceError
 from evvo.sequence import h5
-from evvo.sequence.calib import invert_se3
-from evvo.sequence.frames import read_times
-
-_RIGID_TOL = 1e-4
+from evvo.sequence.calib import check_rigid, invert_se3
+from evvo.sequence.frames import read_times_us
 
 
 @dataclass(frozen=True)
@@ -43,6 +42,12 @@ class PoseGroundTruth:
             return 0.0
         return (len(self) - 1) / ((self.t_us[-1] - self.t_us[0]) / 1e6)
 
+    @cached_property
+    def _slerp(self) -> Slerp:
+        return Slerp(
+            self.t_us.astype(np.float64), Rotation.from_matrix(self.T_world_cam[:, :3, :3])
+        )
+
     def covers(self, t_us: np.ndarray | int) -> np.ndarray:
         """Boolean mask: which times lie inside the GT time range."""
         t = np.asarray(t_us)
@@ -64,9 +69,8 @@ class PoseGroundTruth:
                 f"time {bad:.0f} us outside the GT range [{self.t_us[0]}, {self.t_us[-1]}] us"
             )
         stamps = self.t_us.astype(np.float64)
-        rotations = Rotation.from_matrix(self.T_world_cam[:, :3, :3])
         out = np.zeros((len(t), 4, 4))
-        out[:, :3, :3] = Slerp(stamps, rotations)(t).as_matrix()
+        out[:, :3, :3] = self._slerp(t).as_matrix()
         for axis in range(3):
             out[:, axis, 3] = np.interp(t, stamps, self.T_world_cam[:, axis, 3])
         out[:, 3, 3] = 1.0
@@ -81,7 +85,7 @@ def read_pose_gt(path: Path) -> PoseGroundTruth:
 
 def _read_poses(f: h5py.File) -> PoseGroundTruth:
     poses_ds = h5.require_dataset(f, "Cn_T_C0", "f", (None, 4, 4))
-    ts = read_times(h5.require_dataset(f, "ts", "iuf", (None,)))
+    ts = read_times_us(h5.require_dataset(f, "ts", "iuf", (None,)))
     Cn_T_C0 = h5.read(poses_ds).astype(np.float64)
     if len(ts) != len(Cn_T_C0):
         raise SequenceError(
@@ -89,15 +93,8 @@ def _read_poses(f: h5py.File) -> PoseGroundTruth:
         )
     if len(ts) == 0:
         raise SequenceError(f"{h5.describe(poses_ds)}: no poses")
-    if np.any(np.diff(ts) <= 0):
-        raise SequenceError(f"{h5.describe(f['ts'])}: stamps are not strictly increasing")
-    if not np.all(np.isfinite(Cn_T_C0)):
-        raise SequenceError(f"{h5.describe(poses_ds)}: non-finite poses")
-    R = Cn_T_C0[:, :3, :3]
-    orth_err = np.abs(R @ np.swapaxes(R, 1, 2) - np.eye(3)).max(axis=(1, 2))
-    if np.any(orth_err > _RIGID_TOL) or np.any(np.abs(Cn_T_C0[:, 3] - [0, 0, 0, 1]) > _RIGID_TOL):
-        bad = int(np.argmax(orth_err > _RIGID_TOL))
-        raise SequenceError(f"{h5.describe(poses_ds)}: pose {bad} is not a rigid transform")
+    h5.check_non_decreasing(ts, h5.describe(f["ts"]), strict=True)
+    check_rigid(Cn_T_C0, h5.describe(poses_ds), SequenceError)
     return PoseGroundTruth(t_us=ts, T_world_cam=invert_se3(Cn_T_C0))
 
 
@@ -107,12 +104,17 @@ class DepthGroundTruth:
     def __init__(self, path: Path, camera: str = "prophesee/left"):
         self.path = path
         self._file = h5.open_h5(path)
-        self._depth = h5.require_dataset(self._file, f"depth/{camera}", "f", (None, None, None))
-        self.t_us = read_times(h5.require_dataset(self._file, "ts", "iuf", (None,)))
-        if len(self.t_us) != self._depth.shape[0]:
-            raise SequenceError(
-                f"{h5.describe(self._depth)}: {self._depth.shape[0]} maps, {len(self.t_us)} stamps"
-            )
+        try:
+            self._depth = h5.require_dataset(self._file, f"depth/{camera}", "f", (None, None, None))
+            self.t_us = read_times_us(h5.require_dataset(self._file, "ts", "iuf", (None,)))
+            if len(self.t_us) != self._depth.shape[0]:
+                raise SequenceError(
+                    f"{h5.describe(self._depth)}: {self._depth.shape[0]} maps, "
+                    f"{len(self.t_us)} stamps"
+                )
+        except SequenceError:
+            self._file.close()
+            raise
         self.height, self.width = int(self._depth.shape[1]), int(self._depth.shape[2])
 
     def __len__(self) -> int:

@@ -33,9 +33,10 @@ def open_h5(path: Path | str) -> h5py.File:
         raise SequenceError(f"{path}: not a readable HDF5 file ({reason})") from None
 
 
-def describe(obj: h5py.HLObject) -> str:
-    """``file.h5:/group/dataset`` for messages."""
-    return f"{Path(obj.file.filename).name}:{obj.name}"
+def describe(obj: h5py.HLObject, child: str | None = None) -> str:
+    """``file.h5:/group/dataset`` (or ``.../child``) for messages."""
+    path = obj.name if child is None else f"{obj.name.rstrip('/')}/{child}"
+    return f"{Path(obj.file.filename).name}:{path}"
 
 
 def require_group(parent: h5py.Group, name: str) -> h5py.Group:
@@ -43,7 +44,7 @@ def require_group(parent: h5py.Group, name: str) -> h5py.Group:
     if obj is None:
         raise SequenceError(f"{describe(parent)}: missing group '{name}'")
     if not isinstance(obj, h5py.Group):
-        raise SequenceError(f"{describe(parent)}/{name}: expected a group, found a dataset")
+        raise SequenceError(f"{describe(parent, name)}: expected a group, found a dataset")
     return obj
 
 
@@ -64,7 +65,7 @@ def require_dataset(
     if obj is None:
         raise SequenceError(f"{describe(parent)}: missing dataset '{name}'")
     if not isinstance(obj, h5py.Dataset):
-        raise SequenceError(f"{describe(parent)}/{name}: expected a dataset, found a group")
+        raise SequenceError(f"{describe(parent, name)}: expected a dataset, found a group")
     if obj.dtype.kind not in kinds:
         raise SequenceError(f"{describe(obj)}: unexpected dtype {obj.dtype}")
     if shape is not None:
@@ -81,7 +82,7 @@ def read(dataset: h5py.Dataset, selection: slice | tuple | None = None) -> np.nd
     """Read (part of) a dataset; a corrupt chunk gives a SequenceError naming the dataset."""
     try:
         return dataset[()] if selection is None else dataset[selection]
-    except (OSError, ValueError) as err:
+    except (OSError, ValueError, TypeError) as err:
         raise SequenceError(f"{describe(dataset)}: cannot read data ({err})") from None
 
 
@@ -97,11 +98,21 @@ def read_into(dataset: h5py.Dataset, out: np.ndarray, start: int, stop: int) -> 
 
 def read_string(parent: h5py.Group, name: str) -> str:
     """A scalar string dataset or attribute value; M3ED's come back as bytes."""
-    obj = parent.get(name)
-    if obj is None:
-        raise SequenceError(f"{describe(parent)}: missing dataset '{name}'")
-    value = read(obj)
-    return decode(value)
+    obj = require_dataset(parent, name, "SOUa", None)
+    return decode(read(obj))
+
+
+def check_non_decreasing(
+    values: np.ndarray, where: str, offset: int = 0, strict: bool = False
+) -> None:
+    """Raise a SequenceError naming the first index where ``values`` decreases (or repeats)."""
+    if len(values) < 2:
+        return
+    bad = values[1:] <= values[:-1] if strict else values[1:] < values[:-1]
+    if np.any(bad):
+        first = offset + int(np.argmax(bad)) + 1
+        what = "are not strictly increasing" if strict else "decrease"
+        raise SequenceError(f"{where}: timestamps {what} at index {first}")
 
 
 def decode(value: object) -> str:

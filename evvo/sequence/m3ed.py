@@ -14,13 +14,14 @@ import logging
 from functools import cached_property
 from pathlib import Path
 
+import h5py
 import numpy as np
 
 from evvo.errors import SequenceError
 from evvo.sequence import h5
-from evvo.sequence.calib import CameraCalibration, read_camera_calibration
+from evvo.sequence.calib import CameraCalibration, invert_se3, read_camera_calibration
 from evvo.sequence.events import EventStream
-from evvo.sequence.frames import FrameStream, ImuData, read_imu
+from evvo.sequence.frames import FrameStream, ImuData, read_imu, read_times_us
 from evvo.sequence.groundtruth import DepthGroundTruth, PoseGroundTruth, read_pose_gt
 from evvo.sequence.naming import SequencePaths, resolve_sequence
 from evvo.sequence.rectify import StereoRectification, rectify_pair
@@ -48,10 +49,12 @@ class Sequence:
         self._frame_streams: dict[str, FrameStream] = {}
         self.event_cameras = [c for c in EVENT_CAMERAS if c in self._file]
         self.frame_cameras = [c for c in FRAME_CAMERAS if c in self._file]
-        if not self.event_cameras and not self.frame_cameras:
+        if "prophesee/left" not in self.event_cameras or not isinstance(
+            self._file.get("prophesee/left"), h5py.Group
+        ):
             self._file.close()
             raise SequenceError(
-                f"{paths.data}: no camera groups (expected /prophesee/left, /ovc/left, ...): "
+                f"{paths.data}: no /prophesee/left group (the reference camera): "
                 "not an M3ED data file"
             )
 
@@ -95,9 +98,18 @@ class Sequence:
             raise SequenceError(f"{self.paths.data}: no camera '{camera}' in the file")
         return self.cameras[camera]
 
-    def transform(self, to_camera: str, from_camera: str) -> np.ndarray:
-        """(4, 4) ``T_to_from``: maps points of ``from_camera`` into ``to_camera``."""
-        return self.calibration(to_camera).T_this_other(self.calibration(from_camera))
+    def T_pl_sensor(self, sensor: str) -> np.ndarray:
+        """(4, 4) transform of ``sensor`` points into the left event camera (cameras, ovc/imu)."""
+        if sensor == "ovc/imu":
+            imu = self.imu()
+            if imu is None or imu.T_pl_imu is None:
+                raise SequenceError(f"{self.paths.data}: no /ovc/imu/calib/T_to_prophesee_left")
+            return imu.T_pl_imu
+        return self.calibration(sensor).T_pl_cam
+
+    def transform(self, to_sensor: str, from_sensor: str) -> np.ndarray:
+        """(4, 4) ``T_to_from``: maps points of ``from_sensor`` into ``to_sensor``."""
+        return invert_se3(self.T_pl_sensor(to_sensor)) @ self.T_pl_sensor(from_sensor)
 
     def events(self, camera: str = "prophesee/left") -> EventStream:
         if camera not in self.event_cameras:
@@ -122,7 +134,7 @@ class Sequence:
             calib = self.calibration(camera)
             if (stream.width, stream.height) != calib.resolution:
                 raise SequenceError(
-                    f"{self.paths.data.name}:/{camera}/data: frames are {stream.width}x"
+                    f"{h5.describe(self._file[camera], 'data')}: frames are {stream.width}x"
                     f"{stream.height} but calib/resolution says {calib.resolution[0]}x"
                     f"{calib.resolution[1]}"
                 )
@@ -133,7 +145,7 @@ class Sequence:
         """IMU samples, or None when the file has no ``/ovc/imu``."""
         if "ovc/imu" not in self._file:
             return None
-        return read_imu(self._file["ovc/imu"])
+        return read_imu(h5.require_group(self._file, "ovc/imu"))
 
     def rectification(
         self, event_camera: str = "prophesee/left", frame_camera: str = "ovc/left", alpha: float = 0
@@ -176,7 +188,7 @@ class Sequence:
                 starts.append(stream.t_first_us)
                 ends.append(stream.t_last_us)
         if self.frame_cameras:
-            ts = h5.read(h5.require_dataset(self._file, FRAME_TS, "iuf", (None,)))
+            ts = read_times_us(h5.require_dataset(self._file, FRAME_TS, "iuf", (None,)))
             if len(ts):
                 starts.append(int(ts[0]))
                 ends.append(int(ts[-1]))

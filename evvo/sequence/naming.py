@@ -65,6 +65,8 @@ def resolve_sequence(spec: str, data_root: Path | str | None = None) -> Sequence
             )
         return paths_for(data_file)
     path = Path(spec)
+    if path.is_dir() and path.name.endswith(DATA_SUFFIX):
+        raise SequenceError(f"sequence '{spec}': {path} is a directory, not an HDF5 file")
     if path.is_dir():
         path = path / f"{path.resolve().name}{DATA_SUFFIX}"
     if not path.name.endswith(DATA_SUFFIX):

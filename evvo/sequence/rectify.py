@@ -59,8 +59,9 @@ class RectifiedCamera:
         p_cam = (self.R_rect_cam.T @ rays_rect).T
         return self.calib.project(p_cam)
 
-    def rectify_image(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
-        """Resample a raw image (H, W) onto the rectified grid (size ``self.size``)."""
+    def maps(self) -> tuple[np.ndarray, np.ndarray]:
+        """(map_u, map_v), each (H_rect, W_rect) float32: raw position of every rectified pixel
+        (``cv2.initUndistortRectifyMap``; built once)."""
         if self._maps is None:
             self._maps = cv2.initUndistortRectifyMap(
                 self.calib.K,
@@ -70,7 +71,12 @@ class RectifiedCamera:
                 self.size,
                 cv2.CV_32FC1,
             )
-        return cv2.remap(image, self._maps[0], self._maps[1], interpolation)
+        return self._maps
+
+    def rectify_image(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
+        """Resample a raw image (H, W) onto the rectified grid (size ``self.size``)."""
+        map_u, map_v = self.maps()
+        return cv2.remap(image, map_u, map_v, interpolation)
 
     def rectify_events(self, x: np.ndarray, y: np.ndarray) -> np.ndarray:
         """Rectified (N, 2) float32 positions of events at integer raw pixels (x, y) uint16.

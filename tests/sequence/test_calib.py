@@ -37,6 +37,12 @@ def test_sequence_transform_between_any_two_sensors(make_sequence, rig):
     np.testing.assert_allclose(T_ovc_pl @ T_pl_ovc, np.eye(4), atol=1e-12)
 
 
+def test_transform_to_the_imu(make_sequence):
+    with Sequence.open(make_sequence()) as seq:
+        T = seq.transform("ovc/imu", "ovc/left")
+        np.testing.assert_allclose(T, seq.calibration("ovc/left").T_pl_cam, atol=1e-12)
+
+
 def test_project_unproject_round_trip(rig):
     _, frame = rig
     rng = np.random.default_rng(0)
@@ -51,7 +57,7 @@ def test_non_rigid_transform_is_rejected():
     T[0, 0] = 2.0
     with pytest.raises(CalibrationError, match="not a rigid"):
         check_rigid(T, "x")
-    with pytest.raises(CalibrationError, match="finite 4x4"):
+    with pytest.raises(CalibrationError, match="not a rigid transform"):
         check_rigid(np.full((4, 4), np.nan), "x")
 
 

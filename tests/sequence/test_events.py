@@ -64,6 +64,23 @@ def test_window_iterator_respects_range(make_sequence):
 def test_ms_map_zero_fill_after_last_event_is_clamped():
     raw = np.array([0, 0, 3, 7, 9, 0, 0], dtype=np.uint64)
     np.testing.assert_array_equal(_clean_ms_map(raw, 12), [0, 0, 3, 7, 9, 12, 12])
+    with pytest.raises(SequenceError, match="entry 3 decreases"):
+        _clean_ms_map(np.array([0, 3, 7, 2, 9], dtype=np.uint64), 12)
+
+
+def test_all_events_in_the_first_millisecond(make_sequence, edit_h5):
+    path = make_sequence(num_events=50, duration_us=900)
+
+    def zero_fill(f):
+        del f["prophesee/left/ms_map_idx"]
+        f.create_dataset("prophesee/left/ms_map_idx", data=np.zeros(30, np.uint64))
+
+    edit_h5(path, zero_fill)
+    with Sequence.open(path) as seq:
+        events = seq.events()
+        assert len(events.read(0, 1000)) == 50
+        assert len(events.read(1000, 30_000)) == 0
+        assert sum(len(w) for w in events.windows(300)) == 50
 
 
 def test_zero_filled_map_tail_in_file(make_sequence, edit_h5):

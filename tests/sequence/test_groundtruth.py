@@ -64,7 +64,10 @@ def test_non_rigid_pose_is_rejected(make_sequence, edit_h5):
     path = make_sequence()
     pose_path = path.parent / "seq_pose_gt.h5"
     edit_h5(pose_path, lambda f: f["Cn_T_C0"].__setitem__((2, 0, 0), 3.0))
-    with Sequence.open(path) as seq, pytest.raises(SequenceError, match="pose 2 is not a rigid"):
+    with (
+        Sequence.open(path) as seq,
+        pytest.raises(SequenceError, match=r"not a rigid transform \(pose 2\)"),
+    ):
         seq.pose_gt
 
 

@@ -92,6 +92,9 @@ def test_rectified_image_samples_raw_image_at_unrectified_points(rig):
     got = out[uv_rect[:, 1].astype(int), uv_rect[:, 0].astype(int)]
     np.testing.assert_allclose(got, expected, atol=0.05)
     assert cam.rectify_image(image, cv2.INTER_NEAREST).shape == out.shape
+    map_u, map_v = cam.maps()
+    assert map_u.shape == map_v.shape == (rect.size[1], rect.size[0])
+    np.testing.assert_allclose([map_u[12, 10], map_v[12, 10]], raw[0], atol=0.01)
 
 
 def test_aligned_rig_has_no_baseline(rig):

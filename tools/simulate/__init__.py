@@ -1,0 +1,1 @@
+"""Simulation of M3ED-layout sequences with ground truth (``evvo simulate``)."""

@@ -1,0 +1,257 @@
+"""``evvo simulate``: render a seeded scene seen by the moving rig and write an M3ED sequence.
+
+Writes ``ROOT/NAME/NAME_{data,pose_gt,depth_gt,tracks_gt}.h5``. Events are generated between
+adaptive renders (at most ``max_px_per_render`` of image motion each) and written in sorted
+chunks, so memory stays bounded; frames average renders over the exposure; GT poses and depth
+come at ``pose_rate_hz``; GT tracks follow Harris corners detected in the frames.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+
+import h5py
+import numpy as np
+from evvo.tools.simulate.config import RigKind, SimulationConfig
+from evvo.tools.simulate.esim import EventGenerator, draw_sensor
+from evvo.tools.simulate.motion import SinusoidMotion
+from evvo.tools.simulate.render import Renderer
+from evvo.tools.simulate.rig import build_rig
+from evvo.tools.simulate.scene import random_scene
+from evvo.tools.simulate.tracks import backproject, detect_corners, track_over_time, write_tracks
+
+from evvo.errors import EvvoError
+from evvo.sequence.events import EventStream
+from evvo.sequence.rectify import rectify_pair
+from evvo.sequence.writer import M3EDWriter, write_pose_gt
+
+log = logging.getLogger(__name__)
+
+
+class SimulationError(EvvoError):
+    """The simulation cannot run with these settings."""
+
+
+@dataclass
+class SimulationResult:
+    data_path: Path
+    num_events: int
+    num_frames: int
+    num_tracks: int
+    num_renders: int
+    wall_s: float
+    sensor: dict = field(default_factory=dict)
+
+    def to_dict(self, duration_s: float) -> dict:
+        return {
+            "data_file": str(self.data_path),
+            "num_events": self.num_events,
+            "num_frames": self.num_frames,
+            "num_tracks": self.num_tracks,
+            "num_renders": self.num_renders,
+            "wall_s": round(self.wall_s, 3),
+            "events_per_wall_s": round(self.num_events / max(self.wall_s, 1e-9)),
+            "wall_s_per_sim_s": round(self.wall_s / duration_s, 3),
+            "sensor": self.sensor,
+        }
+
+
+class _Simulation:
+    def __init__(self, cfg: SimulationConfig):
+        self.cfg = cfg
+        seeds = np.random.SeedSequence(cfg.seed).spawn(5)
+        rng_scene, rng_motion, rng_sensor, self._rng_frames, seq_events = (
+            np.random.default_rng(s) for s in seeds
+        )
+        self.scene = random_scene(rng_scene, cfg.num_objects)
+        self.event_calib, self.frame_calib = build_rig(cfg.rig)
+        self.motion = SinusoidMotion.random(rng_motion, cfg.motion)
+        self.T_event_frame = self.frame_calib.T_pl_cam
+        shape = (self.event_calib.height, self.event_calib.width)
+        self.sensor = draw_sensor(rng_sensor, cfg.events, shape, cfg.clean)
+        self._events_seed = int(seq_events.integers(2**31))
+        self.event_renderer = Renderer(self.scene, self.event_calib, cfg.supersample)
+        self.frame_renderer = Renderer(self.scene, self.frame_calib, cfg.supersample)
+        self.duration_us = round(cfg.duration_s * 1e6)
+        corner = self.event_calib.unproject(np.array([[0.0, 0.0]]))[0]
+        self._r2 = float(1.0 + corner @ corner)
+
+    def pose_event(self, t_us: float) -> np.ndarray:
+        return self.motion.pose(t_us)
+
+    def pose_frame(self, t_us: float) -> np.ndarray:
+        return self.motion.pose(t_us) @ self.T_event_frame
+
+    def flow_bound_px_per_s(self, t_us: float) -> float:
+        """Upper bound of image motion, px/s: f (|v| / z_min + |omega| (1 + r^2))."""
+        v, w = self.motion.speeds(t_us)
+        z_min = max(self.event_renderer.min_depth(self.pose_event(t_us)), 0.2)
+        f = float(self.event_calib.intrinsics[0])
+        return f * (v / z_min + w * self._r2)
+
+    # --- events ------------------------------------------------------------------------------
+
+    def write_events(self, appender, progress) -> int:
+        cfg = self.cfg
+        t = 0.0
+        gen = EventGenerator(
+            self.sensor, self.event_renderer.render(self.pose_event(0.0)), 0.0, self._events_seed
+        )
+        max_dt = 1e6 / cfg.events.min_render_rate_hz
+        buffer: list[tuple[np.ndarray, ...]] = []
+        buffered = renders = 0
+        while t < self.duration_us:
+            flow = self.flow_bound_px_per_s(t)
+            dt = float(np.clip(cfg.events.max_px_per_render / max(flow, 1e-6) * 1e6, 20.0, max_dt))
+            t_next = min(t + dt, float(self.duration_us))
+            x, y, ts, p = gen.step(self.event_renderer.render(self.pose_event(t_next)), t_next)
+            renders += 1
+            order = np.argsort(ts, kind="stable")
+            buffer.append((x[order], y[order], np.floor(ts[order]).astype(np.int64), p[order]))
+            buffered += len(ts)
+            if buffered >= cfg.chunk_events:
+                _flush(appender, buffer)
+                buffer, buffered = [], 0
+            progress(t_next - t)
+            t = t_next
+        _flush(appender, buffer)
+        return renders
+
+    # --- frames ------------------------------------------------------------------------------
+
+    def frame_times_us(self) -> np.ndarray:
+        period = 1e6 / self.cfg.frames.rate_hz
+        return np.round(np.arange(0, self.duration_us + 1, period)).astype(np.int64)
+
+    def render_frame(self, t_us: int) -> np.ndarray:
+        """(H, W) uint8: renders averaged over the exposure, plus read and shot noise."""
+        spec = self.cfg.frames
+        flow = self.flow_bound_px_per_s(float(t_us))
+        n_sub = int(np.clip(np.ceil(flow * spec.exposure_us / 1e6 / 0.5), 2, 16))
+        offsets = (np.arange(n_sub) + 0.5) / n_sub - 0.5
+        image = np.mean(
+            [
+                self.frame_renderer.render(self.pose_frame(t_us + o * spec.exposure_us))
+                for o in offsets
+            ],
+            axis=0,
+        )
+        dn = image * spec.gain
+        if not self.cfg.clean:
+            rng = self._rng_frames
+            dn = dn + rng.normal(0, 1, dn.shape) * np.sqrt(spec.read_noise_dn**2 + 0.05 * dn)
+        return np.clip(np.round(dn), 0, 255).astype(np.uint8)
+
+    # --- ground truth tracks -----------------------------------------------------------------
+
+    def tracks(self, frames: np.ndarray, frame_t: np.ndarray):
+        cfg = self.cfg
+        points, t_start, frame_index = [], [], []
+        min_dist = max(4.0, self.frame_calib.width / 40)
+        for i in range(0, len(frames), cfg.detect_every_frames):
+            uv = detect_corners(frames[i], cfg.max_tracks_per_detection, min_dist)
+            if len(uv) == 0:
+                continue
+            p_world, ok = backproject(self.frame_renderer, uv, self.pose_frame(int(frame_t[i])))
+            points.append(p_world[ok])
+            t_start.append(np.full(ok.sum(), frame_t[i]))
+            frame_index.append(np.full(ok.sum(), i))
+        if not points:
+            return None
+        p_world = np.concatenate(points)
+        t_us = np.arange(0, self.duration_us + 1, 1e6 / cfg.track_rate_hz).astype(np.int64)
+        event_poses = self.motion.poses(t_us.astype(np.float64))
+        frame_poses = event_poses @ self.T_event_frame
+        cams = {
+            "prophesee/left": (
+                self.event_calib,
+                track_over_time(self.event_renderer, p_world, event_poses),
+            ),
+            "ovc/left": (
+                self.frame_calib,
+                track_over_time(self.frame_renderer, p_world, frame_poses),
+            ),
+        }
+        start = {"t_start_us": np.concatenate(t_start), "frame_index": np.concatenate(frame_index)}
+        return t_us, start, p_world, cams
+
+
+def _flush(appender, buffer: list[tuple[np.ndarray, ...]]) -> None:
+    if buffer:
+        appender.append(*(np.concatenate([b[k] for b in buffer]) for k in range(4)))
+
+
+def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> SimulationResult:
+    """Simulate ``cfg`` into ``out_root/cfg.name/``; returns counts and timings."""
+    start = time.perf_counter()
+    folder = Path(out_root) / cfg.name
+    data_path = folder / f"{cfg.name}_data.h5"
+    sim = _Simulation(cfg)
+    advance, close_bar = _progress(progress, sim.duration_us, f"simulating {cfg.name}")
+    tmp_path = data_path.with_name(data_path.name + ".partial")
+    attrs = {"simulator": "evvo simulate", "simulation_config": cfg.model_dump_json()}
+    try:
+        with M3EDWriter(tmp_path, attrs=attrs) as writer:
+            appender = writer.add_event_camera(sim.event_calib)
+            renders = sim.write_events(appender, advance)
+            frame_t = sim.frame_times_us()
+            frames = np.stack([sim.render_frame(int(t)) for t in frame_t])
+            writer.add_frame_camera(sim.frame_calib, frames)
+            writer.set_frame_times(frame_t)
+        num_events = appender.num_events
+    finally:
+        close_bar()
+    tmp_path.replace(data_path)
+    _write_ground_truth(sim, folder, data_path)
+    tracks = sim.tracks(frames, frame_t)
+    num_tracks = 0
+    tracks_path = folder / f"{cfg.name}_tracks_gt.h5"
+    if tracks is not None:
+        t_us, start_info, p_world, cams = tracks
+        rect = None
+        if cfg.rig.kind == RigKind.m3ed:
+            rect = rectify_pair(sim.event_calib, sim.frame_calib)
+        write_tracks(tracks_path, t_us, start_info, p_world, cams, rect, cfg.rig.kind.value)
+        num_tracks = len(p_world)
+    result = SimulationResult(
+        data_path=data_path,
+        num_events=num_events,
+        num_frames=len(frame_t),
+        num_tracks=num_tracks,
+        num_renders=renders,
+        wall_s=time.perf_counter() - start,
+        sensor=sim.sensor.summary(),
+    )
+    (folder / f"{cfg.name}_simulation.json").write_text(
+        json.dumps(
+            {"config": json.loads(cfg.model_dump_json()), **result.to_dict(cfg.duration_s)},
+            indent=2,
+        )
+    )
+    return result
+
+
+def _write_ground_truth(sim: _Simulation, folder: Path, data_path: Path) -> None:
+    cfg = sim.cfg
+    t_gt = np.arange(0, sim.duration_us + 1, 1e6 / cfg.pose_rate_hz).astype(np.int64)
+    poses = sim.motion.poses(t_gt.astype(np.float64))
+    depth = np.stack([sim.event_renderer.depth(T) for T in poses]).astype(np.float32)
+    with h5py.File(data_path, "r") as f:
+        stream = EventStream(f["prophesee/left"], "prophesee/left")
+        write_pose_gt(folder / f"{cfg.name}_pose_gt.h5", t_gt, poses, stream)
+        write_pose_gt(folder / f"{cfg.name}_depth_gt.h5", t_gt, poses, stream, depth=depth)
+
+
+def _progress(enabled: bool, total: float, label: str):
+    if not enabled:
+        return (lambda n: None), (lambda: None)
+    from rich.progress import Progress
+
+    bar = Progress(transient=True)
+    bar.start()
+    task = bar.add_task(label, total=total)
+    return (lambda n: bar.update(task, advance=n)), bar.stop
