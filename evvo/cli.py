@@ -152,6 +152,78 @@ def format_info(summary: dict) -> str:
 
 @app.command()
 @handle_errors
+def simulate(
+    out: Annotated[Path, typer.Option("--out", help="data root: writes OUT/NAME/NAME_*.h5")],
+    name: Annotated[
+        str | None, typer.Option("--name", help="sequence name (default: preset)")
+    ] = None,
+    preset: Annotated[str, typer.Option("--preset", help="tiny | demo | m3ed")] = "demo",
+    seed: Annotated[int, typer.Option("--seed", help="scene, motion and sensor seed")] = 0,
+    duration: Annotated[float | None, typer.Option("--duration", help="seconds")] = None,
+    speed: Annotated[float | None, typer.Option("--speed", help="motion speed factor")] = None,
+    rig: Annotated[str | None, typer.Option("--rig", help="m3ed (beside) | aligned")] = None,
+    clean: Annotated[bool, typer.Option("--clean", help="ideal sensor, no noise")] = False,
+    json_out: JsonOpt = False,
+) -> None:
+    """Simulate an M3ED-format sequence with ground truth (poses, depth, feature tracks)."""
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate as run_simulation
+
+    cfg = build_config(
+        preset, name=name, seed=seed, duration_s=duration, speed=speed, rig=rig, clean=clean
+    )
+    result = run_simulation(cfg, out, progress=not json_out and sys.stderr.isatty())
+    summary = result.to_dict(cfg.duration_s)
+    if json_out:
+        print_json(summary)
+        return
+    typer.echo(
+        f"wrote {result.data_path.parent}/ ({summary['num_events']:,} events, "
+        f"{summary['num_frames']} frames, {summary['num_tracks']} GT tracks) in "
+        f"{summary['wall_s']:.1f} s ({summary['wall_s_per_sim_s']:.1f} s per simulated second)"
+    )
+
+
+@app.command()
+@handle_errors
+def demo(
+    out: Annotated[
+        Path | None, typer.Option("--out", help="cache folder for the demo sequence")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Build the embedded demo sequence (cached) and run what has landed on it.
+
+    The pipeline (evvo run) and evaluation have not landed yet: the demo stops after simulate +
+    info and says so; it produces no trajectory and no ATE.
+    """
+    from evvo.sequence.m3ed import Sequence
+    from evvo.tools.simulate.config import preset as sim_preset
+    from evvo.tools.simulate.run import cached_sequence
+
+    data = cached_sequence(sim_preset("demo"), out, progress=not json_out and sys.stderr.isatty())
+    with Sequence.open(data) as seq:
+        summary = seq.info()
+    missing = ["run", "eval"]
+    if json_out:
+        print_json(
+            {
+                "status": "incomplete",
+                "stages_run": ["simulate", "info"],
+                "stages_missing": missing,
+                "sequence": summary,
+            }
+        )
+        return
+    typer.echo(format_info(summary))
+    typer.echo(
+        "\ndemo incomplete: the pipeline (evvo run) and evaluation (evvo eval) have not landed "
+        "yet, so there is no trajectory and no ATE table. Stages run: simulate, info."
+    )
+
+
+@app.command()
+@handle_errors
 def config(
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,

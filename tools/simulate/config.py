@@ -121,3 +121,35 @@ def preset(name: str) -> SimulationConfig:
             name="m3ed", duration_s=2.0, rig=rig, supersample=1, max_tracks_per_detection=128
         )
     raise ValueError(f"unknown preset '{name}' (choose from {', '.join(PRESETS)})")
+
+
+def build_config(
+    preset_name: str,
+    name: str | None = None,
+    seed: int = 0,
+    duration_s: float | None = None,
+    speed: float | None = None,
+    rig: str | None = None,
+    clean: bool = False,
+) -> SimulationConfig:
+    """A preset with the CLI's overrides applied (validated: bad values raise ConfigError)."""
+    from pydantic import ValidationError
+
+    from evvo.errors import ConfigError
+
+    if preset_name not in PRESETS:
+        raise ConfigError(f"--preset '{preset_name}': choose from {', '.join(PRESETS)}")
+    data = preset(preset_name).model_dump()
+    data.update(name=name or preset_name, seed=seed, clean=clean)
+    if duration_s is not None:
+        data["duration_s"] = duration_s
+    if speed is not None:
+        data["motion"]["speed"] = speed
+    if rig is not None:
+        data["rig"]["kind"] = rig
+    try:
+        return SimulationConfig.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        key = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"simulation setting '{key}': {first['msg']}") from None

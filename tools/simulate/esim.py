@@ -35,6 +35,17 @@ class SensorParams:
     hot_pixels: np.ndarray  # (K,) flat pixel indices
     hot_rate_hz: float
 
+    @property
+    def is_ideal(self) -> bool:
+        return (
+            self.refractory_us == 0
+            and self.lowpass_hz == 0
+            and self.leak_hz == 0
+            and self.shot_hz == 0
+            and len(self.hot_pixels) == 0
+            and float(np.ptp(self.threshold_on)) == 0
+        )
+
     def summary(self) -> dict:
         return {
             "threshold_on_mean": float(self.threshold_on.mean()),
@@ -84,11 +95,11 @@ class EventGenerator:
         self.rng = np.random.default_rng(seed)
         level = log_intensity(first_image).ravel()
         self.filtered = level.copy()  # photoreceptor output (log)
-        # Random initial reference within one threshold, as a real sensor's arbitrary state.
-        self.reference = level - self.rng.uniform(0, 1, level.shape).astype(np.float32) * (
-            params.threshold_off.ravel()
-        )
-        self.reference = self.reference.astype(np.float32)
+        self.reference = level.copy()
+        if not params.is_ideal:
+            # a real sensor starts in an arbitrary state: reference within one threshold below
+            offset = self.rng.uniform(0, 1, level.shape).astype(np.float32)
+            self.reference -= offset * params.threshold_off.ravel()
         self.last_event_us = np.full(level.shape, -np.inf)
         self.t_us = float(t0_us)
         self._on = params.threshold_on.ravel()

@@ -22,7 +22,13 @@ from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.render import Renderer
 from evvo.tools.simulate.rig import build_rig
 from evvo.tools.simulate.scene import random_scene
-from evvo.tools.simulate.tracks import backproject, detect_corners, track_over_time, write_tracks
+from evvo.tools.simulate.tracks import (
+    CameraTrack,
+    backproject,
+    detect_corners,
+    track_over_time,
+    write_tracks,
+)
 
 from evvo.errors import EvvoError
 from evvo.sequence.events import EventStream
@@ -152,7 +158,7 @@ class _Simulation:
         cfg = self.cfg
         points, t_start, frame_index = [], [], []
         min_dist = max(4.0, self.frame_calib.width / 40)
-        for i in range(0, len(frames), cfg.detect_every_frames):
+        for i in range(0, len(frames) - 1, cfg.detect_every_frames):  # the last has no future
             uv = detect_corners(frames[i], cfg.max_tracks_per_detection, min_dist)
             if len(uv) == 0:
                 continue
@@ -166,18 +172,24 @@ class _Simulation:
         t_us = np.arange(0, self.duration_us + 1, 1e6 / cfg.track_rate_hz).astype(np.int64)
         event_poses = self.motion.poses(t_us.astype(np.float64))
         frame_poses = event_poses @ self.T_event_frame
+        event_track = track_over_time(self.event_renderer, p_world, event_poses)
+        frame_track = track_over_time(self.frame_renderer, p_world, frame_poses)
+        t_start = np.concatenate(t_start)
+        # keep tracks that both cameras see when they start
+        j0 = np.searchsorted(t_us, t_start)
+        rows = np.arange(len(p_world))
+        keep = event_track.visible[rows, j0] & frame_track.visible[rows, j0]
         cams = {
-            "prophesee/left": (
-                self.event_calib,
-                track_over_time(self.event_renderer, p_world, event_poses),
-            ),
-            "ovc/left": (
-                self.frame_calib,
-                track_over_time(self.frame_renderer, p_world, frame_poses),
-            ),
+            "prophesee/left": (self.event_calib, _select(event_track, keep)),
+            "ovc/left": (self.frame_calib, _select(frame_track, keep)),
         }
-        start = {"t_start_us": np.concatenate(t_start), "frame_index": np.concatenate(frame_index)}
+        start = {"t_start_us": t_start[keep], "frame_index": np.concatenate(frame_index)[keep]}
+        p_world = p_world[keep]
         return t_us, start, p_world, cams
+
+
+def _select(track: CameraTrack, keep: np.ndarray) -> CameraTrack:
+    return CameraTrack(track.uv[keep], track.visible[keep], track.depth_m[keep])
 
 
 def _flush(appender, buffer: list[tuple[np.ndarray, ...]]) -> None:
@@ -255,3 +267,35 @@ def _progress(enabled: bool, total: float, label: str):
     bar.start()
     task = bar.add_task(label, total=total)
     return (lambda n: bar.update(task, advance=n)), bar.stop
+
+
+def default_cache_dir() -> Path:
+    import os
+
+    cache = os.environ.get("XDG_CACHE_HOME") or str(Path.home() / ".cache")
+    return Path(cache) / "evvo" / "sequences"
+
+
+def cached_sequence(
+    cfg: SimulationConfig, cache_dir: Path | None = None, progress: bool = False
+) -> Path:
+    """Data file of ``cfg`` simulated once into the cache (keyed by the config's hash)."""
+    import hashlib
+    import shutil
+    import tempfile
+
+    root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
+    key = hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()[:12]
+    folder = root / f"{cfg.name}-{key}"
+    data = folder / cfg.name / f"{cfg.name}_data.h5"
+    if data.is_file():
+        return data
+    root.mkdir(parents=True, exist_ok=True)
+    tmp = Path(tempfile.mkdtemp(prefix=f".{cfg.name}-", dir=root))
+    try:
+        simulate(cfg, tmp, progress)
+        tmp.rename(folder)  # atomic: a half-written sequence never looks finished
+    except BaseException:
+        shutil.rmtree(tmp, ignore_errors=True)
+        raise
+    return data

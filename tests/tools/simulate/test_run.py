@@ -1,0 +1,214 @@
+import json
+
+import h5py
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.sequence.m3ed import Sequence
+from evvo.sequence.rectify import rectify_pair
+from evvo.tools.simulate.esim import log_intensity
+from evvo.tools.simulate.run import _Simulation, cached_sequence
+from evvo.tools.simulate.config import build_config
+
+
+def test_simulated_file_passes_the_reader(tiny_noisy):
+    cfg, result, root = tiny_noisy
+    out = CliRunner().invoke(
+        app, ["info", "-s", "m3ed/tiny_noisy", "--data-root", str(root), "--json"]
+    )
+    assert out.exit_code == 0, out.output
+    info = json.loads(out.stdout)
+    ev, fr = info["cameras"]["prophesee/left"], info["cameras"]["ovc/left"]
+    assert ev["num_events"] == result.num_events > 1000
+    assert fr["num_frames"] == result.num_frames == 11
+    assert ev["resolution"] == [128, 96] and fr["resolution"] == [128, 104]
+    np.testing.assert_allclose(np.array(fr["T_to_prophesee_left"])[:3, 3], [0.0015, -0.07, 0.001])
+    assert info["duration_s"] == pytest.approx(0.4, abs=1e-3)
+    assert info["has_pose_gt"] and info["has_depth_gt"] and info["has_tracks_gt"]
+    assert info["pose_gt_rate_hz"] == pytest.approx(10.0)
+    with Sequence.open(result.data_path) as seq:
+        frame = seq.frames().at(200_000)
+        assert frame.image.std() > 5, "frames must show texture"
+        assert seq.rectification().axis.name == "v"
+
+
+def test_events_agree_with_the_model(tiny_clean):
+    """Sum of signed events x C equals the log-intensity change within one C (ideal sensor)."""
+    cfg, result, _ = tiny_clean
+    sim = _Simulation(cfg)
+    c = float(sim.sensor.threshold_on.mean())
+    L0 = log_intensity(sim.event_renderer.render(sim.pose_event(0.0)))
+    L1 = log_intensity(sim.event_renderer.render(sim.pose_event(float(sim.duration_us))))
+    with Sequence.open(result.data_path) as seq:
+        w = seq.events().read(0, sim.duration_us + 1)
+    signed = np.zeros(L0.shape)
+    np.add.at(signed, (w.y, w.x), np.where(w.p == 1, 1.0, -1.0))
+    err = np.abs(signed * c - (L1 - L0))
+    assert err.max() < c * 1.001
+    assert np.abs(signed).max() >= 3, "the motion must produce several events per pixel"
+
+
+def test_depth_and_geometry_agree_with_the_renderer(tiny_clean):
+    """A depth pixel back-projected at one GT pose and projected at another lands on the same
+    surface point as the renderer's ray through that pixel."""
+    cfg, result, _ = tiny_clean
+    sim = _Simulation(cfg)
+    with Sequence.open(result.data_path) as seq:
+        calib = seq.calibration("prophesee/left")
+        gt = seq.pose_gt
+        depth = seq.depth_gt
+        z = depth[0]
+        T_a, T_b = gt.T_world_cam[0], gt.T_world_cam[-1]
+    v, u = np.mgrid[2 : calib.height - 2 : 5, 2 : calib.width - 2 : 5]
+    uv = np.column_stack([u.ravel(), v.ravel()]).astype(float)
+    zz = z[v.ravel(), u.ravel()].astype(float)
+    ok = np.isfinite(zz)
+    xy = calib.unproject(uv[ok])
+    p_world = (np.column_stack([xy, np.ones(len(xy))]) * zz[ok, None]) @ T_a[:3, :3].T + T_a[:3, 3]
+    T_b_inv = np.linalg.inv(T_b)
+    p_b = p_world @ T_b_inv[:3, :3].T + T_b_inv[:3, 3]
+    uv_b = calib.project(p_b)
+    inside = (
+        (uv_b[:, 0] > 0)
+        & (uv_b[:, 0] < calib.width - 1)
+        & (uv_b[:, 1] > 0)
+        & (uv_b[:, 1] < calib.height - 1)
+    )
+    xy_b = calib.unproject(uv_b[inside])
+    hits = sim.event_renderer.intersect(
+        T_b, np.column_stack([xy_b, np.ones(len(xy_b))]).astype(np.float32)
+    )
+    p_hit = (np.column_stack([xy_b, np.ones(len(xy_b))]) * hits.z_m[:, None]) @ T_b[:3, :3].T + T_b[
+        :3, 3
+    ]
+    dist = np.linalg.norm(p_hit - p_world[inside], axis=1)
+    same = dist < 2e-3 * zz[ok][inside]
+    assert inside.sum() > 100
+    assert same.mean() > 0.85, "apart from occlusions, the renderer sees the same point"
+
+
+def test_gt_tracks_agree_with_projection_and_depth(tiny_clean):
+    cfg, result, root = tiny_clean
+    with Sequence.open(result.data_path) as seq:
+        ev_cal, fr_cal = seq.calibration("prophesee/left"), seq.calibration("ovc/left")
+        gt = seq.pose_gt
+        rect = rectify_pair(ev_cal, fr_cal)
+    with h5py.File(seq.paths.tracks_gt, "r") as f:
+        t_us = f["t_us"][()]
+        p_world = f["tracks/p_world"][()]
+        uv_e = f["prophesee/left/uv"][()]
+        vis_e = f["prophesee/left/visible"][()]
+        uv_f = f["ovc/left/uv"][()]
+        disp = f["disparity_px"][()]
+        t_start = f["tracks/t_start_us"][()]
+        t_end = f["tracks/t_end_us"][()]
+        assert f.attrs["disparity_axis"] == "v"
+    assert len(p_world) == result.num_tracks > 10
+    assert np.all(t_end > t_start)
+    for j, t in enumerate(t_us):
+        k = np.flatnonzero(gt.t_us == t)
+        if len(k) == 0:
+            continue
+        T = gt.T_world_cam[k[0]]
+        Tinv = np.linalg.inv(T)
+        p_cam = p_world @ Tinv[:3, :3].T + Tinv[:3, 3]
+        np.testing.assert_allclose(
+            ev_cal.project(p_cam)[vis_e[:, j]], uv_e[vis_e[:, j], j], atol=1e-3
+        )
+        T_f = np.linalg.inv(fr_cal.T_pl_cam) @ Tinv
+        p_f = p_world @ T_f[:3, :3].T + T_f[:3, 3]
+        np.testing.assert_allclose(
+            fr_cal.project(p_f)[vis_e[:, j]], uv_f[vis_e[:, j], j], atol=1e-3
+        )
+        z_rect = (p_cam @ rect.event.R_rect_cam.T)[:, 2]
+        np.testing.assert_allclose(
+            disp[vis_e[:, j], j], rect.depth_to_disparity(z_rect)[vis_e[:, j]], rtol=1e-3
+        )
+    # at its start every track is visible in the frame it was detected in
+    assert vis_e.any(axis=1).all()
+
+
+def test_same_seed_same_contents(tmp_path):
+    cfg = build_config("tiny", name="a", seed=5, duration_s=0.2)
+    from evvo.tools.simulate.run import simulate
+
+    simulate(cfg, tmp_path / "1")
+    simulate(cfg, tmp_path / "2")
+    for suffix in ("data", "pose_gt", "depth_gt", "tracks_gt"):
+        with (
+            h5py.File(tmp_path / f"1/a/a_{suffix}.h5") as f1,
+            h5py.File(tmp_path / f"2/a/a_{suffix}.h5") as f2,
+        ):
+            names = []
+            f1.visit(
+                lambda n, names=names: names.append(n) if isinstance(f1[n], h5py.Dataset) else None
+            )
+            assert names
+            for n in names:
+                np.testing.assert_array_equal(f1[n][()], f2[n][()], err_msg=f"{suffix}:{n}")
+    other = build_config("tiny", name="a", seed=6, duration_s=0.2)
+    simulate(other, tmp_path / "3")
+    with h5py.File(tmp_path / "1/a/a_data.h5") as f1, h5py.File(tmp_path / "3/a/a_data.h5") as f3:
+        assert len(f1["prophesee/left/t"]) != len(f3["prophesee/left/t"])
+
+
+def test_aligned_rig(tmp_path):
+    from evvo.tools.simulate.run import simulate
+
+    cfg = build_config("tiny", name="al", seed=1, duration_s=0.2, rig="aligned")
+    result = simulate(cfg, tmp_path)
+    with Sequence.open(result.data_path) as seq:
+        ev, fr = seq.calibration("prophesee/left"), seq.calibration("ovc/left")
+        np.testing.assert_array_equal(fr.T_pl_cam, np.eye(4))
+        np.testing.assert_array_equal(fr.intrinsics, ev.intrinsics)
+        assert fr.resolution == ev.resolution
+    with h5py.File(seq.paths.tracks_gt) as f:
+        assert "disparity_px" not in f and f.attrs["rig"] == "aligned"
+        np.testing.assert_allclose(
+            f["prophesee/left/uv"][()], f["ovc/left/uv"][()], atol=1e-4, equal_nan=True
+        )
+
+
+def test_speed_factor_makes_motion_faster(tmp_path):
+    slow = _Simulation(build_config("tiny", speed=1.0))
+    fast = _Simulation(build_config("tiny", speed=8.0))
+    assert fast.flow_bound_px_per_s(100_000) > 4 * slow.flow_bound_px_per_s(100_000 * 8)
+
+
+def test_cached_sequence_is_built_once(tmp_path):
+    cfg = build_config("tiny", name="c", duration_s=0.1)
+    first = cached_sequence(cfg, tmp_path)
+    mtime = first.stat().st_mtime_ns
+    assert cached_sequence(cfg, tmp_path) == first and first.stat().st_mtime_ns == mtime
+    assert not [p for p in tmp_path.iterdir() if p.name.startswith(".")]
+
+
+def test_cli_simulate_and_errors(tmp_path):
+    runner = CliRunner()
+    ok = runner.invoke(
+        app, ["simulate", "--out", str(tmp_path), "--preset", "tiny", "--duration", "0.1", "--json"]
+    )
+    assert ok.exit_code == 0, ok.output
+    assert json.loads(ok.stdout)["num_frames"] == 3
+    bad = runner.invoke(app, ["simulate", "--out", str(tmp_path), "--preset", "huge"])
+    assert bad.exit_code == 2 and "--preset 'huge'" in bad.stderr
+
+
+def test_demo_runs_what_has_landed_and_says_so(tmp_path, monkeypatch):
+    import evvo.tools.simulate.config as sim_config
+
+    real = sim_config.preset
+    monkeypatch.setattr(
+        sim_config, "preset", lambda name: real("tiny").model_copy(update={"name": "demo"})
+    )
+    runner = CliRunner()
+    result = runner.invoke(app, ["demo", "--out", str(tmp_path), "--json"])
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["status"] == "incomplete"
+    assert report["stages_run"] == ["simulate", "info"]
+    assert report["sequence"]["cameras"]["prophesee/left"]["num_events"] > 0
+    text = runner.invoke(app, ["demo", "--out", str(tmp_path)])
+    assert text.exit_code == 0 and "demo incomplete" in text.stdout
