@@ -1,7 +1,6 @@
 from pathlib import Path
 
 import pytest
-
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import simulate
 

@@ -3,18 +3,18 @@ import json
 import h5py
 import numpy as np
 import pytest
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.esim import log_intensity
+from evvo.tools.simulate.run import _Simulation, cached_sequence
 from typer.testing import CliRunner
 
 from evvo.cli import app
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.rectify import rectify_pair
-from evvo.tools.simulate.esim import log_intensity
-from evvo.tools.simulate.run import _Simulation, cached_sequence
-from evvo.tools.simulate.config import build_config
 
 
 def test_simulated_file_passes_the_reader(tiny_noisy):
-    cfg, result, root = tiny_noisy
+    _, result, root = tiny_noisy
     out = CliRunner().invoke(
         app, ["info", "-s", "m3ed/tiny_noisy", "--data-root", str(root), "--json"]
     )
@@ -90,7 +90,7 @@ def test_depth_and_geometry_agree_with_the_renderer(tiny_clean):
 
 
 def test_gt_tracks_agree_with_projection_and_depth(tiny_clean):
-    cfg, result, root = tiny_clean
+    _, result, _ = tiny_clean
     with Sequence.open(result.data_path) as seq:
         ev_cal, fr_cal = seq.calibration("prophesee/left"), seq.calibration("ovc/left")
         gt = seq.pose_gt
