@@ -9,6 +9,7 @@ calibration as datasets with byte strings, and the frame-to-event index maps.
 from __future__ import annotations
 
 import datetime
+from collections.abc import Iterable
 from pathlib import Path
 
 import h5py
@@ -184,9 +185,11 @@ def write_pose_gt(
     t_us: np.ndarray,
     T_world_cam: np.ndarray,
     event_stream: EventStream | None = None,
-    depth: np.ndarray | None = None,
+    depth: np.ndarray | Iterable[np.ndarray] | None = None,
 ) -> Path:
-    """Write a ``_pose_gt.h5`` (or, with ``depth`` (P, H, W) float32 m, a ``_depth_gt.h5``).
+    """Write a ``_pose_gt.h5`` (or, with ``depth``, a ``_depth_gt.h5``).
+
+    ``depth``: (P, H, W) float32 m, or an iterable of P (H, W) maps written one at a time.
 
     ``T_world_cam`` (P, 4, 4) are camera-to-world poses, world = camera at the first pose; the file
     stores ``Cn_T_C0`` = inverse, as M3ED does.
@@ -202,11 +205,16 @@ def write_pose_gt(
         if event_stream is not None:
             f.create_dataset("ts_map_prophesee_left", data=event_indices_at(event_stream, t_us))
         if depth is not None:
-            depth = np.asarray(depth, dtype=np.float32)
-            f.create_dataset(
+            maps = iter(depth)
+            first = np.asarray(next(maps), dtype=np.float32)
+            ds = f.create_dataset(
                 "depth/prophesee/left",
-                data=depth,
-                chunks=(1, *depth.shape[1:]),
+                shape=(len(t_us), *first.shape),
+                dtype=np.float32,
+                chunks=(1, *first.shape),
                 compression="lzf",
             )
+            ds[0] = first
+            for i, depth_map in enumerate(maps, start=1):
+                ds[i] = depth_map
     return path

@@ -78,6 +78,7 @@ class SimulationConfig(_Model):
     track_rate_hz: float = Field(100.0, gt=0, description="GT track samples, Hz")
     max_tracks_per_detection: int = Field(48, gt=0)
     detect_every_frames: int = Field(5, gt=0, description="GT tracks start every N frames")
+    max_track_s: float = Field(2.0, gt=0, description="GT tracks are followed at most this long")
     supersample: int = Field(2, ge=1, le=4, description="render supersampling per axis")
     num_objects: int = Field(5, ge=0, le=32, description="boxes and planes before the wall")
     clean: bool = Field(False, description="ideal sensor: no noise, mismatch, refractory, lag")

@@ -23,11 +23,11 @@ from evvo.tools.simulate.render import Renderer
 from evvo.tools.simulate.rig import build_rig
 from evvo.tools.simulate.scene import random_scene
 from evvo.tools.simulate.tracks import (
-    CameraTrack,
+    Detection,
+    TracksWriter,
     backproject,
     detect_corners,
-    track_over_time,
-    write_tracks,
+    sample_tracks,
 )
 
 from evvo.errors import EvvoError
@@ -154,42 +154,31 @@ class _Simulation:
 
     # --- ground truth tracks -----------------------------------------------------------------
 
-    def tracks(self, frames: np.ndarray, frame_t: np.ndarray):
-        cfg = self.cfg
-        points, t_start, frame_index = [], [], []
+    def detect(self, frame_index: int, t_us: int, image: np.ndarray) -> Detection | None:
+        """3D points of the Harris corners of one frame (through the rendered surfaces)."""
         min_dist = max(4.0, self.frame_calib.width / 40)
-        for i in range(0, len(frames) - 1, cfg.detect_every_frames):  # the last has no future
-            uv = detect_corners(frames[i], cfg.max_tracks_per_detection, min_dist)
-            if len(uv) == 0:
-                continue
-            p_world, ok = backproject(self.frame_renderer, uv, self.pose_frame(int(frame_t[i])))
-            points.append(p_world[ok])
-            t_start.append(np.full(ok.sum(), frame_t[i]))
-            frame_index.append(np.full(ok.sum(), i))
-        if not points:
+        uv = detect_corners(image, self.cfg.max_tracks_per_detection, min_dist)
+        if len(uv) == 0:
             return None
-        p_world = np.concatenate(points)
+        p_world, ok = backproject(self.frame_renderer, uv, self.pose_frame(t_us))
+        return Detection(int(t_us), frame_index, p_world[ok]) if ok.any() else None
+
+    def write_tracks(self, path: Path, detections: list[Detection]) -> int:
+        cfg = self.cfg
         t_us = np.arange(0, self.duration_us + 1, 1e6 / cfg.track_rate_hz).astype(np.int64)
-        event_poses = self.motion.poses(t_us.astype(np.float64))
-        frame_poses = event_poses @ self.T_event_frame
-        event_track = track_over_time(self.event_renderer, p_world, event_poses)
-        frame_track = track_over_time(self.frame_renderer, p_world, frame_poses)
-        t_start = np.concatenate(t_start)
-        # keep tracks that both cameras see when they start
-        j0 = np.searchsorted(t_us, t_start)
-        rows = np.arange(len(p_world))
-        keep = event_track.visible[rows, j0] & frame_track.visible[rows, j0]
-        cams = {
-            "prophesee/left": (self.event_calib, _select(event_track, keep)),
-            "ovc/left": (self.frame_calib, _select(frame_track, keep)),
-        }
-        start = {"t_start_us": t_start[keep], "frame_index": np.concatenate(frame_index)[keep]}
-        p_world = p_world[keep]
-        return t_us, start, p_world, cams
-
-
-def _select(track: CameraTrack, keep: np.ndarray) -> CameraTrack:
-    return CameraTrack(track.uv[keep], track.visible[keep], track.depth_m[keep])
+        rect = None
+        if cfg.rig.kind == RigKind.m3ed:
+            rect = rectify_pair(self.event_calib, self.frame_calib)
+        writer = TracksWriter(path, rect, cfg.rig.kind.value, flush_rows=cfg.chunk_events // 4)
+        return sample_tracks(
+            writer,
+            detections,
+            t_us,
+            self.motion.poses(t_us.astype(np.float64)),
+            self.T_event_frame,
+            (self.event_renderer, self.frame_renderer),
+            round(cfg.max_track_s * 1e6),
+        )
 
 
 def _flush(appender, buffer: list[tuple[np.ndarray, ...]]) -> None:
@@ -206,29 +195,27 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
     advance, close_bar = _progress(progress, sim.duration_us, f"simulating {cfg.name}")
     tmp_path = data_path.with_name(data_path.name + ".partial")
     attrs = {"simulator": "evvo simulate", "simulation_config": cfg.model_dump_json()}
+    detections: list[Detection] = []
     try:
         with M3EDWriter(tmp_path, attrs=attrs) as writer:
             appender = writer.add_event_camera(sim.event_calib)
             renders = sim.write_events(appender, advance)
             frame_t = sim.frame_times_us()
-            frames = np.stack([sim.render_frame(int(t)) for t in frame_t])
-            writer.add_frame_camera(sim.frame_calib, frames)
+            writer.add_frame_camera(sim.frame_calib)
+            for i, t in enumerate(frame_t):  # one frame in memory at a time
+                image = sim.render_frame(int(t))
+                writer.append_frames(sim.frame_calib.name, image)
+                if i % cfg.detect_every_frames == 0 and i < len(frame_t) - 1:
+                    detection = sim.detect(i, int(t), image)
+                    if detection is not None:
+                        detections.append(detection)
             writer.set_frame_times(frame_t)
         num_events = appender.num_events
     finally:
         close_bar()
     tmp_path.replace(data_path)
     _write_ground_truth(sim, folder, data_path)
-    tracks = sim.tracks(frames, frame_t)
-    num_tracks = 0
-    tracks_path = folder / f"{cfg.name}_tracks_gt.h5"
-    if tracks is not None:
-        t_us, start_info, p_world, cams = tracks
-        rect = None
-        if cfg.rig.kind == RigKind.m3ed:
-            rect = rectify_pair(sim.event_calib, sim.frame_calib)
-        write_tracks(tracks_path, t_us, start_info, p_world, cams, rect, cfg.rig.kind.value)
-        num_tracks = len(p_world)
+    num_tracks = sim.write_tracks(folder / f"{cfg.name}_tracks_gt.h5", detections)
     result = SimulationResult(
         data_path=data_path,
         num_events=num_events,
@@ -251,11 +238,11 @@ def _write_ground_truth(sim: _Simulation, folder: Path, data_path: Path) -> None
     cfg = sim.cfg
     t_gt = np.arange(0, sim.duration_us + 1, 1e6 / cfg.pose_rate_hz).astype(np.int64)
     poses = sim.motion.poses(t_gt.astype(np.float64))
-    depth = np.stack([sim.event_renderer.depth(T) for T in poses]).astype(np.float32)
+    depth_maps = (sim.event_renderer.depth(T) for T in poses)  # one map in memory at a time
     with h5py.File(data_path, "r") as f:
         stream = EventStream(f["prophesee/left"], "prophesee/left")
         write_pose_gt(folder / f"{cfg.name}_pose_gt.h5", t_gt, poses, stream)
-        write_pose_gt(folder / f"{cfg.name}_depth_gt.h5", t_gt, poses, stream, depth=depth)
+        write_pose_gt(folder / f"{cfg.name}_depth_gt.h5", t_gt, poses, stream, depth=depth_maps)
 
 
 def _progress(enabled: bool, total: float, label: str):

@@ -12,7 +12,7 @@ import h5py
 import numpy as np
 from evvo.tools.simulate.render import Renderer
 
-from evvo.sequence.calib import CameraCalibration, invert_se3
+from evvo.sequence.calib import invert_se3
 from evvo.sequence.rectify import StereoRectification
 
 TRACKS_VERSION = "evvo-tracks-1.0"
@@ -35,15 +35,6 @@ def detect_corners(image: np.ndarray, max_corners: int, min_distance_px: float) 
     criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01)
     refined = cv2.cornerSubPix(image, corners.astype(np.float32), (3, 3), (-1, -1), criteria)
     return refined.reshape(-1, 2).astype(np.float64)
-
-
-@dataclass
-class CameraTrack:
-    """Positions of K points at S times in one camera (raw grid)."""
-
-    uv: np.ndarray  # (K, S, 2) float32 px, NaN behind the camera
-    visible: np.ndarray  # (K, S) bool: in front, inside the image, not occluded
-    depth_m: np.ndarray  # (K, S) float32 z in this camera
 
 
 def observe(
@@ -74,17 +65,6 @@ def observe(
     return uv, visible, z
 
 
-def track_over_time(renderer: Renderer, p_world: np.ndarray, poses: np.ndarray) -> CameraTrack:
-    """Observe (K, 3) points from (S, 4, 4) camera poses."""
-    k, s = len(p_world), len(poses)
-    uv = np.full((k, s, 2), np.nan, np.float32)
-    visible = np.zeros((k, s), bool)
-    depth = np.zeros((k, s), np.float32)
-    for j, T in enumerate(poses):
-        uv[:, j], visible[:, j], depth[:, j] = observe(renderer, p_world, T)
-    return CameraTrack(uv, visible, depth)
-
-
 def backproject(
     renderer: Renderer, uv: np.ndarray, T_world_cam: np.ndarray
 ) -> tuple[np.ndarray, np.ndarray]:
@@ -98,20 +78,40 @@ def backproject(
     return p_world, ok
 
 
-def write_tracks(
-    path: Path,
-    t_us: np.ndarray,
-    start: dict[str, np.ndarray],
-    p_world: np.ndarray,
-    cameras: dict[str, tuple[CameraCalibration, CameraTrack]],
-    rect: StereoRectification | None,
-    rig: str,
-) -> None:
-    """Write ``_tracks_gt.h5``; with a rectification also rectified positions and disparity."""
-    event_track = cameras["prophesee/left"][1]
-    t_end = _track_end(t_us, start["t_start_us"], event_track.visible)
-    with h5py.File(path, "w") as f:
-        f.attrs.update(
+@dataclass
+class Detection:
+    """New tracks that start at one frame: their 3D points (N, 3) in the world."""
+
+    t_us: int
+    frame_index: int
+    p_world: np.ndarray
+
+
+_SAMPLE_FIELDS = {  # name: (dtype, trailing shape)
+    "track": (np.int64, ()),
+    "t_us": (np.int64, ()),
+    "prophesee/left/uv": (np.float32, (2,)),
+    "prophesee/left/visible": (np.bool_, ()),
+    "prophesee/left/depth_m": (np.float32, ()),
+    "ovc/left/uv": (np.float32, (2,)),
+    "ovc/left/visible": (np.bool_, ()),
+    "ovc/left/depth_m": (np.float32, ()),
+}
+_RECT_FIELDS = {
+    "prophesee/left/uv_rect": (np.float32, (2,)),
+    "ovc/left/uv_rect": (np.float32, (2,)),
+    "disparity_px": (np.float32, ()),
+}
+
+
+class TracksWriter:
+    """Appends track samples (rows ordered by time) to ``_tracks_gt.h5`` in bounded memory."""
+
+    def __init__(self, path: Path, rect: StereoRectification | None, rig: str, flush_rows: int):
+        self.file = h5py.File(path, "w")
+        self.rect = rect
+        self.flush_rows = flush_rows
+        self.file.attrs.update(
             version=TRACKS_VERSION,
             rig=rig,
             event_camera="prophesee/left",
@@ -119,38 +119,119 @@ def write_tracks(
             disparity_axis="" if rect is None else rect.axis.name,
             baseline_m=0.0 if rect is None else rect.baseline_m,
         )
-        f.create_dataset("t_us", data=t_us.astype(np.int64))
-        g = f.create_group("tracks")
-        g.create_dataset("id", data=np.arange(len(p_world), dtype=np.int64))
-        g.create_dataset("t_start_us", data=start["t_start_us"].astype(np.int64))
-        g.create_dataset("frame_index", data=start["frame_index"].astype(np.int64))
-        g.create_dataset("t_end_us", data=t_end)
-        g.create_dataset("p_world", data=p_world)
-        rectified = {}
-        for name, (_, track) in cameras.items():
-            cg = f.create_group(name)
-            cg.create_dataset("uv", data=track.uv, compression="lzf")
-            cg.create_dataset("visible", data=track.visible, compression="lzf")
-            cg.create_dataset("depth_m", data=track.depth_m, compression="lzf")
-            if rect is not None:
-                cam = rect.event if name == "prophesee/left" else rect.frame
-                flat = track.uv.reshape(-1, 2)
-                ok = np.all(np.isfinite(flat), axis=1)
-                out = np.full(flat.shape, np.nan, np.float32)
-                out[ok] = cam.rectify_points(flat[ok])
-                rectified[name] = out.reshape(track.uv.shape)
-                cg.create_dataset("uv_rect", data=rectified[name], compression="lzf")
-        if rect is not None:
-            disp = rect.disparity(
-                rectified["prophesee/left"].reshape(-1, 2), rectified["ovc/left"].reshape(-1, 2)
-            ).reshape(event_track.visible.shape)
-            f.create_dataset("disparity_px", data=disp.astype(np.float32), compression="lzf")
+        fields = dict(_SAMPLE_FIELDS, **(_RECT_FIELDS if rect is not None else {}))
+        self._ds = {
+            name: self.file.create_dataset(
+                f"samples/{name}",
+                shape=(0, *shape),
+                maxshape=(None, *shape),
+                dtype=dtype,
+                chunks=(65536, *shape),
+                compression="lzf",
+            )
+            for name, (dtype, shape) in fields.items()
+        }
+        self._rows: dict[str, list[np.ndarray]] = {name: [] for name in fields}
+        self._buffered = 0
+
+    def add(self, rows: dict[str, np.ndarray]) -> None:
+        if self.rect is not None:
+            rows = dict(rows)
+            for cam, rc in (("prophesee/left", self.rect.event), ("ovc/left", self.rect.frame)):
+                uv = rows[f"{cam}/uv"]
+                ok = np.all(np.isfinite(uv), axis=1)
+                rect = np.full(uv.shape, np.nan, np.float32)
+                rect[ok] = rc.rectify_points(uv[ok])
+                rows[f"{cam}/uv_rect"] = rect
+            rows["disparity_px"] = self.rect.disparity(
+                rows["prophesee/left/uv_rect"], rows["ovc/left/uv_rect"]
+            ).astype(np.float32)
+        for name, values in rows.items():
+            self._rows[name].append(values)
+        self._buffered += len(rows["track"])
+        if self._buffered >= self.flush_rows:
+            self._flush()
+
+    def _flush(self) -> None:
+        for name, parts in self._rows.items():
+            if not parts:
+                continue
+            values = np.concatenate(parts)
+            ds = self._ds[name]
+            start = ds.shape[0]
+            ds.resize((start + len(values), *ds.shape[1:]))
+            ds[start:] = values
+            parts.clear()
+        self._buffered = 0
+
+    def close(self, tracks: dict[str, np.ndarray]) -> None:
+        self._flush()
+        for name, values in tracks.items():
+            self.file.create_dataset(f"tracks/{name}", data=values)
+        self.file.close()
 
 
-def _track_end(t_us: np.ndarray, t_start_us: np.ndarray, visible: np.ndarray) -> np.ndarray:
-    """First sample time after the start where the point is not visible (end: last + 1)."""
-    after = t_us[None, :] >= t_start_us[:, None]
-    lost = after & ~visible
-    first_lost = np.where(lost.any(axis=1), lost.argmax(axis=1), -1)
-    end = np.where(first_lost >= 0, t_us[np.maximum(first_lost, 0)], t_us[-1] + 1)
-    return end.astype(np.int64)
+def sample_tracks(
+    writer: TracksWriter,
+    detections: list[Detection],
+    t_us: np.ndarray,
+    poses_event: np.ndarray,
+    T_event_frame: np.ndarray,
+    renderers: tuple[Renderer, Renderer],
+    max_age_us: int,
+) -> int:
+    """Follow every detected point from its start until the event camera loses it (occlusion,
+    leaving the image) or it is ``max_age_us`` old; writes one row per track and sample time.
+    Returns the number of tracks."""
+    event_renderer, frame_renderer = renderers
+    p_world = np.zeros((0, 3))
+    start_us = np.zeros(0, np.int64)
+    frame_index = np.zeros(0, np.int64)
+    end_us = np.zeros(0, np.int64)
+    active = np.zeros(0, np.int64)
+    pending = sorted(detections, key=lambda d: d.t_us)
+    for j, t in enumerate(t_us):
+        T_event = poses_event[j]
+        T_frame = T_event @ T_event_frame
+        while pending and pending[0].t_us <= t:
+            det = pending.pop(0)
+            _, vis_e, _ = observe(event_renderer, det.p_world, T_event)
+            _, vis_f, _ = observe(frame_renderer, det.p_world, T_frame)
+            keep = vis_e & vis_f  # both cameras see a new track when it starts
+            new_ids = len(p_world) + np.arange(int(keep.sum()))
+            p_world = np.concatenate([p_world, det.p_world[keep]])
+            start_us = np.concatenate([start_us, np.full(len(new_ids), t)])
+            frame_index = np.concatenate([frame_index, np.full(len(new_ids), det.frame_index)])
+            end_us = np.concatenate([end_us, np.full(len(new_ids), t_us[-1] + 1)])
+            active = np.concatenate([active, new_ids])
+        if len(active) == 0:
+            continue
+        pts = p_world[active]
+        uv_e, vis_e, z_e = observe(event_renderer, pts, T_event)
+        uv_f, vis_f, z_f = observe(frame_renderer, pts, T_frame)
+        writer.add(
+            {
+                "track": active,
+                "t_us": np.full(len(active), t, np.int64),
+                "prophesee/left/uv": uv_e.astype(np.float32),
+                "prophesee/left/visible": vis_e,
+                "prophesee/left/depth_m": z_e.astype(np.float32),
+                "ovc/left/uv": uv_f.astype(np.float32),
+                "ovc/left/visible": vis_f,
+                "ovc/left/depth_m": z_f.astype(np.float32),
+            }
+        )
+        aged = vis_e & (t - start_us[active] >= max_age_us)
+        end_us[active[~vis_e]] = t  # rows before t_end_us are visible in the event camera
+        end_us[active[aged]] = t + 1
+        active = active[vis_e & ~aged]
+    writer.close(
+        {
+            "id": np.arange(len(p_world), dtype=np.int64),
+            "t_start_us": start_us,
+            "t_end_us": end_us,
+            "frame_index": frame_index,
+            "p_world": p_world,
+        }
+    )
+    return len(p_world)

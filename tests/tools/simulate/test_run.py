@@ -11,6 +11,7 @@ from typer.testing import CliRunner
 from evvo.cli import app
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.rectify import rectify_pair
+from evvo.sequence.tracks_gt import TracksGroundTruth
 
 
 def test_simulated_file_passes_the_reader(tiny_noisy):
@@ -95,39 +96,31 @@ def test_gt_tracks_agree_with_projection_and_depth(tiny_clean):
         ev_cal, fr_cal = seq.calibration("prophesee/left"), seq.calibration("ovc/left")
         gt = seq.pose_gt
         rect = rectify_pair(ev_cal, fr_cal)
-    with h5py.File(seq.paths.tracks_gt, "r") as f:
-        t_us = f["t_us"][()]
-        p_world = f["tracks/p_world"][()]
-        uv_e = f["prophesee/left/uv"][()]
-        vis_e = f["prophesee/left/visible"][()]
-        uv_f = f["ovc/left/uv"][()]
-        disp = f["disparity_px"][()]
-        t_start = f["tracks/t_start_us"][()]
-        t_end = f["tracks/t_end_us"][()]
-        assert f.attrs["disparity_axis"] == "v"
-    assert len(p_world) == result.num_tracks > 10
-    assert np.all(t_end > t_start)
-    for j, t in enumerate(t_us):
-        k = np.flatnonzero(gt.t_us == t)
-        if len(k) == 0:
-            continue
-        T = gt.T_world_cam[k[0]]
-        Tinv = np.linalg.inv(T)
-        p_cam = p_world @ Tinv[:3, :3].T + Tinv[:3, 3]
-        np.testing.assert_allclose(
-            ev_cal.project(p_cam)[vis_e[:, j]], uv_e[vis_e[:, j], j], atol=1e-3
-        )
-        T_f = np.linalg.inv(fr_cal.T_pl_cam) @ Tinv
-        p_f = p_world @ T_f[:3, :3].T + T_f[:3, 3]
-        np.testing.assert_allclose(
-            fr_cal.project(p_f)[vis_e[:, j]], uv_f[vis_e[:, j], j], atol=1e-3
-        )
-        z_rect = (p_cam @ rect.event.R_rect_cam.T)[:, 2]
-        np.testing.assert_allclose(
-            disp[vis_e[:, j], j], rect.depth_to_disparity(z_rect)[vis_e[:, j]], rtol=1e-3
-        )
-    # at its start every track is visible in the frame it was detected in
-    assert vis_e.any(axis=1).all()
+        tracks = TracksGroundTruth(seq.paths.tracks_gt)
+    assert len(tracks) == result.num_tracks > 10
+    assert tracks.disparity_axis == "v"
+    checked = 0
+    for k in range(len(tracks)):
+        tr = tracks.track(k)
+        assert tr.t_end_us > tr.t_start_us and tr.t_us[0] == tr.t_start_us
+        assert np.all(np.diff(tr.t_us) > 0)
+        assert tr.visible["prophesee/left"][0] and tr.visible["ovc/left"][0]
+        alive = tr.t_us < tr.t_end_us
+        assert tr.visible["prophesee/left"][alive].all()
+        for j in np.flatnonzero(np.isin(tr.t_us, gt.t_us) & tr.visible["prophesee/left"]):
+            T = gt.T_world_cam[np.searchsorted(gt.t_us, tr.t_us[j])]
+            T_inv = np.linalg.inv(T)
+            p_cam = T_inv[:3, :3] @ tracks.p_world[k] + T_inv[:3, 3]
+            np.testing.assert_allclose(
+                ev_cal.project(p_cam)[0], tr.uv["prophesee/left"][j], atol=1e-3
+            )
+            T_f = np.linalg.inv(fr_cal.T_pl_cam) @ T_inv
+            p_f = T_f[:3, :3] @ tracks.p_world[k] + T_f[:3, 3]
+            np.testing.assert_allclose(fr_cal.project(p_f)[0], tr.uv["ovc/left"][j], atol=1e-3)
+            z_rect = (rect.event.R_rect_cam @ p_cam)[2]
+            assert tr.disparity_px[j] == pytest.approx(rect.depth_to_disparity(z_rect), rel=1e-3)
+            checked += 1
+    assert checked > 20
 
 
 def test_same_seed_same_contents(tmp_path):
@@ -164,11 +157,11 @@ def test_aligned_rig(tmp_path):
         np.testing.assert_array_equal(fr.T_pl_cam, np.eye(4))
         np.testing.assert_array_equal(fr.intrinsics, ev.intrinsics)
         assert fr.resolution == ev.resolution
-    with h5py.File(seq.paths.tracks_gt) as f:
-        assert "disparity_px" not in f and f.attrs["rig"] == "aligned"
-        np.testing.assert_allclose(
-            f["prophesee/left/uv"][()], f["ovc/left/uv"][()], atol=1e-4, equal_nan=True
-        )
+    tracks = TracksGroundTruth(seq.paths.tracks_gt)
+    assert tracks.attrs["rig"] == "aligned" and tracks.disparity_axis == ""
+    tr = tracks.track(0)
+    assert tr.disparity_px is None
+    np.testing.assert_allclose(tr.uv["prophesee/left"], tr.uv["ovc/left"], atol=1e-4)
 
 
 def test_speed_factor_makes_motion_faster(tmp_path):
