@@ -163,6 +163,9 @@ def simulate(
     speed: Annotated[float | None, typer.Option("--speed", help="motion speed factor")] = None,
     rig: Annotated[str | None, typer.Option("--rig", help="m3ed (beside) | aligned")] = None,
     clean: Annotated[bool, typer.Option("--clean", help="ideal sensor, no noise")] = False,
+    right: Annotated[
+        bool, typer.Option("--right", help="also the right cameras (prophesee/right, ovc/right)")
+    ] = False,
     json_out: JsonOpt = False,
 ) -> None:
     """Simulate an M3ED-format sequence with ground truth (poses, depth, feature tracks)."""
@@ -170,7 +173,14 @@ def simulate(
     from evvo.tools.simulate.run import simulate as run_simulation
 
     cfg = build_config(
-        preset, name=name, seed=seed, duration_s=duration, speed=speed, rig=rig, clean=clean
+        preset,
+        name=name,
+        seed=seed,
+        duration_s=duration,
+        speed=speed,
+        rig=rig,
+        clean=clean,
+        right_cameras=right,
     )
     result = run_simulation(cfg, out, progress=not json_out and sys.stderr.isatty())
     summary = result.to_dict(cfg.duration_s)

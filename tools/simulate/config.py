@@ -35,6 +35,8 @@ class RigSpec(_Model):
     frame: CameraSpec
     baseline_m: float = Field(0.07, gt=0, description="frame camera above the event camera, m")
     rotation_deg: tuple[float, float, float] = (0.5, -0.3, 0.2)
+    right_cameras: bool = Field(False, description="also prophesee/right and ovc/right")
+    stereo_baseline_m: float = Field(0.12, gt=0, description="left-right baseline, m (M3ED: 0.12)")
 
 
 class MotionSpec(_Model):
@@ -132,6 +134,7 @@ def build_config(
     speed: float | None = None,
     rig: str | None = None,
     clean: bool = False,
+    right_cameras: bool = False,
 ) -> SimulationConfig:
     """A preset with the CLI's overrides applied (validated: bad values raise ConfigError)."""
     from pydantic import ValidationError
@@ -148,6 +151,7 @@ def build_config(
         data["motion"]["speed"] = speed
     if rig is not None:
         data["rig"]["kind"] = rig
+    data["rig"]["right_cameras"] = right_cameras
     try:
         return SimulationConfig.model_validate(data)
     except ValidationError as err:

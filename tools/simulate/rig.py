@@ -2,6 +2,8 @@
 
 from __future__ import annotations
 
+import dataclasses
+
 import numpy as np
 from evvo.tools.simulate.config import CameraSpec, RigKind, RigSpec
 from scipy.spatial.transform import Rotation
@@ -39,3 +41,16 @@ def build_rig(spec: RigSpec) -> tuple[CameraCalibration, CameraCalibration]:
     T[:3, :3] = Rotation.from_euler("xyz", spec.rotation_deg, degrees=True).as_matrix()
     T[:3, 3] = [0.0015, -spec.baseline_m, 0.001]
     return event, _camera("ovc/left", spec.frame, T)
+
+
+def build_right_cameras(
+    spec: RigSpec, event: CameraCalibration, frame: CameraCalibration
+) -> tuple[CameraCalibration, CameraCalibration]:
+    """(prophesee/right, ovc/right): copies of the left cameras ``stereo_baseline_m`` to the
+    right (+x) of each, as M3ED's two stereo pairs."""
+    shift = np.eye(4)
+    shift[0, 3] = spec.stereo_baseline_m
+    return (
+        dataclasses.replace(event, name="prophesee/right", T_pl_cam=event.T_pl_cam @ shift),
+        dataclasses.replace(frame, name="ovc/right", T_pl_cam=frame.T_pl_cam @ shift),
+    )

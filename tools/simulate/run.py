@@ -20,7 +20,7 @@ from evvo.tools.simulate.config import RigKind, SimulationConfig
 from evvo.tools.simulate.esim import EventGenerator, draw_sensor
 from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.render import Renderer
-from evvo.tools.simulate.rig import build_rig
+from evvo.tools.simulate.rig import build_rig, build_right_cameras
 from evvo.tools.simulate.scene import random_scene
 from evvo.tools.simulate.tracks import (
     Detection,
@@ -82,9 +82,21 @@ class _Simulation:
         self._events_seed = int(seq_events.integers(2**31))
         self.event_renderer = Renderer(self.scene, self.event_calib, cfg.supersample)
         self.frame_renderer = Renderer(self.scene, self.frame_calib, cfg.supersample)
+        # every camera written to the data file: (calibration, renderer, sensor or None)
+        self.event_cameras = [(self.event_calib, self.event_renderer, self.sensor)]
+        self.frame_cameras = [(self.frame_calib, self.frame_renderer)]
+        if cfg.rig.right_cameras:
+            ev_r, fr_r = build_right_cameras(cfg.rig, self.event_calib, self.frame_calib)
+            sensor_r = draw_sensor(rng_sensor, cfg.events, shape, cfg.clean)
+            self.event_cameras.append((ev_r, Renderer(self.scene, ev_r, cfg.supersample), sensor_r))
+            self.frame_cameras.append((fr_r, Renderer(self.scene, fr_r, cfg.supersample)))
         self.duration_us = round(cfg.duration_s * 1e6)
         corner = self.event_calib.unproject(np.array([[0.0, 0.0]]))[0]
         self._r2 = float(1.0 + corner @ corner)
+
+    def pose(self, calib, t_us: float) -> np.ndarray:
+        """T_world_cam of any camera of the rig at ``t_us``."""
+        return self.motion.pose(t_us) @ calib.T_pl_cam
 
     def pose_event(self, t_us: float) -> np.ndarray:
         return self.motion.pose(t_us)
@@ -101,30 +113,40 @@ class _Simulation:
 
     # --- events ------------------------------------------------------------------------------
 
-    def write_events(self, appender, progress) -> int:
+    def write_events(self, appenders: list, progress) -> int:
+        """Events of every event camera, rendered at the same adaptive times; returns renders."""
         cfg = self.cfg
         t = 0.0
-        gen = EventGenerator(
-            self.sensor, self.event_renderer.render(self.pose_event(0.0)), 0.0, self._events_seed
-        )
+        gens = [
+            EventGenerator(
+                sensor, renderer.render(self.pose(calib, 0.0)), 0.0, self._events_seed + i
+            )
+            for i, (calib, renderer, sensor) in enumerate(self.event_cameras)
+        ]
         max_dt = 1e6 / cfg.events.min_render_rate_hz
-        buffer: list[tuple[np.ndarray, ...]] = []
+        buffers: list[list[tuple[np.ndarray, ...]]] = [[] for _ in gens]
         buffered = renders = 0
         while t < self.duration_us:
             flow = self.flow_bound_px_per_s(t)
             dt = float(np.clip(cfg.events.max_px_per_render / max(flow, 1e-6) * 1e6, 20.0, max_dt))
             t_next = min(t + dt, float(self.duration_us))
-            x, y, ts, p = gen.step(self.event_renderer.render(self.pose_event(t_next)), t_next)
+            for gen, buffer, (calib, renderer, _) in zip(
+                gens, buffers, self.event_cameras, strict=True
+            ):
+                x, y, ts, p = gen.step(renderer.render(self.pose(calib, t_next)), t_next)
+                order = np.argsort(ts, kind="stable")
+                buffer.append((x[order], y[order], np.floor(ts[order]).astype(np.int64), p[order]))
+                buffered += len(ts)
             renders += 1
-            order = np.argsort(ts, kind="stable")
-            buffer.append((x[order], y[order], np.floor(ts[order]).astype(np.int64), p[order]))
-            buffered += len(ts)
             if buffered >= cfg.chunk_events:
-                _flush(appender, buffer)
-                buffer, buffered = [], 0
+                for appender, buffer in zip(appenders, buffers, strict=True):
+                    _flush(appender, buffer)
+                    buffer.clear()
+                buffered = 0
             progress(t_next - t)
             t = t_next
-        _flush(appender, buffer)
+        for appender, buffer in zip(appenders, buffers, strict=True):
+            _flush(appender, buffer)
         return renders
 
     # --- frames ------------------------------------------------------------------------------
@@ -133,17 +155,15 @@ class _Simulation:
         period = 1e6 / self.cfg.frames.rate_hz
         return np.round(np.arange(0, self.duration_us + 1, period)).astype(np.int64)
 
-    def render_frame(self, t_us: int) -> np.ndarray:
+    def render_frame(self, t_us: int, camera: int = 0) -> np.ndarray:
         """(H, W) uint8: renders averaged over the exposure, plus read and shot noise."""
+        calib, renderer = self.frame_cameras[camera]
         spec = self.cfg.frames
         flow = self.flow_bound_px_per_s(float(t_us))
         n_sub = int(np.clip(np.ceil(flow * spec.exposure_us / 1e6 / 0.5), 2, 16))
         offsets = (np.arange(n_sub) + 0.5) / n_sub - 0.5
         image = np.mean(
-            [
-                self.frame_renderer.render(self.pose_frame(t_us + o * spec.exposure_us))
-                for o in offsets
-            ],
+            [renderer.render(self.pose(calib, t_us + o * spec.exposure_us)) for o in offsets],
             axis=0,
         )
         dn = image * spec.gain
@@ -198,19 +218,22 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
     detections: list[Detection] = []
     try:
         with M3EDWriter(tmp_path, attrs=attrs) as writer:
-            appender = writer.add_event_camera(sim.event_calib)
-            renders = sim.write_events(appender, advance)
+            appenders = [writer.add_event_camera(calib) for calib, _, _ in sim.event_cameras]
+            renders = sim.write_events(appenders, advance)
             frame_t = sim.frame_times_us()
-            writer.add_frame_camera(sim.frame_calib)
-            for i, t in enumerate(frame_t):  # one frame in memory at a time
-                image = sim.render_frame(int(t))
-                writer.append_frames(sim.frame_calib.name, image)
+            for calib, _ in sim.frame_cameras:
+                writer.add_frame_camera(calib)
+            for i, t in enumerate(frame_t):  # one frame per camera in memory at a time
+                images = [sim.render_frame(int(t), cam) for cam in range(len(sim.frame_cameras))]
+                for (calib, _), frame in zip(sim.frame_cameras, images, strict=True):
+                    writer.append_frames(calib.name, frame)
+                image = images[0]
                 if i % cfg.detect_every_frames == 0 and i < len(frame_t) - 1:
                     detection = sim.detect(i, int(t), image)
                     if detection is not None:
                         detections.append(detection)
             writer.set_frame_times(frame_t)
-        num_events = appender.num_events
+        num_events = appenders[0].num_events
     finally:
         close_bar()
     tmp_path.replace(data_path)

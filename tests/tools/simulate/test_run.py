@@ -205,3 +205,23 @@ def test_demo_runs_what_has_landed_and_says_so(tmp_path, monkeypatch):
     assert report["sequence"]["cameras"]["prophesee/left"]["num_events"] > 0
     text = runner.invoke(app, ["demo", "--out", str(tmp_path)])
     assert text.exit_code == 0 and "demo incomplete" in text.stdout
+
+
+def test_right_cameras(tmp_path):
+    from evvo.tools.simulate.run import simulate
+
+    cfg = build_config("tiny", name="lr", seed=4, duration_s=0.12, right_cameras=True)
+    simulate(cfg, tmp_path)
+    out = CliRunner().invoke(app, ["info", "-s", str(tmp_path / "lr/lr_data.h5"), "--json"])
+    info = json.loads(out.stdout)
+    assert set(info["cameras"]) == {"prophesee/left", "prophesee/right", "ovc/left", "ovc/right"}
+    assert info["cameras"]["prophesee/right"]["num_events"] > 0
+    assert info["cameras"]["ovc/right"]["num_frames"] == info["cameras"]["ovc/left"]["num_frames"]
+    with Sequence.open(tmp_path / "lr/lr_data.h5") as seq:
+        np.testing.assert_allclose(
+            seq.transform("prophesee/left", "prophesee/right")[:3, 3], [0.12, 0, 0]
+        )
+        T = seq.transform("ovc/left", "ovc/right")
+        np.testing.assert_allclose(T[:3, 3], [0.12, 0, 0], atol=1e-12)
+    with h5py.File(tmp_path / "lr/lr_data.h5") as f:
+        assert "ovc/ts_map_prophesee_right_t" in f
