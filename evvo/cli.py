@@ -232,6 +232,104 @@ def demo(
     )
 
 
+AlignOpt = Annotated[
+    str, typer.Option("--align", help="se3 | sim3 | none | origin (first pose onto first GT pose)")
+]
+MaxDiffOpt = Annotated[
+    float, typer.Option("--max-diff", help="largest stamp difference for association, s")
+]
+RpeDeltaOpt = Annotated[float, typer.Option("--rpe-delta", help="RPE pair distance")]
+RpeUnitOpt = Annotated[str, typer.Option("--rpe-unit", help="RPE delta unit: frames | m | s")]
+
+
+def _eval_options(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) -> dict:
+    from evvo.errors import ConfigError
+    from evvo.tools.evaluate.align import AlignMode
+    from evvo.tools.evaluate.metrics import DeltaUnit
+
+    try:
+        mode = AlignMode(align)
+    except ValueError:
+        raise ConfigError(f"--align '{align}': choose se3, sim3, none or origin") from None
+    try:
+        unit = DeltaUnit(rpe_unit)
+    except ValueError:
+        raise ConfigError(f"--rpe-unit '{rpe_unit}': choose frames, m or s") from None
+    if max_diff <= 0 or rpe_delta <= 0:
+        raise ConfigError("--max-diff and --rpe-delta must be positive")
+    return {"align_mode": mode, "max_diff_s": max_diff, "rpe_delta": rpe_delta, "rpe_unit": unit}
+
+
+@app.command(name="eval")
+@handle_errors
+def eval_(
+    est: Annotated[Path, typer.Option("--est", help="estimated trajectory, TUM format")],
+    sequence: Annotated[
+        str | None, typer.Option("--sequence", "-s", help="GT from this sequence's _pose_gt.h5")
+    ] = None,
+    gt: Annotated[Path | None, typer.Option("--gt", help="GT trajectory, TUM format")] = None,
+    data_root: DataRootOpt = None,
+    align: AlignOpt = "se3",
+    max_diff: MaxDiffOpt = 0.01,
+    rpe_delta: RpeDeltaOpt = 1.0,
+    rpe_unit: RpeUnitOpt = "s",
+    out: Annotated[
+        Path | None, typer.Option("--out", help="write report.json, report.md, trajectory.png")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """ATE / RPE of a trajectory against ground truth, as evo computes them."""
+    from evvo.tools.evaluate.evaluate import evaluate_files
+    from evvo.tools.evaluate.report import format_table, write_report
+
+    options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
+    evaluation = evaluate_files(est, gt, sequence, data_root, **options)
+    if out is not None:
+        result = write_report(evaluation, out, title=sequence or est.stem)
+    else:
+        result = evaluation.to_dict()
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(format_table(result))
+    if out is not None:
+        typer.echo(f"\nreport: {out / 'report.md'}  plot: {out / 'trajectory.png'}")
+
+
+@app.command(name="eval-batch")
+@handle_errors
+def eval_batch(
+    runs: Annotated[
+        list[Path],
+        typer.Option("--run", help="run folder with trajectory.tum and run.json (repeatable)"),
+    ],
+    out: Annotated[Path, typer.Option("--out", help="summary.json, summary.md, per-run reports")],
+    data_root: DataRootOpt = None,
+    workers: Annotated[int, typer.Option("--workers", help="parallel processes")] = 2,
+    resume: Annotated[bool, typer.Option("--resume", help="skip runs evaluated before")] = False,
+    align: AlignOpt = "se3",
+    max_diff: MaxDiffOpt = 0.01,
+    rpe_delta: RpeDeltaOpt = 1.0,
+    rpe_unit: RpeUnitOpt = "s",
+    json_out: JsonOpt = False,
+) -> None:
+    """Evaluate several run folders in parallel processes and summarise them.
+
+    A run folder holds trajectory.tum and run.json (with the key "sequence"); a failing run is
+    reported and the others go on. Exit code 0 when at least one run succeeded.
+    """
+    from evvo.tools.evaluate.evaluate import evaluate_batch, format_summary
+
+    options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
+    summary = evaluate_batch(runs, out, data_root, workers, resume, options)
+    if json_out:
+        print_json(summary)
+    else:
+        typer.echo(format_summary(summary))
+    if summary["summary"]["num_ok"] == 0:
+        raise typer.Exit(1)
+
+
 @app.command()
 @handle_errors
 def config(

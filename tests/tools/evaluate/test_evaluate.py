@@ -1,0 +1,172 @@
+import json
+
+import numpy as np
+import pytest
+from evvo.tools.evaluate.evaluate import evaluate_batch
+from evvo.tools.evaluate.trajectory import Trajectory, write_tum
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.sequence.m3ed import Sequence
+
+runner = CliRunner()
+KEYS = (
+    "num_pairs",
+    "align",
+    "path_length_m",
+    "ate_trans_rmse_m",
+    "ate_trans_mean_m",
+    "ate_trans_max_m",
+    "ate_rot_rmse_deg",
+    "rpe_trans_rmse_m",
+    "rpe_rot_rmse_deg",
+)
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    root = tmp_path_factory.mktemp("evalsim")
+    for name, seed in (("s1", 1), ("s2", 2)):
+        simulate(build_config("tiny", name=name, seed=seed, duration_s=0.3), root)
+    return root
+
+
+def _noisy_estimate(root, name, noise_m, path):
+    """The sequence's GT at 100 Hz, moved to another frame, with position noise."""
+    with Sequence.open(f"m3ed/{name}", root) as seq:
+        gt = seq.pose_gt
+        t_us = np.arange(gt.t_us[0], gt.t_us[-1], 10_000)
+        T = gt.interpolate(t_us)
+    rng = np.random.default_rng(0)
+    T[:, :3, 3] += rng.normal(0, noise_m, (len(T), 3))
+    offset = np.eye(4)
+    offset[:3, 3] = [5.0, 1.0, -2.0]
+    return write_tum(path, Trajectory(t_us / 1e6, offset @ T))
+
+
+def test_eval_against_sequence_gt(sim_root, tmp_path):
+    est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "est.tum")
+    out = tmp_path / "report"
+    result = runner.invoke(
+        app,
+        [
+            "eval",
+            "--est",
+            str(est),
+            "-s",
+            "m3ed/s1",
+            "--data-root",
+            str(sim_root),
+            "--out",
+            str(out),
+            "--json",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert all(k in report for k in KEYS)
+    assert report["num_pairs"] == 30
+    assert 0.008 < report["ate_trans_rmse_m"] < 0.03  # the noise, sigma 1 cm per axis
+    assert report["align"] == "se3"
+    for name in ("report.json", "report.md", "trajectory.png"):
+        assert (out / name).stat().st_size > 100
+    assert json.loads((out / "report.json").read_text()) == report
+    none = runner.invoke(
+        app,
+        [
+            "eval",
+            "--est",
+            str(est),
+            "-s",
+            "m3ed/s1",
+            "--data-root",
+            str(sim_root),
+            "--align",
+            "none",
+            "--json",
+        ],
+    )
+    assert json.loads(none.stdout)["ate_trans_rmse_m"] > 4.0  # the 5.5 m offset stays
+
+
+def test_eval_errors(sim_root, tmp_path):
+    est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "est.tum")
+    cases = [
+        (["--est", str(est)], "exactly one of"),
+        (
+            ["--est", str(est), "-s", "m3ed/s1", "--data-root", str(sim_root), "--align", "x"],
+            "--align 'x'",
+        ),
+        (["--est", str(tmp_path / "none.tum"), "--gt", str(est)], "file not found"),
+    ]
+    far = tmp_path / "far.tum"
+    far.write_text("100.0 0 0 0 0 0 0 1\n100.1 1 0 0 0 0 0 1\n100.2 1 1 0 0 0 0 1\n")
+    cases.append(
+        (
+            ["--est", str(far), "-s", "m3ed/s1", "--data-root", str(sim_root)],
+            "no stamp inside the GT range",
+        )
+    )
+    cases.append((["--est", str(far), "--gt", str(est)], "no matching timestamps"))
+    for args, message in cases:
+        result = runner.invoke(app, ["eval", *args])
+        assert result.exit_code == 2, (args, result.output)
+        assert message in result.stderr and "Traceback" not in result.output
+
+
+def _run_folder(root, name, sequence, est_path=None):
+    folder = root / name
+    folder.mkdir(parents=True)
+    (folder / "run.json").write_text(json.dumps({"sequence": sequence, "realtime_factor": 1.5}))
+    if est_path is not None:
+        (folder / "trajectory.tum").write_bytes(est_path.read_bytes())
+    return folder
+
+
+def test_eval_batch_reports_failures_and_resumes(sim_root, tmp_path):
+    runs = [
+        _run_folder(
+            tmp_path, "a", "m3ed/s1", _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "e1.tum")
+        ),
+        _run_folder(
+            tmp_path, "b", "m3ed/s2", _noisy_estimate(sim_root, "s2", 0.02, tmp_path / "e2.tum")
+        ),
+        _run_folder(tmp_path, "c", "m3ed/s2"),  # broken: no trajectory
+    ]
+    out = tmp_path / "batch"
+    result = runner.invoke(
+        app,
+        [
+            "eval-batch",
+            *sum((["--run", str(r)] for r in runs), []),
+            "--data-root",
+            str(sim_root),
+            "--out",
+            str(out),
+            "--json",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    status = [r["status"] for r in summary["results"]]
+    assert status == ["ok", "ok", "failed"]
+    assert "trajectory.tum: file not found" in summary["results"][2]["error"]
+    assert summary["summary"]["num_ok"] == 2 and summary["summary"]["num_failed"] == 1
+    mean = np.mean([r["ate_trans_rmse_m"] for r in summary["results"][:2]])
+    assert summary["summary"]["mean_ate_trans_rmse_m"] == pytest.approx(mean)
+    assert summary["results"][0]["realtime_factor"] == 1.5
+    assert (out / "summary.md").read_text().count("| ok |") == 2
+    # resume: finished runs are not evaluated again
+    stamp = (out / "000_a" / "report.json").stat().st_mtime_ns
+    again = evaluate_batch(runs, out, sim_root, workers=1, resume=True)
+    assert (out / "000_a" / "report.json").stat().st_mtime_ns == stamp
+    assert [r["status"] for r in again["results"]] == status
+
+
+def test_eval_batch_all_failed_exits_1(tmp_path):
+    run = _run_folder(tmp_path, "x", "m3ed/missing")
+    result = runner.invoke(app, ["eval-batch", "--run", str(run), "--out", str(tmp_path / "o")])
+    assert result.exit_code == 1

@@ -1,0 +1,1 @@
+"""Trajectory evaluation (ATE, RPE, drift) that agrees with evo, and its reports."""
