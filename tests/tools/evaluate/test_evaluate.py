@@ -141,7 +141,7 @@ def test_eval_batch_reports_failures_and_resumes(sim_root, tmp_path):
         app,
         [
             "eval-batch",
-            *sum((["--run", str(r)] for r in runs), []),
+            *[arg for r in runs for arg in ("--run", str(r))],
             "--data-root",
             str(sim_root),
             "--out",
