@@ -166,6 +166,12 @@ def simulate(
     right: Annotated[
         bool, typer.Option("--right", help="also the right cameras (prophesee/right, ovc/right)")
     ] = False,
+    pose_rate: Annotated[
+        float | None, typer.Option("--pose-rate", help="GT poses and depth maps, Hz (default 10)")
+    ] = None,
+    track_rate: Annotated[
+        float | None, typer.Option("--track-rate", help="GT track samples, Hz (default 100)")
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Simulate an M3ED-format sequence with ground truth (poses, depth, feature tracks)."""
@@ -181,6 +187,8 @@ def simulate(
         rig=rig,
         clean=clean,
         right_cameras=right,
+        pose_rate_hz=pose_rate,
+        track_rate_hz=track_rate,
     )
     result = run_simulation(cfg, out, progress=not json_out and sys.stderr.isatty())
     summary = result.to_dict(cfg.duration_s)

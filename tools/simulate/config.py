@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import enum
 
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 
 class _Model(BaseModel):
@@ -59,6 +59,10 @@ class EventSensorSpec(_Model):
     hot_pixel_fraction: tuple[float, float] = (0.0, 2e-4)
     max_px_per_render: float = Field(0.75, gt=0, le=2, description="adaptive render step, px")
     min_render_rate_hz: float = Field(200.0, gt=0, description="at least this many renders/s")
+    max_log_change_c: float = Field(
+        2.0, gt=0, description="halve a render step while 0.1 % of pixels change more (in C)"
+    )
+    max_render_splits: int = Field(2, ge=0, le=6, description="at most this many halvings")
 
 
 class FrameSensorSpec(_Model):
@@ -86,6 +90,26 @@ class SimulationConfig(_Model):
     clean: bool = Field(False, description="ideal sensor: no noise, mismatch, refractory, lag")
     chunk_events: int = Field(2_000_000, gt=0, description="events buffered before writing")
 
+    @model_validator(mode="after")
+    def _check_grids(self) -> SimulationConfig:
+        """Every rate must give an integer period in us; the track grid must hold every frame
+        stamp (tracks start at frames) and every GT pose stamp."""
+        periods = {}
+        for key, rate in (
+            ("frames.rate_hz", self.frames.rate_hz),
+            ("pose_rate_hz", self.pose_rate_hz),
+            ("track_rate_hz", self.track_rate_hz),
+        ):
+            period = 1e6 / rate
+            if abs(period - round(period)) > 1e-9:
+                raise ValueError(f"{key}={rate}: 1e6 / rate must be an integer number of us")
+            periods[key] = round(period)
+        track = periods["track_rate_hz"]
+        for key in ("frames.rate_hz", "pose_rate_hz"):
+            if periods[key] % track:
+                raise ValueError(f"track_rate_hz must be a multiple of {key}")
+        return self
+
 
 PRESETS = ("tiny", "demo", "m3ed")
 
@@ -102,7 +126,7 @@ def preset(name: str) -> SimulationConfig:
             rig=rig,
             supersample=1,
             num_objects=3,
-            max_tracks_per_detection=24,
+            max_tracks_per_detection=48,
             detect_every_frames=5,
         )
     if name == "demo":
@@ -135,6 +159,8 @@ def build_config(
     rig: str | None = None,
     clean: bool = False,
     right_cameras: bool = False,
+    pose_rate_hz: float | None = None,
+    track_rate_hz: float | None = None,
 ) -> SimulationConfig:
     """A preset with the CLI's overrides applied (validated: bad values raise ConfigError)."""
     from pydantic import ValidationError
@@ -152,9 +178,13 @@ def build_config(
     if rig is not None:
         data["rig"]["kind"] = rig
     data["rig"]["right_cameras"] = right_cameras
+    if pose_rate_hz is not None:
+        data["pose_rate_hz"] = pose_rate_hz
+    if track_rate_hz is not None:
+        data["track_rate_hz"] = track_rate_hz
     try:
         return SimulationConfig.model_validate(data)
     except ValidationError as err:
         first = err.errors()[0]
-        key = ".".join(str(p) for p in first["loc"])
+        key = ".".join(str(p) for p in first["loc"]) or "config"
         raise ConfigError(f"simulation setting '{key}': {first['msg']}") from None

@@ -97,9 +97,11 @@ class EventGenerator:
         self.filtered = level.copy()  # photoreceptor output (log)
         self.reference = level.copy()
         if not params.is_ideal:
-            # a real sensor starts in an arbitrary state: reference within one threshold below
-            offset = self.rng.uniform(0, 1, level.shape).astype(np.float32)
-            self.reference -= offset * params.threshold_off.ravel()
+            # A real sensor starts in an arbitrary state: any reference that fires no event on
+            # a static image, i.e. L - ref in (-C_off, C_on).
+            on, off = params.threshold_on.ravel(), params.threshold_off.ravel()
+            u = self.rng.uniform(0, 1, level.shape).astype(np.float32)
+            self.reference = (level - on + u * (on + off)).astype(np.float32)
         self.last_event_us = np.full(level.shape, -np.inf)
         self.t_us = float(t0_us)
         self._on = params.threshold_on.ravel()
@@ -131,6 +133,8 @@ class EventGenerator:
             idx = np.concatenate([idx, noise[0]])
             times = np.concatenate([times, noise[1]])
             pol = np.concatenate([pol, noise[2]])
+        keep = self._refractory(idx, times)  # signal and noise events alike
+        idx, times, pol = idx[keep], times[keep], pol[keep]
         w = self.shape[1]
         return (idx % w).astype(np.uint16), (idx // w).astype(np.uint16), times, pol
 
@@ -153,12 +157,14 @@ class EventGenerator:
         level = ref[pix] + k * np.repeat(step, n)
         span = new[pix] - old[pix]
         with np.errstate(divide="ignore", invalid="ignore"):
-            frac = np.where(span != 0, (level - old[pix]) / span, 1.0)
+            frac = (level - old[pix]) / span
+        # crossings without a brightness change (leak drift) get a random time in the interval
+        flat = ~np.isfinite(frac)
+        frac[flat] = self.rng.uniform(0, 1, int(flat.sum()))
         times = self.t_us + np.clip(frac, 0.0, 1.0) * dt_us
         pol = (np.repeat(sign, n) > 0).astype(np.int8)
         self.reference[active] = ref[active] + n * step
-        keep = self._refractory(pix, times)
-        return pix[keep], times[keep], pol[keep]
+        return pix, times, pol
 
     def _refractory(self, pix: np.ndarray, times: np.ndarray) -> np.ndarray:
         """Drop events within the refractory period of the pixel's previous emitted event.
@@ -192,11 +198,12 @@ class EventGenerator:
         parts = []
         n_pix = intensity.size
         if p.shot_hz > 0:
-            rate = p.shot_hz * (1 - 0.75 * np.clip(intensity, 0, 1))
-            n = self.rng.poisson(float(rate.sum()) * dt_us / 1e6)
+            # rate per pixel p.shot_hz * (1 - 0.75 I): draw at the peak rate, thin by the ratio
+            n = self.rng.poisson(p.shot_hz * n_pix * dt_us / 1e6)
             if n:
-                idx = self.rng.choice(n_pix, size=n, p=rate / rate.sum())
-                parts.append(idx)
+                idx = self.rng.integers(0, n_pix, n)
+                keep = self.rng.random(n) < 1 - 0.75 * np.clip(intensity[idx], 0, 1)
+                parts.append(idx[keep])
         if len(p.hot_pixels):
             n = self.rng.poisson(p.hot_rate_hz * len(p.hot_pixels) * dt_us / 1e6)
             if n:

@@ -14,7 +14,7 @@ import cv2
 import numpy as np
 from evvo.tools.simulate.scene import Scene
 
-from evvo.sequence.calib import CameraCalibration
+from evvo.sequence.calib import CameraCalibration, invert_se3
 
 BACKGROUND = 0.5
 NEAR_M = 0.05
@@ -34,6 +34,7 @@ class Hits:
     quad: np.ndarray
     a: np.ndarray
     b: np.ndarray
+    cos_incidence: np.ndarray  # (N,) |cos| of the angle between ray and surface normal
 
 
 def pixel_bearings(calib: CameraCalibration, supersample: int = 1) -> np.ndarray:
@@ -57,51 +58,132 @@ class Renderer:
         self.supersample = supersample
         self._grid = pixel_bearings(calib, supersample)
         self._center_grid = self._grid if supersample == 1 else pixel_bearings(calib, 1)
+        self._grid_norm = np.linalg.norm(self._grid, axis=-1)
+        self._center_norm = np.linalg.norm(self._center_grid, axis=-1)
+        # largest normalised radius on the sensor: points beyond it are outside the view even
+        # when a strong radial distortion folds their projection back into the image
+        self.max_radius = float(np.linalg.norm(self._center_grid[..., :2], axis=-1).max())
         quads = scene.quads
         self._origin = np.array([q.origin for q in quads], np.float64)  # (Q, 3)
         self._normal = np.array([q.normal for q in quads], np.float64)
         self._ea = np.array([q.edge_a / np.dot(q.edge_a, q.edge_a) for q in quads])
         self._eb = np.array([q.edge_b / np.dot(q.edge_b, q.edge_b) for q in quads])
-        # texels per metre along edge a, for the mip level
+        # texels per metre along the denser texture axis, for the mip level
         self._texels_per_m = np.array(
-            [q.texture.shape[1] / np.linalg.norm(q.edge_a) for q in quads]
+            [
+                max(
+                    q.texture.shape[1] / np.linalg.norm(q.edge_a),
+                    q.texture.shape[0] / np.linalg.norm(q.edge_b),
+                )
+                for q in quads
+            ]
         )
+        # edge samples of every quad (Q, 36, 3) for its screen box
+        t = np.linspace(0, 1, 9, endpoint=False)[:, None]
+        outlines = []
+        for q in quads:
+            corners = q.corners
+            nxt = np.roll(corners, -1, axis=0)
+            outlines.append(
+                np.concatenate([c + t * (n - c) for c, n in zip(corners, nxt, strict=True)])
+            )
+        self._outline = np.array(outlines) if outlines else np.zeros((0, 36, 3))
         self.focal_px = float(calib.intrinsics[0]) * supersample
+
+    # --- geometry ----------------------------------------------------------------------------
+
+    def _hit(
+        self, index: int, rays: np.ndarray, R: np.ndarray, c: np.ndarray
+    ) -> tuple[np.ndarray, ...]:
+        """Depth s (inf where missed), surface coordinates a, b and ray . normal of rays (..., 3)
+        (camera frame, z = 1) against quad ``index`` seen from the camera at (R, c)."""
+        basis = np.column_stack([self._normal[index], self._ea[index], self._eb[index]])
+        proj = rays @ (R.T @ basis).astype(np.float32)  # (..., 3): d.n, d.ea, d.eb
+        rel = c - self._origin[index]
+        with np.errstate(divide="ignore", invalid="ignore"):
+            s = np.float32(-rel @ self._normal[index]) / proj[..., 0]
+            a = np.float32(rel @ self._ea[index]) + s * proj[..., 1]
+            b = np.float32(rel @ self._eb[index]) + s * proj[..., 2]
+            valid = (s > NEAR_M) & (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
+        return np.where(valid, s, np.float32(np.inf)), a, b, proj[..., 0]
+
+    def _zbuffer(
+        self, T_world_cam: np.ndarray, rays: np.ndarray, norms: np.ndarray, scale: int | None
+    ) -> Hits:
+        """Nearest hits of a (Hs, Ws, 3) ray grid; with ``scale`` only inside each quad's
+        screen box on that grid (``None``: arbitrary rays, no boxes)."""
+        R = T_world_cam[:3, :3]
+        c = T_world_cam[:3, 3]
+        shape = rays.shape[:-1]
+        z = np.full(shape, np.inf, np.float32)
+        quad_id = np.full(shape, -1, np.int32)
+        a_out = np.zeros(shape, np.float32)
+        b_out = np.zeros(shape, np.float32)
+        cos_out = np.ones(shape, np.float32)
+        boxes = self._screen_boxes(T_world_cam, scale) if scale is not None else None
+        for index in range(len(self.scene.quads)):
+            if boxes is None:
+                region = (slice(None),) * len(shape)
+            elif boxes[index] is None:
+                continue
+            else:
+                u0, u1, v0, v1 = boxes[index]
+                region = (slice(v0, v1), slice(u0, u1))
+            s, a, b, dn = self._hit(index, rays[region], R, c)
+            closer = s < z[region]
+            z[region][closer] = s[closer]
+            quad_id[region][closer] = index
+            a_out[region][closer] = a[closer]
+            b_out[region][closer] = b[closer]
+            cos_out[region][closer] = np.abs(dn[closer]) / norms[region][closer]
+        return Hits(z.ravel(), quad_id.ravel(), a_out.ravel(), b_out.ravel(), cos_out.ravel())
+
+    def _screen_boxes(self, T_world_cam: np.ndarray, scale: int) -> list:
+        """Per quad the pixel rectangle (u0, u1, v0, v1) on the grid scaled by ``scale`` that
+        holds it, or None when it lies behind the camera. The outline is clipped at the near
+        plane, so a quad that reaches behind the camera still gets a tight box."""
+        T_cam_world = invert_se3(T_world_cam)
+        pts = self._outline @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]  # (Q, 36, 3)
+        nxt = np.roll(pts, -1, axis=1)
+        z0, z1 = pts[..., 2], nxt[..., 2]
+        crosses = (z0 > NEAR_M) != (z1 > NEAR_M)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            w = np.where(crosses, (NEAR_M * 1.01 - z0) / (z1 - z0), 0.0)
+        cut = pts + w[..., None] * (nxt - pts)
+        w_px, h_px = self.calib.resolution
+        boxes = []
+        for q in range(len(pts)):
+            front = pts[q][pts[q][:, 2] > NEAR_M]
+            ring = np.concatenate([front, cut[q][crosses[q]]])
+            if len(ring) == 0:
+                boxes.append(None)
+                continue
+            xy = ring[:, :2] / ring[:, 2:3]
+            if np.abs(xy).max() > 4 * self.max_radius:  # grazing: the pinhole bound is loose
+                boxes.append((0, w_px * scale, 0, h_px * scale))
+                continue
+            uv = self.calib.project(ring)
+            pad = 2.0
+            u0 = int(np.clip(np.floor((uv[:, 0].min() - pad) * scale), 0, w_px * scale))
+            u1 = int(np.clip(np.ceil((uv[:, 0].max() + pad + 1) * scale), 0, w_px * scale))
+            v0 = int(np.clip(np.floor((uv[:, 1].min() - pad) * scale), 0, h_px * scale))
+            v1 = int(np.clip(np.ceil((uv[:, 1].max() + pad + 1) * scale), 0, h_px * scale))
+            boxes.append((u0, u1, v0, v1) if u1 > u0 and v1 > v0 else None)
+        return boxes
 
     def intersect(self, T_world_cam: np.ndarray, rays_cam: np.ndarray) -> Hits:
         """Nearest hits of (N, 3) camera-frame rays (z = 1) from the camera at ``T_world_cam``."""
-        R = T_world_cam[:3, :3]
-        c = T_world_cam[:3, 3]
-        n_rays = len(rays_cam)
-        # World directions, then every ray against every quad at once: (N, 3) @ (3, 3Q).
-        basis = np.concatenate([self._normal, self._ea, self._eb]).T  # (3, 3Q)
-        proj = rays_cam.astype(np.float32) @ (R.T @ basis).astype(np.float32)
-        q = len(self._origin)
-        dn, da, db = proj[:, :q], proj[:, q : 2 * q], proj[:, 2 * q :]
-        rel = c[None, :] - self._origin  # (Q, 3) camera centre relative to quad origin
-        num = -np.einsum("qk,qk->q", rel, self._normal).astype(np.float32)
-        a0 = np.einsum("qk,qk->q", rel, self._ea).astype(np.float32)
-        b0 = np.einsum("qk,qk->q", rel, self._eb).astype(np.float32)
-        with np.errstate(divide="ignore", invalid="ignore"):
-            s = num / dn
-            a = a0 + s * da
-            b = b0 + s * db
-        valid = (s > NEAR_M) & (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
-        s = np.where(valid, s, np.float32(np.inf))
-        best = np.argmin(s, axis=1) if q else np.zeros(n_rays, np.int64)
-        rows = np.arange(n_rays)
-        z = s[rows, best] if q else np.full(n_rays, np.inf, np.float32)
-        hit = np.isfinite(z)
-        quad = np.where(hit, best, -1).astype(np.int32)
-        return Hits(
-            z_m=z.astype(np.float32),
-            quad=quad,
-            a=np.where(hit, a[rows, best], 0).astype(np.float32),
-            b=np.where(hit, b[rows, best], 0).astype(np.float32),
-        )
+        rays = np.asarray(rays_cam, np.float32).reshape(-1, 3)
+        return self._zbuffer(T_world_cam, rays, np.linalg.norm(rays, axis=1), None)
+
+    # --- images ------------------------------------------------------------------------------
 
     def shade(self, hits: Hits) -> np.ndarray:
-        """(N,) float32 intensity in [0, 1] of the hits (trilinear mip-mapped texture lookup)."""
+        """(N,) float32 intensity in [0, 1] of the hits (trilinear mip-mapped texture lookup).
+
+        The mip level follows the texel footprint of a pixel, z / (f cos(incidence)) times the
+        texture density, so oblique surfaces (the ground) are filtered as much as they need.
+        """
         out = np.full(len(hits.z_m), BACKGROUND, np.float32)
         order = np.argsort(hits.quad, kind="stable")
         counts = np.bincount(hits.quad + 1, minlength=len(self.scene.quads) + 1)
@@ -109,7 +191,8 @@ class Renderer:
         for index in np.flatnonzero(counts[1:]):
             sel = order[bounds[index + 1] : bounds[index + 2]]
             texture = self.scene.quads[index].texture
-            texels_per_px = self._texels_per_m[index] * hits.z_m[sel] / self.focal_px
+            cos = np.maximum(hits.cos_incidence[sel], 0.05)
+            texels_per_px = self._texels_per_m[index] * hits.z_m[sel] / (self.focal_px * cos)
             level = np.log2(np.maximum(texels_per_px, 1.0))
             level = np.minimum(level, len(texture.levels) - 1.0)
             low = np.floor(level).astype(np.int32)
@@ -124,69 +207,9 @@ class Renderer:
             out[sel] = value
         return out
 
-    def _screen_box(
-        self, index: int, T_world_cam: np.ndarray, scale: int
-    ) -> tuple[int, int, int, int] | None:
-        """Pixel rectangle (u0, u1, v0, v1) on the grid scaled by ``scale`` that holds the quad.
-
-        Samples along the quad's edges are projected with the camera's distortion; a quad that
-        crosses the camera plane gets the whole image, one entirely behind it gets None.
-        """
-        quad = self.scene.quads[index]
-        c = quad.corners
-        edge_t = np.linspace(0, 1, 9)[:, None, None]
-        pts = (c[None] + edge_t * (np.roll(c, -1, axis=0)[None] - c[None])).reshape(-1, 3)
-        T_cam_world = np.linalg.inv(T_world_cam)
-        p_cam = pts @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
-        w, h = self.calib.resolution
-        if np.all(p_cam[:, 2] <= NEAR_M):
-            return None
-        if np.any(p_cam[:, 2] <= NEAR_M):
-            return 0, w * scale, 0, h * scale
-        uv = self.calib.project(p_cam)
-        pad = 2.0
-        u0 = int(np.clip(np.floor((uv[:, 0].min() - pad) * scale), 0, w * scale))
-        u1 = int(np.clip(np.ceil((uv[:, 0].max() + pad + 1) * scale), 0, w * scale))
-        v0 = int(np.clip(np.floor((uv[:, 1].min() - pad) * scale), 0, h * scale))
-        v1 = int(np.clip(np.ceil((uv[:, 1].max() + pad + 1) * scale), 0, h * scale))
-        if u1 <= u0 or v1 <= v0:
-            return None
-        return u0, u1, v0, v1
-
-    def _raster(self, T_world_cam: np.ndarray, grid: np.ndarray, scale: int) -> Hits:
-        """Hits of a (Hs, Ws, 3) ray grid, quad by quad inside each quad's screen box."""
-        R = T_world_cam[:3, :3]
-        c = T_world_cam[:3, 3]
-        hs, ws, _ = grid.shape
-        z = np.full((hs, ws), np.inf, np.float32)
-        quad_id = np.full((hs, ws), -1, np.int32)
-        a_out = np.zeros((hs, ws), np.float32)
-        b_out = np.zeros((hs, ws), np.float32)
-        for index in range(len(self.scene.quads)):
-            box = self._screen_box(index, T_world_cam, scale)
-            if box is None:
-                continue
-            u0, u1, v0, v1 = box
-            rays = grid[v0:v1, u0:u1]
-            basis = np.column_stack([self._normal[index], self._ea[index], self._eb[index]])
-            proj = rays @ (R.T @ basis).astype(np.float32)  # (h, w, 3): dn, da, db
-            rel = c - self._origin[index]
-            num = np.float32(-rel @ self._normal[index])
-            with np.errstate(divide="ignore", invalid="ignore"):
-                s = num / proj[..., 0]
-                a = np.float32(rel @ self._ea[index]) + s * proj[..., 1]
-                b = np.float32(rel @ self._eb[index]) + s * proj[..., 2]
-                closer = (s > NEAR_M) & (a >= 0) & (a < 1) & (b >= 0) & (b < 1)
-                closer &= s < z[v0:v1, u0:u1]
-            z[v0:v1, u0:u1][closer] = s[closer]
-            quad_id[v0:v1, u0:u1][closer] = index
-            a_out[v0:v1, u0:u1][closer] = a[closer]
-            b_out[v0:v1, u0:u1][closer] = b[closer]
-        return Hits(z.ravel(), quad_id.ravel(), a_out.ravel(), b_out.ravel())
-
     def render(self, T_world_cam: np.ndarray) -> np.ndarray:
         """(H, W) float32 intensity in [0, 1]: the area average of the supersampled rays."""
-        hits = self._raster(T_world_cam, self._grid, self.supersample)
+        hits = self._zbuffer(T_world_cam, self._grid, self._grid_norm, self.supersample)
         s = self.supersample
         image = self.shade(hits).reshape(self.calib.height * s, self.calib.width * s)
         if s > 1:
@@ -195,13 +218,12 @@ class Renderer:
 
     def depth(self, T_world_cam: np.ndarray) -> np.ndarray:
         """(H, W) float32 depth along z at pixel centres, m; inf where no surface."""
-        hits = self._raster(T_world_cam, self._center_grid, 1)
+        hits = self._zbuffer(T_world_cam, self._center_grid, self._center_norm, 1)
         return hits.z_m.reshape(self.calib.height, self.calib.width)
 
     def min_depth(self, T_world_cam: np.ndarray, stride: int = 8) -> float:
         """Nearest depth over a sparse grid of pixels (for the flow bound), m."""
-        grid = self._center_grid
-        hits = self.intersect(T_world_cam, grid[::stride, ::stride].reshape(-1, 3))
+        hits = self.intersect(T_world_cam, self._center_grid[::stride, ::stride])
         finite = hits.z_m[np.isfinite(hits.z_m)]
         return float(finite.min()) if len(finite) else 1.0
 

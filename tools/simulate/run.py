@@ -17,7 +17,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 from evvo.tools.simulate.config import RigKind, SimulationConfig
-from evvo.tools.simulate.esim import EventGenerator, draw_sensor
+from evvo.tools.simulate.esim import EventGenerator, draw_sensor, log_intensity
 from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.render import Renderer
 from evvo.tools.simulate.rig import build_rig, build_right_cameras
@@ -36,6 +36,12 @@ from evvo.sequence.rectify import rectify_pair
 from evvo.sequence.writer import M3EDWriter, write_pose_gt
 
 log = logging.getLogger(__name__)
+
+
+MIN_RENDER_STEP_US = 20.0
+DEPTH_EDGE_SPREAD = 0.05  # GT corners whose 3x3 depth varies more sit on an occluding edge
+# Bump when the simulator's output changes: it is part of the demo cache key.
+SIMULATOR_VERSION = "2"
 
 
 class SimulationError(EvvoError):
@@ -91,23 +97,20 @@ class _Simulation:
             self.event_cameras.append((ev_r, Renderer(self.scene, ev_r, cfg.supersample), sensor_r))
             self.frame_cameras.append((fr_r, Renderer(self.scene, fr_r, cfg.supersample)))
         self.duration_us = round(cfg.duration_s * 1e6)
-        corner = self.event_calib.unproject(np.array([[0.0, 0.0]]))[0]
-        self._r2 = float(1.0 + corner @ corner)
+        w, h = self.event_calib.resolution
+        corners = self.event_calib.unproject(
+            np.array([[0, 0], [w - 1, 0], [0, h - 1], [w - 1, h - 1]])
+        )
+        self._r2 = float(1.0 + (corners**2).sum(axis=1).max())
 
     def pose(self, calib, t_us: float) -> np.ndarray:
         """T_world_cam of any camera of the rig at ``t_us``."""
         return self.motion.pose(t_us) @ calib.T_pl_cam
 
-    def pose_event(self, t_us: float) -> np.ndarray:
-        return self.motion.pose(t_us)
-
-    def pose_frame(self, t_us: float) -> np.ndarray:
-        return self.motion.pose(t_us) @ self.T_event_frame
-
     def flow_bound_px_per_s(self, t_us: float) -> float:
         """Upper bound of image motion, px/s: f (|v| / z_min + |omega| (1 + r^2))."""
         v, w = self.motion.speeds(t_us)
-        z_min = max(self.event_renderer.min_depth(self.pose_event(t_us)), 0.2)
+        z_min = max(self.event_renderer.min_depth(self.pose(self.event_calib, t_us)), 0.2)
         f = float(self.event_calib.intrinsics[0])
         return f * (v / z_min + w * self._r2)
 
@@ -117,27 +120,45 @@ class _Simulation:
         """Events of every event camera, rendered at the same adaptive times; returns renders."""
         cfg = self.cfg
         t = 0.0
+        first_images = [r.render(self.pose(calib, 0.0)) for calib, r, _ in self.event_cameras]
         gens = [
-            EventGenerator(
-                sensor, renderer.render(self.pose(calib, 0.0)), 0.0, self._events_seed + i
+            EventGenerator(sensor, image, 0.0, self._events_seed + i)
+            for i, ((_, _, sensor), image) in enumerate(
+                zip(self.event_cameras, first_images, strict=True)
             )
-            for i, (calib, renderer, sensor) in enumerate(self.event_cameras)
         ]
         max_dt = 1e6 / cfg.events.min_render_rate_hz
+        c_min = min(float(sensor.threshold_on.mean()) for _, _, sensor in self.event_cameras)
+        limit = cfg.events.max_log_change_c * c_min
+        previous = [log_intensity(image) for image in first_images]
         buffers: list[list[tuple[np.ndarray, ...]]] = [[] for _ in gens]
         buffered = renders = 0
+        shrink = 1.0  # remembered from the last step that had to be split
         while t < self.duration_us:
             flow = self.flow_bound_px_per_s(t)
-            dt = float(np.clip(cfg.events.max_px_per_render / max(flow, 1e-6) * 1e6, 20.0, max_dt))
-            t_next = min(t + dt, float(self.duration_us))
-            for gen, buffer, (calib, renderer, _) in zip(
-                gens, buffers, self.event_cameras, strict=True
-            ):
-                x, y, ts, p = gen.step(renderer.render(self.pose(calib, t_next)), t_next)
+            dt = cfg.events.max_px_per_render / max(flow, 1e-6) * 1e6 * shrink
+            dt = float(np.clip(dt, MIN_RENDER_STEP_US, max_dt))
+            # Render; halve the step while some pixels change by much more than C (edges).
+            for split in range(cfg.events.max_render_splits + 1):
+                t_next = min(t + dt, float(self.duration_us))
+                images = [r.render(self.pose(calib, t_next)) for calib, r, _ in self.event_cameras]
+                logs = [log_intensity(img) for img in images]
+                change = max(
+                    float(np.quantile(np.abs(new - old), 0.999))
+                    for new, old in zip(logs, previous, strict=True)
+                )
+                renders += 1
+                last = split == cfg.events.max_render_splits or dt <= 2 * MIN_RENDER_STEP_US
+                if change <= limit or last:
+                    break
+                dt /= 2
+            shrink = min(1.0, 2 * shrink) if split == 0 else max(shrink / 2**split, 1 / 16)
+            previous = logs
+            for gen, buffer, image in zip(gens, buffers, images, strict=True):
+                x, y, ts, p = gen.step(image, t_next)
                 order = np.argsort(ts, kind="stable")
                 buffer.append((x[order], y[order], np.floor(ts[order]).astype(np.int64), p[order]))
                 buffered += len(ts)
-            renders += 1
             if buffered >= cfg.chunk_events:
                 for appender, buffer in zip(appenders, buffers, strict=True):
                     _flush(appender, buffer)
@@ -152,8 +173,7 @@ class _Simulation:
     # --- frames ------------------------------------------------------------------------------
 
     def frame_times_us(self) -> np.ndarray:
-        period = 1e6 / self.cfg.frames.rate_hz
-        return np.round(np.arange(0, self.duration_us + 1, period)).astype(np.int64)
+        return time_grid_us(self.duration_us, self.cfg.frames.rate_hz)
 
     def render_frame(self, t_us: int, camera: int = 0) -> np.ndarray:
         """(H, W) uint8: renders averaged over the exposure, plus read and shot noise."""
@@ -175,17 +195,33 @@ class _Simulation:
     # --- ground truth tracks -----------------------------------------------------------------
 
     def detect(self, frame_index: int, t_us: int, image: np.ndarray) -> Detection | None:
-        """3D points of the Harris corners of one frame (through the rendered surfaces)."""
+        """3D points of the Harris corners of one frame (through the rendered surfaces).
+
+        Corners on a depth discontinuity (T-junctions of occluding edges) are dropped: their
+        image position is not the projection of one 3D point once the parallax changes.
+        """
         min_dist = max(4.0, self.frame_calib.width / 40)
         uv = detect_corners(image, self.cfg.max_tracks_per_detection, min_dist)
         if len(uv) == 0:
             return None
-        p_world, ok = backproject(self.frame_renderer, uv, self.pose_frame(t_us))
+        T = self.pose(self.frame_calib, t_us)
+        p_world, ok = backproject(self.frame_renderer, uv, T)
+        offsets = np.stack(np.meshgrid(np.arange(-1, 2), np.arange(-1, 2)), -1).reshape(-1, 2)
+        around = (uv[:, None, :] + offsets[None]).reshape(-1, 2)
+        xy = self.frame_calib.unproject(around)
+        hits = self.frame_renderer.intersect(T, np.column_stack([xy, np.ones(len(xy))]))
+        z = hits.z_m.reshape(len(uv), len(offsets))
+        quad = hits.quad.reshape(len(uv), len(offsets))
+        with np.errstate(invalid="ignore"):
+            spread = (z.max(axis=1) - z.min(axis=1)) / np.median(z, axis=1)
+        one_surface = np.all(quad == quad[:, :1], axis=1)  # a texture corner, wherever it is
+        continuous = spread < DEPTH_EDGE_SPREAD  # e.g. the convex edge between two box faces
+        ok &= np.all(np.isfinite(z), axis=1) & (one_surface | continuous)
         return Detection(int(t_us), frame_index, p_world[ok]) if ok.any() else None
 
     def write_tracks(self, path: Path, detections: list[Detection]) -> int:
         cfg = self.cfg
-        t_us = np.arange(0, self.duration_us + 1, 1e6 / cfg.track_rate_hz).astype(np.int64)
+        t_us = time_grid_us(self.duration_us, cfg.track_rate_hz)
         rect = None
         if cfg.rig.kind == RigKind.m3ed:
             rect = rectify_pair(self.event_calib, self.frame_calib)
@@ -199,6 +235,11 @@ class _Simulation:
             (self.event_renderer, self.frame_renderer),
             round(cfg.max_track_s * 1e6),
         )
+
+
+def time_grid_us(duration_us: int, rate_hz: float) -> np.ndarray:
+    """Stamps 0, P, 2P, ... <= duration with P = 1e6 / rate (an integer number of us)."""
+    return np.arange(0, duration_us + 1, round(1e6 / rate_hz), dtype=np.int64)
 
 
 def _flush(appender, buffer: list[tuple[np.ndarray, ...]]) -> None:
@@ -234,6 +275,9 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
                         detections.append(detection)
             writer.set_frame_times(frame_t)
         num_events = appenders[0].num_events
+    except BaseException:
+        tmp_path.unlink(missing_ok=True)  # never leave a half-written file behind
+        raise
     finally:
         close_bar()
     tmp_path.replace(data_path)
@@ -246,7 +290,7 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
         num_tracks=num_tracks,
         num_renders=renders,
         wall_s=time.perf_counter() - start,
-        sensor=sim.sensor.summary(),
+        sensor={calib.name: sensor.summary() for calib, _, sensor in sim.event_cameras},
     )
     (folder / f"{cfg.name}_simulation.json").write_text(
         json.dumps(
@@ -259,7 +303,7 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
 
 def _write_ground_truth(sim: _Simulation, folder: Path, data_path: Path) -> None:
     cfg = sim.cfg
-    t_gt = np.arange(0, sim.duration_us + 1, 1e6 / cfg.pose_rate_hz).astype(np.int64)
+    t_gt = time_grid_us(sim.duration_us, cfg.pose_rate_hz)
     poses = sim.motion.poses(t_gt.astype(np.float64))
     depth_maps = (sim.event_renderer.depth(T) for T in poses)  # one map in memory at a time
     with h5py.File(data_path, "r") as f:
@@ -295,7 +339,7 @@ def cached_sequence(
     import tempfile
 
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    key = hashlib.sha256(cfg.model_dump_json().encode()).hexdigest()[:12]
+    key = hashlib.sha256((SIMULATOR_VERSION + cfg.model_dump_json()).encode()).hexdigest()[:12]
     folder = root / f"{cfg.name}-{key}"
     data = folder / cfg.name / f"{cfg.name}_data.h5"
     if data.is_file():

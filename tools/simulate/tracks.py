@@ -24,7 +24,7 @@ def detect_corners(image: np.ndarray, max_corners: int, min_distance_px: float) 
     corners = cv2.goodFeaturesToTrack(
         image,
         maxCorners=max_corners,
-        qualityLevel=0.02,
+        qualityLevel=0.01,
         minDistance=min_distance_px,
         blockSize=5,
         useHarrisDetector=True,
@@ -45,7 +45,11 @@ def observe(
     T_cam_world = invert_se3(T_world_cam)
     p_cam = p_world @ T_cam_world[:3, :3].T + T_cam_world[:3, 3]
     z = p_cam[:, 2]
-    front = z > 0.05
+    with np.errstate(divide="ignore", invalid="ignore"):
+        radius = np.linalg.norm(p_cam[:, :2], axis=1) / z
+    # in front, and inside the field of view: a strong distortion can fold the projection of a
+    # point outside the view back into the image
+    front = (z > 0.05) & (radius <= renderer.max_radius * 1.001)
     uv = np.full((len(p_world), 2), np.nan)
     visible = np.zeros(len(p_world), bool)
     if front.any():

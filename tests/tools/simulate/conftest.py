@@ -9,7 +9,7 @@ from evvo.tools.simulate.run import simulate
 def tiny_clean(tmp_path_factory) -> tuple:
     """A clean (ideal sensor) tiny sequence: (config, result, data root)."""
     root = tmp_path_factory.mktemp("sim")
-    cfg = build_config("tiny", name="tiny_clean", seed=7, clean=True)
+    cfg = build_config("tiny", name="tiny_clean", seed=2, clean=True)
     return cfg, simulate(cfg, root), Path(root)
 
 

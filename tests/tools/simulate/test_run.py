@@ -40,8 +40,8 @@ def test_events_agree_with_the_model(tiny_clean):
     cfg, result, _ = tiny_clean
     sim = _Simulation(cfg)
     c = float(sim.sensor.threshold_on.mean())
-    L0 = log_intensity(sim.event_renderer.render(sim.pose_event(0.0)))
-    L1 = log_intensity(sim.event_renderer.render(sim.pose_event(float(sim.duration_us))))
+    L0 = log_intensity(sim.event_renderer.render(sim.pose(sim.event_calib, 0.0)))
+    L1 = log_intensity(sim.event_renderer.render(sim.pose(sim.event_calib, float(sim.duration_us))))
     with Sequence.open(result.data_path) as seq:
         w = seq.events().read(0, sim.duration_us + 1)
     signed = np.zeros(L0.shape)
@@ -49,6 +49,44 @@ def test_events_agree_with_the_model(tiny_clean):
     err = np.abs(signed * c - (L1 - L0))
     assert err.max() < c * 1.001
     assert np.abs(signed).max() >= 3, "the motion must produce several events per pixel"
+
+
+def test_events_between_intermediate_times(tiny_clean):
+    """Between any two times the reference level of a pixel is within one C of L at both ends,
+    so the signed event count matches the log change within 2 C."""
+    cfg, result, _ = tiny_clean
+    sim = _Simulation(cfg)
+    c = float(sim.sensor.threshold_on.mean())
+    for t_a, t_b in ((123_457, 287_653), (50_000, 350_000)):
+        L_a = log_intensity(sim.event_renderer.render(sim.pose(sim.event_calib, t_a)))
+        L_b = log_intensity(sim.event_renderer.render(sim.pose(sim.event_calib, t_b)))
+        with Sequence.open(result.data_path) as seq:
+            w = seq.events().read(t_a, t_b)
+        signed = np.zeros(L_a.shape)
+        np.add.at(signed, (w.y, w.x), np.where(w.p == 1, 1.0, -1.0))
+        err = np.abs(signed * c - (L_b - L_a)) / c
+        assert err.max() < 2.05
+        assert np.mean(err > 1) < 0.05
+
+
+def test_static_scene_fires_no_events_with_a_real_sensor():
+    """The initial reference of a non-ideal sensor (OFF != ON, mismatch) never fires by itself."""
+    from evvo.tools.simulate.config import EventSensorSpec
+    from evvo.tools.simulate.esim import EventGenerator, draw_sensor
+
+    spec = EventSensorSpec(
+        off_ratio=(1.4, 1.4),
+        leak_hz=(0, 0),
+        shot_hz=(0, 0),
+        hot_pixel_fraction=(0, 0),
+        lowpass_hz=(300, 300),
+    )
+    sensor = draw_sensor(np.random.default_rng(0), spec, (40, 50), clean=False)
+    image = np.random.default_rng(1).uniform(0.05, 0.95, (40, 50)).astype(np.float32)
+    gen = EventGenerator(sensor, image, 0.0, seed=3)
+    for k in range(1, 5):
+        x, _, _, _ = gen.step(image, k * 1000.0)
+        assert len(x) == 0
 
 
 def test_depth_and_geometry_agree_with_the_renderer(tiny_clean):
@@ -121,6 +159,40 @@ def test_gt_tracks_agree_with_projection_and_depth(tiny_clean):
             assert tr.disparity_px[j] == pytest.approx(rect.depth_to_disparity(z_rect), rel=1e-3)
             checked += 1
     assert checked > 20
+
+
+def test_disparity_agrees_with_the_gt_depth_maps(tiny_clean):
+    """Rectified GT disparity of the tracks equals f * b / Z with Z read from _depth_gt.h5."""
+    _, result, _ = tiny_clean
+    with Sequence.open(result.data_path) as seq:
+        calib = seq.calibration("prophesee/left")
+        rect = seq.rectification()
+        depth = seq.depth_gt
+        tracks = TracksGroundTruth(seq.paths.tracks_gt)
+        maps = {int(t): depth[i] for i, t in enumerate(depth.t_us)}
+    ratios = []
+    for k in range(len(tracks)):
+        tr = tracks.track(k)
+        for j in np.flatnonzero(np.isin(tr.t_us, list(maps)) & tr.visible["prophesee/left"]):
+            u, v = np.round(tr.uv["prophesee/left"][j]).astype(int)
+            z = float(maps[int(tr.t_us[j])][v, u])
+            xy = calib.unproject(tr.uv["prophesee/left"][j : j + 1])[0]
+            z_rect = (rect.event.R_rect_cam @ np.array([xy[0] * z, xy[1] * z, z]))[2]
+            ratios.append(tr.disparity_px[j] / rect.depth_to_disparity(z_rect))
+    ratios = np.array(ratios)
+    assert len(ratios) > 20
+    # the depth map is sampled at the nearest pixel centre: agreement within 1 % on surfaces
+    assert np.median(np.abs(ratios - 1)) < 0.01 and np.mean(np.abs(ratios - 1) < 0.03) > 0.9
+
+
+def test_rates_must_fit_the_microsecond_grid():
+    from evvo.errors import ConfigError
+
+    with pytest.raises(ConfigError, match="integer number of us"):
+        build_config("tiny", pose_rate_hz=30)
+    with pytest.raises(ConfigError, match="multiple of"):
+        build_config("tiny", track_rate_hz=40)
+    assert build_config("tiny", pose_rate_hz=100).pose_rate_hz == 100
 
 
 def test_same_seed_same_contents(tmp_path):
