@@ -133,12 +133,12 @@ class _Simulation:
         previous = [log_intensity(image) for image in first_images]
         buffers: list[list[tuple[np.ndarray, ...]]] = [[] for _ in gens]
         buffered = renders = 0
-        shrink = 1.0  # remembered from the last step that had to be split
+        dt_change = max_dt  # step that keeps the brightness change near the limit
         while t < self.duration_us:
             flow = self.flow_bound_px_per_s(t)
-            dt = cfg.events.max_px_per_render / max(flow, 1e-6) * 1e6 * shrink
+            dt = min(cfg.events.max_px_per_render / max(flow, 1e-6) * 1e6, dt_change)
             dt = float(np.clip(dt, MIN_RENDER_STEP_US, max_dt))
-            # Render; halve the step while some pixels change by much more than C (edges).
+            # Render; halve the step (render again) only when the change overshoots clearly.
             for split in range(cfg.events.max_render_splits + 1):
                 t_next = min(t + dt, float(self.duration_us))
                 images = [r.render(self.pose(calib, t_next)) for calib, r, _ in self.event_cameras]
@@ -149,10 +149,11 @@ class _Simulation:
                 )
                 renders += 1
                 last = split == cfg.events.max_render_splits or dt <= 2 * MIN_RENDER_STEP_US
-                if change <= limit or last:
+                if change <= 1.5 * limit or last:
                     break
                 dt /= 2
-            shrink = min(1.0, 2 * shrink) if split == 0 else max(shrink / 2**split, 1 / 16)
+            # the next step aims at the limit: the change grows about linearly with the step
+            dt_change = dt * float(np.clip(limit / max(change, 1e-9), 0.25, 2.0))
             previous = logs
             for gen, buffer, image in zip(gens, buffers, images, strict=True):
                 x, y, ts, p = gen.step(image, t_next)
