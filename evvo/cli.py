@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import math
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -212,8 +213,8 @@ def demo(
 ) -> None:
     """Build the embedded demo sequence (cached) and run what has landed on it.
 
-    The pipeline (evvo run) and evaluation have not landed yet: the demo stops after simulate +
-    info and says so; it produces no trajectory and no ATE.
+    The pipeline (evvo run) has not landed yet: the demo stops after simulate + info and says
+    so; it produces no trajectory and no ATE.
     """
     from evvo.sequence.m3ed import Sequence
     from evvo.tools.simulate.config import preset as sim_preset
@@ -235,8 +236,8 @@ def demo(
         return
     typer.echo(format_info(summary))
     typer.echo(
-        "\ndemo incomplete: the pipeline (evvo run) and evaluation (evvo eval) have not landed "
-        "yet, so there is no trajectory and no ATE table. Stages run: simulate, info."
+        "\ndemo incomplete: the pipeline (evvo run) has not landed yet, so there is no "
+        "trajectory to evaluate and no ATE table. Stages run: simulate, info."
     )
 
 
@@ -263,8 +264,10 @@ def _eval_options(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) 
         unit = DeltaUnit(rpe_unit)
     except ValueError:
         raise ConfigError(f"--rpe-unit '{rpe_unit}': choose frames, m or s") from None
-    if max_diff <= 0 or rpe_delta <= 0:
-        raise ConfigError("--max-diff and --rpe-delta must be positive")
+    if not (math.isfinite(max_diff) and max_diff >= 0):
+        raise ConfigError(f"--max-diff {max_diff}: must be a finite number >= 0 (seconds)")
+    if not (math.isfinite(rpe_delta) and rpe_delta > 0):
+        raise ConfigError(f"--rpe-delta {rpe_delta}: must be a finite number > 0")
     return {"align_mode": mode, "max_diff_s": max_diff, "rpe_delta": rpe_delta, "rpe_unit": unit}
 
 
@@ -287,13 +290,13 @@ def eval_(
     json_out: JsonOpt = False,
 ) -> None:
     """ATE / RPE of a trajectory against ground truth, as evo computes them."""
-    from evvo.tools.evaluate.evaluate import evaluate_files
-    from evvo.tools.evaluate.report import format_table, write_report
+    from evvo.tools.evaluate.evaluate import evaluate_files, write_outputs
+    from evvo.tools.evaluate.report import format_table
 
     options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
     evaluation = evaluate_files(est, gt, sequence, data_root, **options)
     if out is not None:
-        result = write_report(evaluation, out, title=sequence or est.stem)
+        result = write_outputs(evaluation, out, title=sequence or est.stem)
     else:
         result = evaluation.to_dict()
     if json_out:
@@ -308,10 +311,23 @@ def eval_(
 @handle_errors
 def eval_batch(
     runs: Annotated[
-        list[Path],
+        list[Path] | None,
         typer.Option("--run", help="run folder with trajectory.tum and run.json (repeatable)"),
-    ],
-    out: Annotated[Path, typer.Option("--out", help="summary.json, summary.md, per-run reports")],
+    ] = None,
+    sequences: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--sequence", "-s", help="run the pipeline on SEQ, then evaluate (repeatable)"
+        ),
+    ] = None,
+    config_file: ConfigOpt = None,
+    backend: Annotated[str, typer.Option("--backend", help="local (process pool) | ray")] = "local",
+    address: Annotated[
+        str | None, typer.Option("--address", help="Ray cluster address (with --backend ray)")
+    ] = None,
+    out: Annotated[
+        Path, typer.Option("--out", help="summary.json, summary.md and per-run reports")
+    ] = Path("eval-batch"),
     data_root: DataRootOpt = None,
     workers: Annotated[int, typer.Option("--workers", help="parallel processes")] = 2,
     resume: Annotated[bool, typer.Option("--resume", help="skip runs evaluated before")] = False,
@@ -321,13 +337,33 @@ def eval_batch(
     rpe_unit: RpeUnitOpt = "s",
     json_out: JsonOpt = False,
 ) -> None:
-    """Evaluate several run folders in parallel processes and summarise them.
+    """Evaluate several runs in parallel processes and summarise them.
 
-    A run folder holds trajectory.tum and run.json (with the key "sequence"); a failing run is
-    reported and the others go on. Exit code 0 when at least one run succeeded.
+    --run DIR takes a run folder (trajectory.tum and run.json with the key "sequence"). A failing
+    run is reported with its error and the others go on; exit code 0 when at least one
+    succeeded. --sequence (run the pipeline first) needs evvo run, which has not landed yet.
     """
+    from evvo.config import load_config
+    from evvo.errors import ConfigError
     from evvo.tools.evaluate.evaluate import evaluate_batch, format_summary
 
+    if config_file is not None:
+        load_config(config_file)  # validated now, so a bad file fails before any work
+    if sequences:
+        raise ConfigError(
+            "--sequence needs the pipeline (evvo run), which has not landed yet; evaluate "
+            "existing run folders with --run DIR"
+        )
+    if backend != "local":
+        if backend == "ray":
+            raise ConfigError("--backend ray is not available yet; use --backend local")
+        raise ConfigError(f"--backend '{backend}': choose local or ray")
+    if address is not None:
+        raise ConfigError("--address is only used with --backend ray")
+    if not runs:
+        raise ConfigError("give at least one --run DIR")
+    if workers < 1:
+        raise ConfigError(f"--workers {workers}: must be at least 1")
     options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
     summary = evaluate_batch(runs, out, data_root, workers, resume, options)
     if json_out:

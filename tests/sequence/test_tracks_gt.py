@@ -1,11 +1,11 @@
 import h5py
 import numpy as np
 import pytest
-from evvo.tools.simulate.config import build_config
-from evvo.tools.simulate.run import simulate
 
 from evvo.errors import SequenceError
 from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.run import simulate
 
 
 @pytest.fixture(scope="module")

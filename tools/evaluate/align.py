@@ -6,9 +6,9 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
-from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError
 
 from evvo.sequence.calib import invert_se3
+from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError
 
 
 class AlignMode(str, enum.Enum):

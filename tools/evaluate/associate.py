@@ -2,13 +2,14 @@
 
 evo (``evo.core.sync.associate_trajectories``) starts from the trajectory with fewer poses and,
 for each of its stamps, takes the nearest stamp of the other within ``max_diff``; a pose of the
-longer trajectory may be matched twice. Ties go to the later stamp of the longer trajectory only
-when it is strictly closer, otherwise to the earlier one.
+longer trajectory may be matched twice. Of the two neighbouring stamps, the later one is taken
+only when it is strictly closer; on a tie the earlier one wins.
 """
 
 from __future__ import annotations
 
 import numpy as np
+
 from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError
 
 

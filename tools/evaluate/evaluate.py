@@ -2,19 +2,20 @@
 
 from __future__ import annotations
 
+import hashlib
 import json
 import logging
 from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
+
+from evvo.errors import EvvoError
+from evvo.sequence.m3ed import Sequence
 from evvo.tools.evaluate.align import AlignMode
 from evvo.tools.evaluate.metrics import DeltaUnit, Evaluation, evaluate
 from evvo.tools.evaluate.report import write_report
 from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError, read_tum
-
-from evvo.errors import EvvoError
-from evvo.sequence.m3ed import Sequence
 
 log = logging.getLogger(__name__)
 
@@ -53,20 +54,34 @@ def evaluate_files(
     """Evaluate a TUM estimate against a TUM reference or a sequence's GT."""
     if (gt_path is None) == (sequence is None):
         raise TrajectoryError("give exactly one of --gt FILE.tum and --sequence SEQ")
-    est = read_tum(est_path, name="estimate")
+    est = read_tum(est_path, name=str(est_path))
     if gt_path is not None:
-        ref = read_tum(gt_path, name="ground truth")
+        ref = read_tum(gt_path, name=str(gt_path))
     else:
         ref = reference_from_sequence(sequence, data_root, est)
     return evaluate(ref, est, align_mode, max_diff_s, rpe_delta, rpe_unit)
 
 
+def write_outputs(
+    evaluation: Evaluation, out_dir: Path, title: str, extra: dict | None = None
+) -> dict:
+    """:func:`write_report`, with unwritable output folders as one-line errors."""
+    try:
+        return write_report(evaluation, out_dir, title, extra)
+    except OSError as err:
+        raise TrajectoryError(
+            f"{out_dir}: cannot write the report ({err.strerror or err})"
+        ) from None
+
+
 def evaluate_run(run_dir: Path, out_dir: Path, data_root: Path | None, options: dict) -> dict:
     """Evaluate one run folder (``trajectory.tum`` + ``run.json`` naming its sequence).
 
-    Never raises for bad input: a failure is returned as ``status: failed`` with a one-line error.
+    Never raises for bad input: a failure is returned as ``status: failed`` with a one-line
+    error. A success is also saved as ``out_dir/entry.json`` (with what it depends on), so that
+    ``--resume`` can skip it.
     """
-    run_dir = Path(run_dir)
+    run_dir = Path(run_dir).resolve()
     entry = {
         "run": str(run_dir),
         "sequence": None,
@@ -80,22 +95,52 @@ def evaluate_run(run_dir: Path, out_dir: Path, data_root: Path | None, options: 
         info = _read_run_info(run_dir)
         entry["sequence"] = info["sequence"]
         entry["realtime_factor"] = info.get("realtime_factor")
-        root = Path(info["data_root"]) if info.get("data_root") else data_root
+        root = (run_dir / info["data_root"]).resolve() if info.get("data_root") else data_root
+        sequence = info["sequence"]
+        if not sequence.startswith("m3ed/") and not Path(sequence).is_absolute():
+            sequence = str((run_dir / sequence).resolve())  # a path relative to the run folder
         evaluation = evaluate_files(
-            run_dir / RUN_TRAJECTORY, sequence=info["sequence"], data_root=root, **options
+            run_dir / RUN_TRAJECTORY, sequence=sequence, data_root=root, **options
         )
-        report = write_report(evaluation, out_dir, title=str(info["sequence"]))
+        report = write_outputs(evaluation, out_dir, title=str(info["sequence"]))
         entry.update(
             status="ok",
             ate_trans_rmse_m=report["ate_trans_rmse_m"],
             path_length_m=report["path_length_m"],
             report=str(out_dir / "report.json"),
         )
+        (out_dir / "entry.json").write_text(
+            json.dumps({"entry": entry, "key": _resume_key(run_dir, options)})
+        )
     except EvvoError as err:
         entry["error"] = str(err).splitlines()[0]
     except Exception as err:
         entry["error"] = f"internal error: {type(err).__name__}: {err}".splitlines()[0]
     return entry
+
+
+def _resume_key(run_dir: Path, options: dict) -> dict:
+    """What a saved result depends on: the run, its files' times and the evaluation options."""
+    stamps = {
+        name: (run_dir / name).stat().st_mtime_ns
+        for name in (RUN_TRAJECTORY, RUN_INFO)
+        if (run_dir / name).exists()
+    }
+    return {
+        "run": str(run_dir),
+        "files": stamps,
+        "options": {k: str(v) for k, v in options.items()},
+    }
+
+
+def _saved_entry(run_dir: Path, run_out: Path, options: dict) -> dict | None:
+    try:
+        saved = json.loads((run_out / "entry.json").read_text())
+        if saved["key"] == json.loads(json.dumps(_resume_key(run_dir, options))):
+            return saved["entry"]
+    except (OSError, ValueError, KeyError, TypeError):
+        pass  # missing or corrupt: evaluate again
+    return None
 
 
 def _read_run_info(run_dir: Path) -> dict:
@@ -108,9 +153,23 @@ def _read_run_info(run_dir: Path) -> dict:
         raise TrajectoryError(f"{path}: not found (a run folder holds run.json)") from None
     except (json.JSONDecodeError, UnicodeDecodeError):
         raise TrajectoryError(f"{path}: not valid JSON") from None
-    if not isinstance(info, dict) or not isinstance(info.get("sequence"), str):
+    if not isinstance(info, dict) or "sequence" not in info:
         raise TrajectoryError(f"{path}: missing key 'sequence'")
+    if not isinstance(info["sequence"], str):
+        raise TrajectoryError(f"{path}: 'sequence' must be a string")
+    rtf = info.get("realtime_factor")
+    if rtf is not None and (isinstance(rtf, bool) or not isinstance(rtf, int | float)):
+        raise TrajectoryError(f"{path}: 'realtime_factor' must be a number")
+    if info.get("data_root") is not None and not isinstance(info["data_root"], str):
+        raise TrajectoryError(f"{path}: 'data_root' must be a string")
     return info
+
+
+def _output_name(run_dir: Path) -> str:
+    """A folder name unique to the resolved run path (two runs named ``a`` do not collide)."""
+    resolved = Path(run_dir).resolve()
+    digest = hashlib.sha1(str(resolved).encode()).hexdigest()[:8]
+    return f"{resolved.name or 'run'}-{digest}"
 
 
 def evaluate_batch(
@@ -121,32 +180,47 @@ def evaluate_batch(
     resume: bool = False,
     options: dict | None = None,
 ) -> dict:
-    """Evaluate run folders in parallel processes; writes summary.json and summary.md."""
+    """Evaluate run folders in parallel processes; writes summary.json and summary.md.
+
+    A run that fails, or whose worker process dies, is reported as failed and the others go on.
+    """
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise TrajectoryError(
+            f"{out_dir}: cannot create the output folder ({err.strerror})"
+        ) from None
     options = options or {}
-    targets = {}
-    for k, run_dir in enumerate(run_dirs):
-        name = f"{k:03d}_{Path(run_dir).name}"
-        targets[name] = (Path(run_dir), out_dir / name)
+    targets = {str(Path(r).resolve()): (Path(r), out_dir / _output_name(r)) for r in run_dirs}
     results: dict[str, dict] = {}
     todo = []
-    for name, (_, run_out) in targets.items():
-        previous = run_out / "entry.json"
-        if resume and previous.is_file():
-            results[name] = json.loads(previous.read_text())
+    for key, (_, run_out) in targets.items():
+        saved = _saved_entry(Path(key), run_out, options) if resume else None
+        if saved is not None:
+            results[key] = saved
         else:
-            todo.append(name)
+            run_out.mkdir(parents=True, exist_ok=True)
+            todo.append(key)
     if todo:
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo)))) as pool:
             futures = {
-                name: pool.submit(evaluate_run, *targets[name], data_root, options) for name in todo
+                key: pool.submit(evaluate_run, *targets[key], data_root, options) for key in todo
             }
-            for name, future in futures.items():
-                results[name] = future.result()
-                if results[name]["status"] == "ok":
-                    (targets[name][1] / "entry.json").write_text(json.dumps(results[name]))
-    ordered = [results[name] for name in targets]
+            for key, future in futures.items():
+                try:
+                    results[key] = future.result()
+                except Exception as err:
+                    results[key] = {
+                        "run": key,
+                        "sequence": None,
+                        "status": "failed",
+                        "error": f"worker failed: {type(err).__name__}: {err}",
+                        "ate_trans_rmse_m": None,
+                        "path_length_m": None,
+                        "realtime_factor": None,
+                    }
+    ordered = [results[key] for key in targets]
     ok = [r for r in ordered if r["status"] == "ok"]
     summary = {
         "results": ordered,

@@ -2,8 +2,9 @@
 
 - ATE (evo_ape): per matched pose ``E = inv(T_ref) @ T_est_aligned``; translation error
   ``|E_t|`` m, rotation error the angle of ``E_R`` in degrees.
-- RPE (evo_rpe): pairs (i, j) from the reference's poses by frames, metres of path (evo's
-  consecutive, non-overlapping pairs) or seconds; ``E = inv(inv(Q_i) Q_j) @ inv(P_i) P_j``.
+- RPE (evo_rpe): pairs (i, j) picked on the estimate (evo's default) by frames, metres of path
+  (evo's consecutive, non-overlapping pairs) or seconds (not in evo: the same rule on time);
+  ``E = inv(inv(Q_i) Q_j) @ inv(P_i) P_j`` with Q the reference, P the aligned estimate.
 - Drift: end-point position error after aligning the first poses, in % of the GT path length.
 """
 
@@ -13,12 +14,12 @@ import enum
 from dataclasses import dataclass
 
 import numpy as np
-from evvo.tools.evaluate.align import AlignMode, align
-from evvo.tools.evaluate.associate import associate
-from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError
 from scipy.spatial.transform import Rotation
 
 from evvo.sequence.calib import invert_se3
+from evvo.tools.evaluate.align import AlignMode, align
+from evvo.tools.evaluate.associate import associate
+from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError
 
 
 class DeltaUnit(str, enum.Enum):
@@ -60,19 +61,18 @@ def ate_errors(ref: Trajectory, est: Trajectory) -> tuple[np.ndarray, np.ndarray
     return np.linalg.norm(E[:, :3, 3], axis=1), rotation_angles_deg(E[:, :3, :3])
 
 
-def rpe_pairs(ref: Trajectory, delta: float, unit: DeltaUnit) -> np.ndarray:
-    """(P, 2) index pairs (i, j), consecutive and non-overlapping, as evo's default."""
-    n = len(ref)
+def rpe_pairs(traj: Trajectory, delta: float, unit: DeltaUnit) -> np.ndarray:
+    """(P, 2) index pairs (i, j) on ``traj``, consecutive and non-overlapping, as evo's default."""
+    n = len(traj)
     if unit == DeltaUnit.frames:
-        step = int(delta)
-        if step < 1:
-            raise TrajectoryError(f"RPE delta must be >= 1 frame, got {delta}")
-        ids = np.arange(0, n, step)
+        if delta != int(delta) or delta < 1:
+            raise TrajectoryError(f"RPE delta in frames must be an integer >= 1, got {delta}")
+        ids = np.arange(0, n, int(delta))
     else:
         if unit == DeltaUnit.m:
-            steps = np.linalg.norm(np.diff(ref.positions, axis=0), axis=1)
+            steps = np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)
         else:
-            steps = np.diff(ref.t_s)
+            steps = np.diff(traj.t_s)
         ids = [0]
         acc = 0.0
         for i, step_len in enumerate(steps, start=1):
@@ -87,7 +87,7 @@ def rpe_pairs(ref: Trajectory, delta: float, unit: DeltaUnit) -> np.ndarray:
 def rpe_errors(
     ref: Trajectory, est: Trajectory, delta: float, unit: DeltaUnit
 ) -> tuple[np.ndarray, np.ndarray]:
-    pairs = rpe_pairs(ref, delta, unit)
+    pairs = rpe_pairs(est, delta, unit)
     if len(pairs) == 0:
         return np.zeros(0), np.zeros(0)
     i, j = pairs[:, 0], pairs[:, 1]
@@ -118,8 +118,11 @@ class Evaluation:
     ate_trans_errors: np.ndarray
     ate_rot_errors: np.ndarray
 
+    rpe_num_pairs: int = 0
+
     def to_dict(self) -> dict:
-        out = {
+        rpe = self.rpe_trans is not None and self.rpe_rot is not None
+        return {
             "num_pairs": self.num_pairs,
             "align": self.align.value,
             "max_diff_s": self.max_diff_s,
@@ -136,25 +139,14 @@ class Evaluation:
             "ate_rot_max_deg": self.ate_rot.max,
             "rpe_delta": self.rpe_delta,
             "rpe_unit": self.rpe_unit.value,
-            "rpe_num_pairs": 0,
-            "rpe_trans_rmse_m": None,
-            "rpe_trans_mean_m": None,
-            "rpe_rot_rmse_deg": None,
-            "rpe_rot_mean_deg": None,
+            "rpe_num_pairs": self.rpe_num_pairs,
+            "rpe_trans_rmse_m": self.rpe_trans.rmse if rpe else None,
+            "rpe_trans_mean_m": self.rpe_trans.mean if rpe else None,
+            "rpe_rot_rmse_deg": self.rpe_rot.rmse if rpe else None,
+            "rpe_rot_mean_deg": self.rpe_rot.mean if rpe else None,
             "drift_pct": self.drift_pct,
             "sim3_scale": self.scale,
         }
-        if self.rpe_trans is not None and self.rpe_rot is not None:
-            out.update(
-                rpe_num_pairs=self.rpe_num_pairs,
-                rpe_trans_rmse_m=self.rpe_trans.rmse,
-                rpe_trans_mean_m=self.rpe_trans.mean,
-                rpe_rot_rmse_deg=self.rpe_rot.rmse,
-                rpe_rot_mean_deg=self.rpe_rot.mean,
-            )
-        return out
-
-    rpe_num_pairs: int = 0
 
 
 def evaluate(

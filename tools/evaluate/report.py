@@ -5,7 +5,6 @@ from __future__ import annotations
 import json
 from pathlib import Path
 
-import numpy as np
 from evvo.tools.evaluate.metrics import Evaluation
 
 PLOT_NAME = "trajectory.png"
@@ -90,7 +89,7 @@ def plot_trajectories(evaluation: Evaluation, path: Path, title: str) -> Path:
     axes.legend(ncol=3, fontsize="small")
     err = fig.add_subplot(grid[2, 1], sharex=axes)
     err.plot(t, evaluation.ate_trans_errors, "C3-")
-    rmse = float(np.sqrt(np.mean(evaluation.ate_trans_errors**2)))
+    rmse = evaluation.ate_trans.rmse
     err.axhline(rmse, color="C3", ls=":", label=f"RMSE {rmse:.4f} m")
     err.set_xlabel("time [s]")
     err.set_ylabel("ATE [m]")

@@ -76,7 +76,7 @@ def read_tum(path: Path | str, name: str | None = None) -> Trajectory:
     """
     path = Path(path)
     try:
-        text = path.read_text()
+        text = path.read_text(encoding="utf-8-sig")
     except FileNotFoundError:
         raise TrajectoryError(f"{path}: file not found") from None
     except (OSError, UnicodeDecodeError) as err:

@@ -12,6 +12,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
+
 from evvo.tools.simulate.config import EventSensorSpec
 
 LOG_EPS = 1e-3

@@ -9,8 +9,9 @@ from __future__ import annotations
 from dataclasses import dataclass
 
 import numpy as np
-from evvo.tools.simulate.config import MotionSpec
 from scipy.spatial.transform import Rotation
+
+from evvo.tools.simulate.config import MotionSpec
 
 _HARMONICS = 3
 

@@ -12,9 +12,9 @@ from dataclasses import dataclass
 
 import cv2
 import numpy as np
-from evvo.tools.simulate.scene import Scene
 
 from evvo.sequence.calib import CameraCalibration, invert_se3
+from evvo.tools.simulate.scene import Scene
 
 BACKGROUND = 0.5
 NEAR_M = 0.05

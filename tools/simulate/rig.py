@@ -5,10 +5,10 @@ from __future__ import annotations
 import dataclasses
 
 import numpy as np
-from evvo.tools.simulate.config import CameraSpec, RigKind, RigSpec
 from scipy.spatial.transform import Rotation
 
 from evvo.sequence.calib import CameraCalibration
+from evvo.tools.simulate.config import CameraSpec, RigKind, RigSpec
 
 
 def _camera(name: str, spec: CameraSpec, T_pl_cam: np.ndarray) -> CameraCalibration:

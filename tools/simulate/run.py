@@ -16,6 +16,11 @@ from pathlib import Path
 
 import h5py
 import numpy as np
+
+from evvo.errors import EvvoError
+from evvo.sequence.events import EventStream
+from evvo.sequence.rectify import rectify_pair
+from evvo.sequence.writer import M3EDWriter, write_pose_gt
 from evvo.tools.simulate.config import RigKind, SimulationConfig
 from evvo.tools.simulate.esim import EventGenerator, draw_sensor, log_intensity
 from evvo.tools.simulate.motion import SinusoidMotion
@@ -29,11 +34,6 @@ from evvo.tools.simulate.tracks import (
     detect_corners,
     sample_tracks,
 )
-
-from evvo.errors import EvvoError
-from evvo.sequence.events import EventStream
-from evvo.sequence.rectify import rectify_pair
-from evvo.sequence.writer import M3EDWriter, write_pose_gt
 
 log = logging.getLogger(__name__)
 

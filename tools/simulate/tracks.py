@@ -10,10 +10,10 @@ from pathlib import Path
 import cv2
 import h5py
 import numpy as np
-from evvo.tools.simulate.render import Renderer
 
 from evvo.sequence.calib import invert_se3
 from evvo.sequence.rectify import StereoRectification
+from evvo.tools.simulate.render import Renderer
 
 TRACKS_VERSION = "evvo-tracks-1.0"
 _VISIBLE_TOL = 1e-3

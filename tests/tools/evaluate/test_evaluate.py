@@ -1,13 +1,15 @@
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
-from evvo.tools.evaluate.evaluate import evaluate_batch
-from evvo.tools.evaluate.trajectory import Trajectory, write_tum
 from typer.testing import CliRunner
 
 from evvo.cli import app
 from evvo.sequence.m3ed import Sequence
+from evvo.tools.evaluate.align import AlignMode
+from evvo.tools.evaluate.evaluate import evaluate_batch
+from evvo.tools.evaluate.trajectory import Trajectory, write_tum
 
 runner = CliRunner()
 KEYS = (
@@ -160,9 +162,23 @@ def test_eval_batch_reports_failures_and_resumes(sim_root, tmp_path):
     assert summary["results"][0]["realtime_factor"] == 1.5
     assert (out / "summary.md").read_text().count("| ok |") == 2
     # resume: finished runs are not evaluated again
-    stamp = (out / "000_a" / "report.json").stat().st_mtime_ns
-    again = evaluate_batch(runs, out, sim_root, workers=1, resume=True)
-    assert (out / "000_a" / "report.json").stat().st_mtime_ns == stamp
+    report_a = Path(summary["results"][0]["report"])
+    stamp = report_a.stat().st_mtime_ns
+    again_cli = runner.invoke(
+        app,
+        [
+            "eval-batch",
+            *[a for r in runs for a in ("--run", str(r))],
+            "--data-root",
+            str(sim_root),
+            "--out",
+            str(out),
+            "--resume",
+            "--json",
+        ],
+    )
+    again = json.loads(again_cli.stdout)
+    assert report_a.stat().st_mtime_ns == stamp
     assert [r["status"] for r in again["results"]] == status
 
 
@@ -170,3 +186,109 @@ def test_eval_batch_all_failed_exits_1(tmp_path):
     run = _run_folder(tmp_path, "x", "m3ed/missing")
     result = runner.invoke(app, ["eval-batch", "--run", str(run), "--out", str(tmp_path / "o")])
     assert result.exit_code == 1
+
+
+def test_resume_follows_the_run_not_its_position(sim_root, tmp_path):
+    est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "e.tum")
+    good = _run_folder(tmp_path / "x", "a", "m3ed/s1", est)
+    bad = _run_folder(tmp_path / "y", "a", "m3ed/nope", est)  # same folder name, no such sequence
+    out = tmp_path / "batch"
+    first = evaluate_batch([good, bad], out, sim_root, workers=1)
+    assert [r["status"] for r in first["results"]] == ["ok", "failed"]
+    swapped = evaluate_batch([bad, good], out, sim_root, workers=1, resume=True)
+    assert [r["status"] for r in swapped["results"]] == ["failed", "ok"]
+    assert swapped["results"][1]["run"] == str(good.resolve())
+    # other options: the saved result does not apply
+    other = evaluate_batch(
+        [good], out, sim_root, workers=1, resume=True, options={"align_mode": AlignMode.none}
+    )
+    assert other["results"][0]["ate_trans_rmse_m"] > 4.0
+
+
+def test_a_dying_worker_fails_only_its_run(sim_root, tmp_path, monkeypatch):
+    import os
+
+    import evvo.tools.evaluate.evaluate as ev
+
+    real = ev.evaluate_run
+
+    def crash_on_b(run_dir, *args):
+        if Path(run_dir).name == "b":
+            os._exit(3)
+        return real(run_dir, *args)
+
+    monkeypatch.setattr(ev, "evaluate_run", crash_on_b)
+    est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "e.tum")
+    runs = [_run_folder(tmp_path, "a", "m3ed/s1", est), _run_folder(tmp_path, "b", "m3ed/s1", est)]
+    summary = ev.evaluate_batch(runs, tmp_path / "out", sim_root, workers=2)
+    statuses = {Path(r["run"]).name: r["status"] for r in summary["results"]}
+    assert statuses["b"] == "failed"
+    assert (tmp_path / "out" / "summary.json").exists()
+
+
+def test_relative_paths_in_run_json_resolve_against_the_run_folder(sim_root, tmp_path):
+    import shutil
+
+    est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "e.tum")
+    data = tmp_path / "data"
+    shutil.copytree(sim_root / "s1", data / "s1")
+    run = tmp_path / "runs" / "r"
+    run.mkdir(parents=True)
+    (run / "trajectory.tum").write_bytes(est.read_bytes())
+    (run / "run.json").write_text(json.dumps({"sequence": "m3ed/s1", "data_root": "../../data"}))
+    summary = evaluate_batch([run], tmp_path / "out", None, workers=1)
+    assert summary["results"][0]["status"] == "ok", summary["results"][0]["error"]
+
+
+def test_eval_batch_option_errors(tmp_path):
+    cases = [
+        (["--sequence", "m3ed/x"], "needs the pipeline"),
+        (["--run", str(tmp_path), "--backend", "ray"], "--backend ray is not available"),
+        (["--run", str(tmp_path), "--backend", "spark"], "choose local or ray"),
+        ([], "at least one --run"),
+        (["--run", str(tmp_path), "--max-diff", "nan"], "--max-diff nan"),
+    ]
+    for args, message in cases:
+        result = runner.invoke(app, ["eval-batch", *args, "--out", str(tmp_path / "o")])
+        assert result.exit_code == 2, (args, result.output)
+        assert message in result.stderr
+
+
+def test_max_diff_zero_and_rpe_in_seconds(sim_root, tmp_path):
+    est = _noisy_estimate(sim_root, "s1", 0.0, tmp_path / "e.tum")
+    result = runner.invoke(
+        app,
+        [
+            "eval",
+            "--est",
+            str(est),
+            "--gt",
+            str(est),
+            "--max-diff",
+            "0",
+            "--rpe-delta",
+            "0.1",
+            "--rpe-unit",
+            "s",
+            "--json",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["ate_trans_rmse_m"] == pytest.approx(0.0, abs=1e-6)
+    assert report["rpe_num_pairs"] == 2  # 0.29 s of poses at 100 Hz, pairs 0.1 s apart
+    bad = runner.invoke(
+        app,
+        ["eval", "--est", str(est), "--gt", str(est), "--rpe-unit", "frames", "--rpe-delta", "1.5"],
+    )
+    assert bad.exit_code == 2 and "integer" in bad.stderr
+
+
+def test_unwritable_output(sim_root, tmp_path):
+    est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "e.tum")
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    result = runner.invoke(
+        app, ["eval", "--est", str(est), "--gt", str(est), "--out", str(blocker)]
+    )
+    assert result.exit_code == 2 and "cannot write the report" in result.stderr

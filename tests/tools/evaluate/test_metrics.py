@@ -5,10 +5,11 @@ from pathlib import Path
 
 import numpy as np
 import pytest
+from scipy.spatial.transform import Rotation
+
 from evvo.tools.evaluate.align import AlignMode
 from evvo.tools.evaluate.metrics import DeltaUnit, evaluate
 from evvo.tools.evaluate.trajectory import Trajectory, read_tum, write_tum
-from scipy.spatial.transform import Rotation
 
 evo_metrics = pytest.importorskip("evo.core.metrics")
 from evo.core import sync  # noqa: E402
@@ -123,7 +124,7 @@ def test_random_trajectories_agree_with_evo(seed, mode):
             evo_unit,
             rel_delta_tol=0.1,
             all_pairs=False,
-            pairs_from_reference=True,
+            pairs_from_reference=False,
         )
         rpe.process_data((r, e))
         mine = evaluate(ref, est, mode, max_diff_s=0.01, rpe_delta=delta, rpe_unit=unit)

@@ -1,4 +1,5 @@
 import pytest
+
 from evvo.tools.evaluate.trajectory import TrajectoryError, read_tum
 
 GOOD = "# comment\n0.0 0 0 0 0 0 0 1\n0.1 1 0 0 0 0 0 1\n"

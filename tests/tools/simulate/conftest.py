@@ -1,6 +1,7 @@
 from pathlib import Path
 
 import pytest
+
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import simulate
 

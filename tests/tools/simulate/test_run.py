@@ -3,15 +3,15 @@ import json
 import h5py
 import numpy as np
 import pytest
-from evvo.tools.simulate.config import build_config
-from evvo.tools.simulate.esim import log_intensity
-from evvo.tools.simulate.run import _Simulation, cached_sequence
 from typer.testing import CliRunner
 
 from evvo.cli import app
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.rectify import rectify_pair
 from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.esim import log_intensity
+from evvo.tools.simulate.run import _Simulation, cached_sequence
 
 
 def test_simulated_file_passes_the_reader(tiny_noisy):

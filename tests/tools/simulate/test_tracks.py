@@ -1,11 +1,11 @@
 import dataclasses
 
 import numpy as np
+
+from evvo.sequence.calib import CameraCalibration
 from evvo.tools.simulate.render import Renderer
 from evvo.tools.simulate.scene import Scene
 from evvo.tools.simulate.tracks import observe
-
-from evvo.sequence.calib import CameraCalibration
 
 
 def test_points_outside_the_view_are_not_folded_back_by_distortion():
