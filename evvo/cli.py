@@ -374,6 +374,37 @@ def eval_batch(
         raise typer.Exit(1)
 
 
+@app.command(name="eval-tracks")
+@handle_errors
+def eval_tracks(
+    sequence: SequenceOpt,
+    tracks: Annotated[str, typer.Option("--tracks", help="hybrid | klt | events")] = "klt",
+    data_root: DataRootOpt = None,
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Feature-tracking metrics of the paper (feature age, inlier ratio, expected FA) against
+    the simulator's GT tracks. Today only --tracks klt; hybrid and events need the learned
+    tracker."""
+    from evvo.config import load_config
+    from evvo.errors import ConfigError
+    from evvo.tools.evaluate.tracking import evaluate_tracks
+
+    if tracks not in ("hybrid", "klt", "events"):
+        raise ConfigError(f"--tracks '{tracks}': choose hybrid, klt or events")
+    cfg = load_config(config_file, overrides or [])
+    result = evaluate_tracks(sequence, data_root, tracks, cfg.tracker)
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(
+        f"{result['num_tracks']} GT tracks, {tracks} on {result['camera']}: expected feature age "
+        f"{result['expected_feature_age']:.3f}, feature age {result['feature_age']:.3f}, "
+        f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px)"
+    )
+
+
 @app.command()
 @handle_errors
 def config(

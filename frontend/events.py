@@ -1,0 +1,90 @@
+"""SBT-Max event patches around features, for all features at once.
+
+SBT-Max (the paper's event representation): ``num_bins`` temporal bins x 2 polarities, channel
+``2 * bin + polarity``; each pixel holds the normalised time ``(t - t0) / window`` in (0, 1] of
+the most recent event of that polarity in that bin, 0 where there is none. Only events near the
+features are touched: events are sorted by column once, each feature takes its column strip by
+binary search, and one scatter-max fills every patch.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+from evvo.errors import TrackingError
+
+
+def sbt_max_patches(
+    x: np.ndarray,
+    y: np.ndarray,
+    t_us: np.ndarray,
+    p: np.ndarray,
+    t0_us: int,
+    t1_us: int,
+    centers: np.ndarray,
+    patch_size: int = 31,
+    num_bins: int = 5,
+) -> np.ndarray:
+    """SBT-Max patches of one event window around sub-pixel feature centres.
+
+    Args:
+        x, y: (M,) event pixel coordinates (integers or floats, e.g. rectified).
+        t_us: (M,) event times in [t0_us, t1_us), us; p: (M,) polarity 0/1.
+        centers: (N, 2) float feature positions (u, v) in the same pixel frame.
+
+    Returns:
+        (N, 2 * num_bins, P, P) float32; cell (i, j) of a patch covers pixels with
+        ``floor(x - (u - P / 2)) == j`` and ``floor(y - (v - P / 2)) == i``.
+    """
+    window = t1_us - t0_us
+    if window <= 0:
+        raise TrackingError(f"event window [{t0_us}, {t1_us}) us is empty")
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    n, size, channels = len(centers), patch_size, 2 * num_bins
+    out = np.zeros(n * channels * size * size, np.float32)
+    if n == 0 or len(t_us) == 0:
+        return out.reshape(n, channels, size, size)
+    ex = np.asarray(x, dtype=np.float64)
+    order = np.argsort(ex, kind="stable")
+    xs = ex[order]
+    left = centers[:, 0] - size / 2
+    lo = np.searchsorted(xs, left, side="left")
+    hi = np.searchsorted(xs, left + size, side="left")
+    counts = hi - lo
+    if counts.sum() == 0:
+        return out.reshape(n, channels, size, size)
+    # every (feature, event) pair of the features' column strips, without a Python loop
+    feature = np.repeat(np.arange(n), counts)
+    starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
+    event = order[np.arange(counts.sum()) + starts]
+    col = np.floor(ex[event] - left[feature]).astype(np.int64)
+    row = np.floor(np.asarray(y, dtype=np.float64)[event] - (centers[feature, 1] - size / 2))
+    row = row.astype(np.int64)
+    inside = (row >= 0) & (row < size) & (col >= 0) & (col < size)
+    feature, event, row, col = feature[inside], event[inside], row[inside], col[inside]
+    tau = (np.asarray(t_us)[event] - t0_us) / window  # in [0, 1)
+    bins = np.minimum((tau * num_bins).astype(np.int64), num_bins - 1)
+    channel = 2 * bins + np.asarray(p)[event].astype(np.int64)
+    value = np.maximum(tau, 1e-6).astype(np.float32)  # (0, 1]: 0 stays "no event"
+    flat = ((feature * channels + channel) * size + row) * size + col
+    np.maximum.at(out, flat, value)
+    return out.reshape(n, channels, size, size)
+
+
+def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, num_bins=5):
+    """The same patches with a per-event Python loop, as the reference implementation builds
+    them; kept as the benchmark baseline and the test oracle."""
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    channels = 2 * num_bins
+    out = np.zeros((len(centers), channels, patch_size, patch_size), np.float32)
+    window = t1_us - t0_us
+    for k, (u, v) in enumerate(centers):
+        left, top = u - patch_size / 2, v - patch_size / 2
+        for xi, yi, ti, pi in zip(x, y, t_us, p, strict=True):
+            col, row = int(np.floor(xi - left)), int(np.floor(yi - top))
+            if 0 <= col < patch_size and 0 <= row < patch_size:
+                tau = (ti - t0_us) / window
+                b = min(int(tau * num_bins), num_bins - 1)
+                c = 2 * b + int(pi)
+                out[k, c, row, col] = max(out[k, c, row, col], max(tau, 1e-6))
+    return out

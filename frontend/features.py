@@ -1,0 +1,67 @@
+"""Harris corners in frames, spread over the image by grid bucketing.
+
+``detect(image, config, existing)`` returns new corners at least ``min_distance_px`` from each
+other and from the ``existing`` (still tracked) features, at most ``max_features`` in all, and
+at most a fair share per grid cell so that they cover the image.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from evvo.config import FeatureConfig
+from evvo.errors import TrackingError
+
+
+def detect(
+    image: np.ndarray, config: FeatureConfig, existing: np.ndarray | None = None
+) -> np.ndarray:
+    """New Harris corners of a (H, W) uint8 image: (K, 2) float32 (u, v), sub-pixel.
+
+    Args:
+        existing: (M, 2) positions of features still tracked; no new corner comes closer than
+            ``min_distance_px`` to them, and they count towards ``max_features``.
+    """
+    if image.ndim != 2 or image.dtype != np.uint8:
+        raise TrackingError(f"feature detection needs an (H, W) uint8 image, got {image.shape}")
+    existing = np.zeros((0, 2), np.float32) if existing is None else np.asarray(existing)
+    budget = config.max_features - len(existing)
+    if budget <= 0:
+        return np.zeros((0, 2), np.float32)
+    h, w = image.shape
+    mask = np.zeros((h, w), np.uint8)
+    b = config.border_px
+    mask[b : h - b, b : w - b] = 255
+    for u, v in np.round(existing).astype(int):
+        cv2.circle(mask, (int(u), int(v)), int(np.ceil(config.min_distance_px)), 0, -1)
+    # Ask for more than needed, then keep the strongest per cell (bucketing).
+    corners = cv2.goodFeaturesToTrack(
+        image,
+        maxCorners=budget * 4,
+        qualityLevel=config.quality_level,
+        minDistance=config.min_distance_px,
+        mask=mask,
+        blockSize=5,
+        useHarrisDetector=True,
+        k=config.harris_k,
+    )
+    if corners is None:
+        return np.zeros((0, 2), np.float32)
+    corners = corners.reshape(-1, 2)  # strongest first
+    cells = config.grid_rows * config.grid_cols
+    per_cell = max(1, int(np.ceil(budget / cells)))
+    col = np.minimum((corners[:, 0] * config.grid_cols / w).astype(int), config.grid_cols - 1)
+    row = np.minimum((corners[:, 1] * config.grid_rows / h).astype(int), config.grid_rows - 1)
+    cell = row * config.grid_cols + col
+    rank = np.zeros(len(corners), int)
+    seen = np.zeros(cells, int)
+    for i, c in enumerate(cell):  # at most budget * 4 corners
+        rank[i] = seen[c]
+        seen[c] += 1
+    keep = np.flatnonzero(rank < per_cell)[:budget]
+    chosen = corners[keep].astype(np.float32)
+    if len(chosen):
+        criteria = (cv2.TERM_CRITERIA_EPS | cv2.TERM_CRITERIA_COUNT, 20, 0.01)
+        chosen = cv2.cornerSubPix(image, chosen.reshape(-1, 1, 2), (3, 3), (-1, -1), criteria)
+    return chosen.reshape(-1, 2)

@@ -1,0 +1,54 @@
+import numpy as np
+import pytest
+
+from evvo.errors import TrackingError
+from evvo.frontend.events import sbt_max_patches, sbt_max_patches_loop
+
+
+def _events(rng, n, w=80, h=60, t0=1000, t1=11000):
+    t = np.sort(rng.integers(t0, t1, n))
+    return (
+        rng.integers(0, w, n).astype(np.uint16),
+        rng.integers(0, h, n).astype(np.uint16),
+        t.astype(np.int64),
+        rng.integers(0, 2, n).astype(np.int8),
+    )
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_vectorised_patches_equal_the_per_event_loop(seed):
+    rng = np.random.default_rng(seed)
+    x, y, t, p = _events(rng, 3000)
+    centers = np.column_stack(
+        [rng.uniform(-5, 85, 7), rng.uniform(-5, 65, 7)]
+    )  # sub-pixel, some at borders
+    fast = sbt_max_patches(x, y, t, p, 1000, 11000, centers, patch_size=15, num_bins=5)
+    slow = sbt_max_patches_loop(x, y, t, p, 1000, 11000, centers, patch_size=15, num_bins=5)
+    assert fast.shape == (7, 10, 15, 15) and fast.dtype == np.float32
+    np.testing.assert_allclose(fast, slow, atol=1e-7)
+
+
+def test_channel_layout_and_values():
+    # one ON event in the last bin, one OFF event in the first bin, at the patch centre
+    x = np.array([10, 10], np.uint16)
+    y = np.array([20, 20], np.uint16)
+    t = np.array([1000 + 500, 1000 + 9999], np.int64)
+    p = np.array([0, 1], np.int8)
+    patch = sbt_max_patches(x, y, t, p, 1000, 11000, np.array([[10.5, 20.5]]), patch_size=31)[0]
+    assert patch[0, 15, 15] == pytest.approx(0.05)  # bin 0, OFF
+    assert patch[2 * 4 + 1, 15, 15] == pytest.approx(0.9999)  # bin 4, ON
+    assert np.count_nonzero(patch) == 2
+
+
+def test_most_recent_event_wins_and_empty_inputs():
+    x = np.array([3, 3, 3], np.uint16)
+    y = np.array([3, 3, 3], np.uint16)
+    t = np.array([0, 100, 150], np.int64)
+    p = np.zeros(3, np.int8)
+    patch = sbt_max_patches(x, y, t, p, 0, 1000, np.array([[3.5, 3.5]]), patch_size=5, num_bins=1)
+    assert patch[0, 0, 2, 2] == pytest.approx(0.15)
+    empty = sbt_max_patches(x[:0], y[:0], t[:0], p[:0], 0, 1000, np.array([[3.0, 3.0]]))
+    assert empty.shape == (1, 10, 31, 31) and not empty.any()
+    assert sbt_max_patches(x, y, t, p, 0, 1000, np.zeros((0, 2))).shape == (0, 10, 31, 31)
+    with pytest.raises(TrackingError, match="empty"):
+        sbt_max_patches(x, y, t, p, 10, 10, np.array([[3.0, 3.0]]))

@@ -1,0 +1,43 @@
+import cv2
+import numpy as np
+import pytest
+
+from evvo.config import FeatureConfig
+from evvo.errors import TrackingError
+from evvo.frontend.features import detect
+
+
+def _checker(h=120, w=160, cell=10):
+    yy, xx = np.mgrid[0:h, 0:w]
+    img = (((xx // cell) + (yy // cell)) % 2 * 200 + 25).astype(np.uint8)
+    return cv2.GaussianBlur(img, (3, 3), 0)
+
+
+def test_corners_are_spread_spaced_and_capped():
+    cfg = FeatureConfig(max_features=24, min_distance_px=8, grid_cols=4, grid_rows=3, border_px=8)
+    pts = detect(_checker(), cfg)
+    assert 12 <= len(pts) <= 24 and pts.dtype == np.float32
+    d = np.linalg.norm(pts[:, None] - pts[None], axis=-1) + np.eye(len(pts)) * 1e9
+    assert d.min() >= 7.5
+    cells = set(
+        zip((pts[:, 0] * 4 // 160).astype(int), (pts[:, 1] * 3 // 120).astype(int), strict=True)
+    )
+    assert len(cells) >= 10, "bucketing spreads corners over the grid"
+    assert np.all((pts >= 8) & (pts <= [160 - 8, 120 - 8]))
+
+
+def test_redetection_avoids_existing_features():
+    cfg = FeatureConfig(max_features=30, min_distance_px=8, border_px=4)
+    first = detect(_checker(), cfg)
+    more = detect(_checker(), cfg, existing=first[:10])
+    assert len(more) <= 20
+    d = np.linalg.norm(more[:, None] - first[None, :10], axis=-1)
+    assert d.min() >= 7.0
+    assert len(detect(_checker(), cfg, existing=np.zeros((30, 2)))) == 0
+
+
+def test_no_texture_gives_no_corners_and_bad_input_errors():
+    cfg = FeatureConfig()
+    assert len(detect(np.full((60, 80), 128, np.uint8), cfg)) == 0
+    with pytest.raises(TrackingError, match="uint8"):
+        detect(np.zeros((60, 80), np.float32), cfg)

@@ -1,0 +1,59 @@
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.tools.evaluate.tracking import PredictedTrack, track_metrics
+
+
+def _gt(n=21, t0=0, dt=10_000):
+    t = t0 + dt * np.arange(n)
+    uv = np.column_stack([np.linspace(10, 50, n), np.full(n, 20.0)])
+    return t, uv, int(t[0]), int(t[-1]) + 1
+
+
+def test_perfect_tracks_have_feature_age_one():
+    gt = [_gt(), _gt(t0=50_000)]
+    pred = [PredictedTrack(g[0][::4], g[1][::4]) for g in gt]  # sparser, interpolated to GT
+    m = track_metrics(gt, pred)
+    assert m["num_tracks"] == 2
+    assert m["inlier_ratio"] == pytest.approx(1.0)
+    assert m["feature_age"] == pytest.approx(1.0, abs=1e-9)
+    assert m["expected_feature_age"] == pytest.approx(1.0, abs=1e-9)
+
+
+def test_lost_halfway_and_drifting_tracks():
+    t, uv, t0, t1 = _gt()
+    half = PredictedTrack(t[:11], uv[:11])  # the tracker loses it at t[10]
+    m = track_metrics([(t, uv, t0, t1)], [half])
+    # lost after t[10]: error is infinite from t[11], age = (t[11] - t0) / (t1 - t0)
+    assert m["feature_age"] == pytest.approx((t[11] - t0) / (t1 - t0))
+    drift = PredictedTrack(t, uv + np.column_stack([np.arange(len(t)) * 1.0, np.zeros(len(t))]))
+    m = track_metrics([(t, uv, t0, t1)], [drift])
+    fa = np.array(m["feature_age_per_threshold"])
+    assert np.all(np.diff(fa) >= 0), "a larger threshold never shortens the age"
+    assert m["inlier_ratio_per_threshold"][0] == 0.0  # 2 px off at the second sample
+    assert m["inlier_ratio_per_threshold"][2] == 1.0
+
+
+def test_eval_tracks_klt_on_a_simulated_sequence(tmp_path):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    simulate(build_config("tiny", name="al", seed=2, rig="aligned", duration_s=0.3), tmp_path)
+    runner = CliRunner()
+    out = runner.invoke(
+        app, ["eval-tracks", "-s", str(tmp_path / "al/al_data.h5"), "--tracks", "klt", "--json"]
+    )
+    assert out.exit_code == 0, out.output
+    m = json.loads(out.stdout)
+    for key in ("expected_feature_age", "feature_age", "inlier_ratio", "num_tracks"):
+        assert key in m
+    assert m["num_tracks"] > 10
+    assert 0.5 < m["expected_feature_age"] <= 1.0  # slow motion, clean frames: KLT holds on
+    bad = runner.invoke(
+        app, ["eval-tracks", "-s", str(tmp_path / "al/al_data.h5"), "--tracks", "events"]
+    )
+    assert bad.exit_code == 2 and "learned event tracker" in bad.stderr

@@ -1,0 +1,151 @@
+"""Feature-tracking metrics of the paper (feature age, inlier ratio, expected feature age).
+
+For every GT track the tracker starts at the GT position at the track's start; predictions are
+interpolated linearly to the GT sample times. For each threshold tau in 1..31 px:
+
+- a track is an inlier if its error at the second GT sample after the start is below tau;
+- its feature age is the time until the error first exceeds tau (or the tracker loses it),
+  divided by the GT track's duration;
+- feature age(tau) is the mean over inlier tracks, expected FA(tau) = inlier ratio x that.
+
+The reported numbers are the means over the thresholds.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+from evvo.config import TrackerConfig
+from evvo.errors import ConfigError, GroundTruthError, TrackingError
+from evvo.frontend import klt
+from evvo.sequence.m3ed import Sequence
+from evvo.sequence.tracks_gt import TracksGroundTruth
+
+THRESHOLDS_PX = np.arange(1, 32, dtype=np.float64)
+
+
+@dataclass
+class PredictedTrack:
+    """A tracker's output for one GT track: positions (K, 2) at times (K,) us, until lost."""
+
+    t_us: np.ndarray
+    uv: np.ndarray
+
+
+def track_metrics(
+    gt: list[tuple[np.ndarray, np.ndarray, int, int]],
+    predicted: list[PredictedTrack],
+    thresholds_px: np.ndarray = THRESHOLDS_PX,
+) -> dict:
+    """Metrics of predicted tracks against GT tracks ``(t_us, uv, t_start_us, t_end_us)``."""
+    if len(gt) != len(predicted):
+        raise TrackingError("one prediction per GT track is needed")
+    ages = np.full((len(gt), len(thresholds_px)), np.nan)
+    inlier = np.zeros((len(gt), len(thresholds_px)), bool)
+    used = 0
+    for k, ((t_gt, uv_gt, t_start, t_end), pred) in enumerate(zip(gt, predicted, strict=True)):
+        alive = (t_gt >= t_start) & (t_gt < t_end)
+        t_gt, uv_gt = t_gt[alive], uv_gt[alive]
+        if len(t_gt) < 3 or t_end <= t_start or len(pred.t_us) == 0:
+            continue
+        used += 1
+        covered = t_gt <= pred.t_us[-1]  # after the last prediction the track is lost
+        err = np.full(len(t_gt), np.inf)
+        if covered.any():
+            u = np.interp(t_gt[covered], pred.t_us, pred.uv[:, 0])
+            v = np.interp(t_gt[covered], pred.t_us, pred.uv[:, 1])
+            err[covered] = np.hypot(u - uv_gt[covered, 0], v - uv_gt[covered, 1])
+        duration = float(t_end - t_start)
+        for j, tau in enumerate(thresholds_px):
+            inlier[k, j] = err[2] < tau
+            over = np.flatnonzero(err >= tau)
+            t_fail = t_gt[over[0]] if len(over) else t_end
+            ages[k, j] = min(float(t_fail - t_start), duration) / duration
+    if used == 0:
+        raise TrackingError("no GT track long enough to evaluate (3 samples at least)")
+    valid = ~np.isnan(ages[:, 0])
+    ratio = inlier[valid].mean(axis=0)
+    fa = np.array(
+        [
+            ages[valid & inlier[:, j], j].mean() if (valid & inlier[:, j]).any() else 0.0
+            for j in range(len(thresholds_px))
+        ]
+    )
+    return {
+        "num_tracks": int(used),
+        "inlier_ratio": float(ratio.mean()),
+        "feature_age": float(fa.mean()),
+        "expected_feature_age": float((ratio * fa).mean()),
+        "thresholds_px": thresholds_px.tolist(),
+        "inlier_ratio_per_threshold": ratio.tolist(),
+        "feature_age_per_threshold": fa.tolist(),
+    }
+
+
+def klt_tracks(
+    seq: Sequence, gt_tracks: TracksGroundTruth, camera: str, config: TrackerConfig
+) -> tuple[list, list[PredictedTrack]]:
+    """Frame-only KLT tracks started at each GT track's start frame and GT position."""
+    frames = seq.frames(camera)
+    starts = {}
+    gt = []
+    for k in range(len(gt_tracks)):
+        tr = gt_tracks.track(k)
+        gt.append((tr.t_us, tr.uv[camera].astype(np.float64), tr.t_start_us, tr.t_end_us))
+        index = int(np.searchsorted(frames.ts_us, tr.t_start_us))
+        if index < len(frames) and frames.ts_us[index] == tr.t_start_us:
+            starts.setdefault(index, []).append(k)
+    paths: dict[int, list] = {k: [] for k in range(len(gt_tracks))}
+    active = np.zeros(0, np.int64)
+    pos = np.zeros((0, 2), np.float32)
+    prev = None
+    last_end = max((g[3] for g in gt), default=0)
+    for i in range(len(frames)):
+        frame = frames[i]
+        if frame.t_us > last_end:
+            break
+        if prev is not None and len(active):
+            pos, ok, _ = klt.track(prev, frame.image, pos, config)
+            active, pos = active[ok], pos[ok]
+            for k, p in zip(active.tolist(), pos, strict=True):
+                paths[k].append((frame.t_us, p))
+        new = starts.get(i, [])
+        if new:
+            uv0 = np.array([gt[k][1][0] for k in new], np.float32)
+            active = np.concatenate([active, new])
+            pos = np.concatenate([pos, uv0])
+            for k, p in zip(new, uv0, strict=True):
+                paths[k].append((frame.t_us, p))
+        prev = frame.image
+    predicted = [
+        PredictedTrack(
+            np.array([t for t, _ in paths[k]], np.int64),
+            np.array([p for _, p in paths[k]], np.float64).reshape(-1, 2),
+        )
+        for k in range(len(gt_tracks))
+    ]
+    return gt, predicted
+
+
+def evaluate_tracks(
+    sequence: str, data_root=None, mode: str = "klt", config: TrackerConfig | None = None
+) -> dict:
+    """``evvo eval-tracks``: the paper's tracking metrics of one tracker mode on a sequence."""
+    config = config or TrackerConfig()
+    if mode != "klt":
+        raise ConfigError(
+            f"--tracks {mode} needs the learned event tracker, which has not landed yet; "
+            "use --tracks klt"
+        )
+    with Sequence.open(sequence, data_root) as seq:
+        if not seq.paths.tracks_gt.is_file():
+            raise GroundTruthError(
+                f"{seq.paths.tracks_gt}: no GT tracks (only simulated sequences have them)"
+            )
+        gt_tracks = TracksGroundTruth(seq.paths.tracks_gt)
+        gt, predicted = klt_tracks(seq, gt_tracks, "ovc/left", config)
+    result = track_metrics(gt, predicted)
+    result.update(tracks=mode, camera="ovc/left")
+    return result
