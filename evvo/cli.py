@@ -435,20 +435,28 @@ def bench(
         Path | None, typer.Option("--out", help="also write the figures as JSON to this file")
     ] = None,
 ) -> None:
-    """Measure the data layer: events/s reading LZF time windows, and peak memory."""
+    """Measure what makes evvo fast or slow: reading LZF event windows (events/s, peak memory)
+    and building SBT-Max patches (against a per-event loop). See docs/benchmarks.md."""
     from evvo.tools.bench.data_io import BenchSettings, format_report, run_data_benchmark
+    from evvo.tools.bench.patches import format_patch_report, run_patch_benchmark
 
     settings = BenchSettings.quick() if quick else BenchSettings()
     if num_events is not None:
         settings = settings.with_events(num_events)
-    result = run_data_benchmark(settings, workdir, progress=not json_out and sys.stderr.isatty())
+    data = run_data_benchmark(settings, workdir, progress=not json_out and sys.stderr.isatty())
+    patches = (
+        run_patch_benchmark(num_features=(16, 64), num_events=30_000, loop_events=3_000, repeats=2)
+        if quick
+        else run_patch_benchmark()
+    )
+    result = {"data": data, "patches": patches}
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2))
     if json_out:
         print_json(result)
     else:
-        typer.echo(format_report(result))
+        typer.echo(format_report(data) + "\n\n" + format_patch_report(patches))
 
 
 def main() -> None:
