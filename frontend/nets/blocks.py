@@ -1,0 +1,109 @@
+"""Building blocks shared by the tracker and disparity networks.
+
+- :class:`FPNEncoder`: bottom-up convolutions to a 1x1 bottleneck vector, then a top-down path
+  with lateral 1x1 convolutions and bilinear upsampling back to a per-pixel map.
+- :class:`ConvLSTM`: a convolutional LSTM cell (state carried by the caller).
+- :class:`FrameAttention`: per-feature MLP of [feature, state], self-attention over the features
+  of one frame (masked to the same sequence), LayerScale skip, gated state update.
+
+Conv + BatchNorm + LeakyReLU(0.1) everywhere, as in the paper.
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+
+def conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, padding: int = 0) -> nn.Sequential:
+    return nn.Sequential(
+        nn.Conv2d(c_in, c_out, k, stride=stride, padding=padding, bias=False),
+        nn.BatchNorm2d(c_out),
+        nn.LeakyReLU(0.1),
+    )
+
+
+class FPNEncoder(nn.Module):
+    """(B, C, 31, 31) -> per-pixel map (B, D, 31, 31) and bottleneck vector (B, W4).
+
+    Bottom-up: 1x1 (31) -> two 5x5 (23) -> two 5x5 (15) -> 3x3 stride 2 + 3x3 (5) -> 5x5 (1).
+    Top-down: lateral 1x1 to ``out_channels``, bilinear upsampling, 3x3 smoothing per level.
+    """
+
+    def __init__(self, in_channels: int, widths: tuple[int, ...], out_channels: int):
+        super().__init__()
+        w0, w1, w2, w3, w4 = widths
+        self.stage0 = conv_bn(in_channels, w0, 1)
+        self.stage1 = nn.Sequential(conv_bn(w0, w1, 5), conv_bn(w1, w1, 5))
+        self.stage2 = nn.Sequential(conv_bn(w1, w2, 5), conv_bn(w2, w2, 5))
+        self.stage3 = nn.Sequential(conv_bn(w2, w3, 3, stride=2), conv_bn(w3, w3, 3))
+        self.stage4 = conv_bn(w3, w4, 5)
+        self.lateral = nn.ModuleList([nn.Conv2d(w, out_channels, 1) for w in (w0, w1, w2, w3, w4)])
+        self.smooth = nn.ModuleList(
+            [conv_bn(out_channels, out_channels, 3, padding=1) for _ in range(4)]
+        )
+
+    def forward(self, x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        c0 = self.stage0(x)
+        c1 = self.stage1(c0)
+        c2 = self.stage2(c1)
+        c3 = self.stage3(c2)
+        c4 = self.stage4(c3)
+        top = self.lateral[4](c4)
+        for level, lower in zip((3, 2, 1, 0), (c3, c2, c1, c0), strict=True):
+            top = F.interpolate(top, size=lower.shape[-2:], mode="bilinear", align_corners=False)
+            top = self.smooth[level](top + self.lateral[level](lower))
+        return top, c4.flatten(1)
+
+
+class ConvLSTM(nn.Module):
+    """Convolutional LSTM cell: ``(x, (h, c)) -> (h', c')``, all (B, C, H, W)."""
+
+    def __init__(self, in_channels: int, hidden: int, kernel: int = 3):
+        super().__init__()
+        self.hidden = hidden
+        self.gates = nn.Conv2d(in_channels + hidden, 4 * hidden, kernel, padding=kernel // 2)
+
+    def forward(
+        self, x: torch.Tensor, state: tuple[torch.Tensor, torch.Tensor] | None
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        if state is None:
+            zeros = x.new_zeros(x.shape[0], self.hidden, *x.shape[-2:])
+            state = (zeros, zeros)
+        h, c = state
+        i, f, o, g = self.gates(torch.cat([x, h], dim=1)).chunk(4, dim=1)
+        c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        h = torch.sigmoid(o) * torch.tanh(c)
+        return h, c
+
+
+class FrameAttention(nn.Module):
+    """Shares information across the features of one frame (paper, Eq. frame attention).
+
+    ``forward(x, state, groups)``: x (N, D) feature vectors, state (N, D) or None, groups (N,)
+    sequence ids (attention only within a group). Returns the new state (N, D).
+    """
+
+    def __init__(self, dim: int, heads: int = 8, layerscale_init: float = 1e-5):
+        super().__init__()
+        self.mlp = nn.Sequential(
+            nn.Linear(2 * dim, dim), nn.LeakyReLU(0.1), nn.Linear(dim, dim), nn.LeakyReLU(0.1)
+        )
+        self.attention = nn.MultiheadAttention(dim, heads, batch_first=True)
+        self.layerscale = nn.Parameter(torch.full((dim,), layerscale_init))
+        self.gate = nn.Linear(2 * dim, dim)
+
+    def forward(
+        self, x: torch.Tensor, state: torch.Tensor | None, groups: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        if state is None:
+            state = torch.zeros_like(x)
+        z = self.mlp(torch.cat([x, state], dim=1))
+        mask = None
+        if groups is not None:
+            mask = groups[:, None] != groups[None, :]  # True = not allowed to attend
+        attended, _ = self.attention(z[None], z[None], z[None], attn_mask=mask, need_weights=False)
+        fused = z + self.layerscale * attended[0]
+        g = torch.sigmoid(self.gate(torch.cat([state, fused], dim=1)))
+        return g * state + (1 - g) * fused
