@@ -1,1 +1,1 @@
-"""Networks of the frontend: shared blocks, the tracker network (and later the disparity network)."""
+"""Networks of the frontend: shared blocks and the tracker network."""
