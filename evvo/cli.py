@@ -401,7 +401,42 @@ def eval_tracks(
     typer.echo(
         f"{result['num_tracks']} GT tracks, {tracks} on {result['camera']}: expected feature age "
         f"{result['expected_feature_age']:.3f}, feature age {result['feature_age']:.3f}, "
-        f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px)"
+        f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px); zero "
+        f"motion: expected feature age {result['zero_motion_expected_feature_age']:.3f}"
+    )
+
+
+train_app = typer.Typer(
+    help="Train the frontend networks on simulated sequences.", no_args_is_help=True
+)
+app.add_typer(train_app, name="train")
+
+
+@train_app.command("tracker")
+@handle_errors
+def train_tracker_cmd(
+    config_file: Annotated[Path, typer.Option("--config", "-c", help="training YAML")],
+    out: Annotated[
+        Path, typer.Option("--out", help="checkpoints, metrics.csv, summary.json")
+    ] = Path("runs/train_tracker"),
+    resume: Annotated[
+        Path | None, typer.Option("--resume", help="continue from a checkpoint")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Train the tracker network (supervised by the simulator's GT tracks)."""
+    from evvo.tools.train.tracker import load_train_config, train_tracker
+
+    cfg = load_train_config(config_file)
+    summary = train_tracker(cfg, out, resume, progress=not json_out and sys.stderr.isatty())
+    if json_out:
+        print_json(summary)
+        return
+    v = summary["validation"]
+    typer.echo(
+        f"trained {summary['iterations']} iterations in {summary['wall_s'] / 60:.1f} min; held-out "
+        f"median endpoint error after {v['steps']} steps {v['median_endpoint_px']:.2f} px "
+        f"(zero motion {v['zero_motion_median_endpoint_px']:.2f} px); weights {out / 'tracker.pt'}"
     )
 
 

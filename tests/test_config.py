@@ -18,7 +18,8 @@ def test_default_yaml_mirrors_model_defaults():
 
 def test_every_preset_in_configs_loads():
     for path in CONFIGS.glob("*.yaml"):
-        load_config(path)
+        if not path.name.startswith("train_"):  # training configs: tests/tools/train
+            load_config(path)
 
 
 def test_file_then_overrides(tmp_path):

@@ -129,23 +129,99 @@ def klt_tracks(
     return gt, predicted
 
 
+def network_tracks(
+    seq: Sequence,
+    gt_tracks: TracksGroundTruth,
+    config: TrackerConfig,
+    net,
+    window_us: int = 10_000,
+) -> tuple[list, list[PredictedTrack]]:
+    """Event (or hybrid) tracks on an aligned rig, started at the GT tracks' starts."""
+    from evvo.frontend.tracker import HybridTracker
+
+    if seq.calibration("ovc/left").T_pl_cam.tolist() != np.eye(4).tolist():
+        raise ConfigError(
+            f"{seq.paths.data.name}: --tracks {config.mode.value} runs on an aligned rig only so "
+            "far (simulate with --rig aligned); the side-by-side rig needs the disparity module"
+        )
+    frames = seq.frames("ovc/left")
+    events = seq.events("prophesee/left")
+    gt, starts = [], {}
+    for k in range(len(gt_tracks)):
+        tr = gt_tracks.track(k)
+        gt.append((tr.t_us, tr.uv["ovc/left"].astype(np.float64), tr.t_start_us, tr.t_end_us))
+        starts.setdefault(int(tr.t_start_us), []).append(k)
+    if not starts:
+        raise TrackingError(f"{gt_tracks.path}: no GT tracks")
+    tracker = HybridTracker(net, config, frames_size(frames))
+    frame_index = {int(t): i for i, t in enumerate(frames.ts_us)}
+    t = min(starts)
+    t_end = max(g[3] for g in gt)
+    while t < t_end:
+        if t in frame_index:
+            image = frames[frame_index[t]].image
+            tracker.frame(image, t)
+            new = starts.get(t, [])
+            if new:
+                uv0 = np.array([gt[k][1][0] for k in new])
+                tracker.add(np.array(new, np.int64), uv0, image, t)
+        w = events.read(t, t + window_us)
+        tracker.step(w.x, w.y, w.t_us, w.p, t, t + window_us)
+        t += window_us
+    predicted = []
+    for k in range(len(gt)):
+        hist = tracker.history.get(k, [])
+        predicted.append(
+            PredictedTrack(
+                np.array([h[0] for h in hist], np.int64),
+                np.array([h[1] for h in hist], np.float64).reshape(-1, 2),
+            )
+        )
+    return gt, predicted
+
+
+def frames_size(frames) -> tuple[int, int]:
+    return frames.width, frames.height
+
+
 def evaluate_tracks(
-    sequence: str, data_root=None, mode: str = "klt", config: TrackerConfig | None = None
+    sequence: str,
+    data_root=None,
+    mode: str = "klt",
+    config: TrackerConfig | None = None,
+    window_us: int = 10_000,
 ) -> dict:
     """``evvo eval-tracks``: the paper's tracking metrics of one tracker mode on a sequence."""
-    config = config or TrackerConfig()
-    if mode != "klt":
-        raise ConfigError(
-            f"--tracks {mode} needs the learned event tracker, which has not landed yet; "
-            "use --tracks klt"
-        )
+    from evvo.config import TrackMode
+
+    config = (config or TrackerConfig()).model_copy(update={"mode": TrackMode(mode)})
     with Sequence.open(sequence, data_root) as seq:
         if not seq.paths.tracks_gt.is_file():
             raise GroundTruthError(
                 f"{seq.paths.tracks_gt}: no GT tracks (only simulated sequences have them)"
             )
         gt_tracks = TracksGroundTruth(seq.paths.tracks_gt)
-        gt, predicted = klt_tracks(seq, gt_tracks, "ovc/left", config)
+        if mode == "klt":
+            gt, predicted = klt_tracks(seq, gt_tracks, "ovc/left", config)
+        else:
+            from evvo.frontend.weights import load_tracker_weights
+
+            net = load_tracker_weights(config)
+            gt, predicted = network_tracks(seq, gt_tracks, config, net, window_us)
     result = track_metrics(gt, predicted)
-    result.update(tracks=mode, camera="ovc/left")
+    zero = track_metrics(gt, zero_motion(gt))
+    result.update(
+        tracks=mode,
+        camera="ovc/left",
+        zero_motion_expected_feature_age=zero["expected_feature_age"],
+        zero_motion_feature_age=zero["feature_age"],
+    )
     return result
+
+
+def zero_motion(gt: list) -> list[PredictedTrack]:
+    """The baseline that never moves: every track stays at its start position."""
+    return [
+        PredictedTrack(np.array([t_start, t_end], np.int64), np.stack([uv[0], uv[0]]))
+        for _, uv, t_start, t_end in gt
+    ]

@@ -54,6 +54,6 @@ def test_eval_tracks_klt_on_a_simulated_sequence(tmp_path):
     assert m["num_tracks"] > 10
     assert 0.5 < m["expected_feature_age"] <= 1.0  # slow motion, clean frames: KLT holds on
     bad = runner.invoke(
-        app, ["eval-tracks", "-s", str(tmp_path / "al/al_data.h5"), "--tracks", "events"]
+        app, ["eval-tracks", "-s", str(tmp_path / "al/al_data.h5"), "--tracks", "bogus"]
     )
-    assert bad.exit_code == 2 and "learned event tracker" in bad.stderr
+    assert bad.exit_code == 2 and "--tracks 'bogus'" in bad.stderr

@@ -1,0 +1,149 @@
+"""The event / hybrid feature tracker on an aligned rig (frames and events share pixels).
+
+Between frames the network advances every active feature at each event window (``window_us``);
+in ``hybrid`` mode, when a frame arrives, pyramidal KLT refines each feature from the previous
+frame, starting at the event prediction, with a forward-backward check; a feature KLT cannot
+confirm keeps its event prediction. ``events`` mode uses the network only. A track ends when it
+leaves the image or a step exceeds ``max_step_px``.
+
+The side-by-side rig (M3ED) is not handled here yet: it needs the rectified pair and the
+disparity module.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import cv2
+import numpy as np
+import torch
+
+from evvo.config import TrackerConfig, TrackMode
+from evvo.errors import TrackingError
+from evvo.frontend import klt
+from evvo.frontend.events import sbt_max_patches
+from evvo.frontend.nets.tracker_net import TrackerNet, TrackerState
+
+PATCH = 31
+
+
+@dataclass
+class TrackSet:
+    """Active tracks: ids, positions (N, 2) px, template encodings and recurrent state."""
+
+    ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
+    uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float64))
+    template: tuple[torch.Tensor, torch.Tensor] | None = None
+    state: TrackerState | None = None
+
+    def __len__(self) -> int:
+        return len(self.ids)
+
+
+def templates_from_frame(image: np.ndarray, uv: np.ndarray) -> torch.Tensor:
+    """(N, 1, 31, 31) float32 in [0, 1]: sub-pixel patches of a uint8 frame around uv."""
+    patches = [cv2.getRectSubPix(image, (PATCH, PATCH), (float(u), float(v))) for u, v in uv]
+    return torch.from_numpy(np.stack(patches).astype(np.float32) / 255.0)[:, None]
+
+
+class HybridTracker:
+    """Feeds events, frames and new features; records every track's positions over time."""
+
+    def __init__(self, net: TrackerNet, config: TrackerConfig, image_size: tuple[int, int]):
+        if config.mode not in (TrackMode.events, TrackMode.hybrid):
+            raise TrackingError(
+                f"HybridTracker runs events or hybrid mode, not {config.mode.value}"
+            )
+        self.net = net.eval()
+        self.config = config
+        self.width, self.height = image_size
+        self.tracks = TrackSet()
+        self.history: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self._frame: np.ndarray | None = None
+
+    @torch.no_grad()
+    def add(self, ids: np.ndarray, uv: np.ndarray, frame: np.ndarray, t_us: int) -> None:
+        """Start tracks ``ids`` at ``uv`` (N, 2) with templates from ``frame`` at ``t_us``."""
+        if len(ids) == 0:
+            return
+        enc = self.net.encode_template(templates_from_frame(frame, uv))
+        t = self.tracks
+        if t.template is None:
+            t.template = enc
+        else:
+            t.template = tuple(torch.cat([a, b]) for a, b in zip(t.template, enc, strict=True))
+        t.state = _grow_state(t.state, len(ids), self.net)
+        t.ids = np.concatenate([t.ids, ids])
+        t.uv = np.concatenate([t.uv, uv.astype(np.float64)])
+        for k, p in zip(ids.tolist(), uv, strict=True):
+            self.history[k] = [(t_us, p.astype(np.float64))]
+
+    @torch.no_grad()
+    def step(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> None:
+        """Advance every active track through the events of [t0_us, t1_us)."""
+        t = self.tracks
+        if len(t) == 0:
+            return
+        patches = sbt_max_patches(
+            x, y, t_us_events, p, t0_us, t1_us, t.uv, PATCH, self.config.num_bins
+        )
+        delta, t.state = self.net(t.template, torch.from_numpy(patches), t.state)
+        delta = delta.numpy().astype(np.float64)
+        new = t.uv + delta
+        ok = (np.linalg.norm(delta, axis=1) <= self.config.max_step_px) & self._inside(new)
+        t.uv = new
+        self._record(t1_us)
+        self._keep(ok)
+
+    def frame(self, image: np.ndarray, t_us: int) -> None:
+        """A new frame: in hybrid mode, KLT refines the event predictions."""
+        t = self.tracks
+        if self.config.mode == TrackMode.hybrid and self._frame is not None and len(t):
+            previous = np.array([self._position_at_last_frame(k) for k in t.ids])
+            refined, ok, _ = klt.track(self._frame, image, previous, self.config, initial=t.uv)
+            t.uv = np.where(ok[:, None], refined.astype(np.float64), t.uv)
+            self._record(t_us, replace=True)
+        self._frame = image
+        self._frame_positions = {int(k): p.copy() for k, p in zip(t.ids, t.uv, strict=True)}
+
+    def _position_at_last_frame(self, track_id: int) -> np.ndarray:
+        return self._frame_positions.get(int(track_id), self.history[int(track_id)][0][1])
+
+    def _inside(self, uv: np.ndarray) -> np.ndarray:
+        margin = 1.0
+        return (
+            (uv[:, 0] >= margin)
+            & (uv[:, 0] <= self.width - 1 - margin)
+            & (uv[:, 1] >= margin)
+            & (uv[:, 1] <= self.height - 1 - margin)
+        )
+
+    def _record(self, t_us: int, replace: bool = False) -> None:
+        for k, p in zip(self.tracks.ids.tolist(), self.tracks.uv, strict=True):
+            hist = self.history[k]
+            if replace and hist and hist[-1][0] == t_us:
+                hist[-1] = (t_us, p.copy())
+            else:
+                hist.append((t_us, p.copy()))
+
+    def _keep(self, ok: np.ndarray) -> None:
+        t = self.tracks
+        if ok.all():
+            return
+        keep = torch.from_numpy(ok)
+        t.ids, t.uv = t.ids[ok], t.uv[ok]
+        t.template = tuple(a[keep] for a in t.template)
+        t.state = t.state.select(keep)
+
+
+def _grow_state(state: TrackerState | None, n: int, net: TrackerNet) -> TrackerState | None:
+    """Append zero states for ``n`` new tracks (None stays None: all tracks start fresh)."""
+    if state is None or state.lstm is None:
+        return state
+    h, c = state.lstm
+    zeros = h.new_zeros(n, *h.shape[1:])
+    attention = state.attention
+    att_zeros = attention.new_zeros(n, attention.shape[1])
+    return TrackerState(
+        (torch.cat([h, zeros]), torch.cat([c, zeros.clone()])), torch.cat([attention, att_zeros])
+    )

@@ -1,0 +1,28 @@
+"""Committed network weights and the one place they are loaded from.
+
+``tracker_cpu.pt`` is produced by ``evvo train tracker --config configs/train_tracker_cpu.yaml``;
+its command, data seeds, wall time and metrics are in ``tracker_cpu.md`` beside it.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+from evvo.config import NetworkPreset, TrackerConfig
+from evvo.errors import ConfigError
+
+WEIGHTS_DIR = Path(__file__).resolve().parent
+DEFAULT_TRACKER = {NetworkPreset.cpu: WEIGHTS_DIR / "tracker_cpu.pt"}
+
+
+def load_tracker_weights(config: TrackerConfig):
+    """The tracker network of ``config.checkpoint``, else the committed weights of its preset."""
+    from evvo.tools.train.tracker import load_tracker
+
+    path = config.checkpoint or DEFAULT_TRACKER.get(config.preset)
+    if path is None or not Path(path).is_file():
+        raise ConfigError(
+            f"no tracker weights for preset '{config.preset.value}' (looked for {path}); train "
+            "them with evvo train tracker and pass --set tracker.checkpoint=FILE"
+        )
+    return load_tracker(Path(path))

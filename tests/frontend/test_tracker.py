@@ -1,0 +1,92 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.config import TrackerConfig, TrackMode
+from evvo.errors import TrackingError
+from evvo.frontend.nets.tracker_net import TrackerNet
+from evvo.frontend.tracker import HybridTracker
+from evvo.tools.train.tracker import TrainTrackerConfig, save_checkpoint
+
+
+@pytest.fixture(scope="module")
+def aligned(tmp_path_factory):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    root = tmp_path_factory.mktemp("aligned")
+    simulate(build_config("tiny", name="al", seed=2, rig="aligned", duration_s=0.25), root)
+    torch.manual_seed(0)
+    ckpt = root / "random.pt"
+    save_checkpoint(ckpt, TrackerNet.from_preset("cpu"), None, TrainTrackerConfig(), 0, {})
+    return root / "al" / "al_data.h5", ckpt
+
+
+def test_tracker_state_follows_added_and_dropped_tracks():
+    torch.manual_seed(0)
+    net = TrackerNet.from_preset("cpu")
+    tracker = HybridTracker(net, TrackerConfig(mode=TrackMode.events, max_step_px=1e9), (64, 48))
+    frame = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
+    tracker.add(np.array([0, 1]), np.array([[20.0, 20.0], [40.0, 25.0]]), frame, 0)
+    x = np.array([20, 21, 40], np.uint16)
+    y = np.array([20, 20, 25], np.uint16)
+    t = np.array([10, 20, 30], np.int64)
+    p = np.array([1, 0, 1], np.int8)
+    tracker.step(x, y, t, p, 0, 10_000)
+    tracker.add(np.array([2]), np.array([[30.0, 30.0]]), frame, 10_000)
+    tracker.step(x, y, t + 10_000, p, 10_000, 20_000)
+    assert len(tracker.history[2]) == 2 and len(tracker.history[0]) == 3
+    assert tracker.tracks.state.lstm[0].shape[0] == len(tracker.tracks)
+    with pytest.raises(TrackingError, match="events or hybrid"):
+        HybridTracker(net, TrackerConfig(mode=TrackMode.klt), (64, 48))
+
+
+def test_eval_tracks_events_and_hybrid(aligned):
+    data, ckpt = aligned
+    runner = CliRunner()
+    results = {}
+    for mode in ("klt", "events", "hybrid"):
+        out = runner.invoke(
+            app,
+            [
+                "eval-tracks",
+                "-s",
+                str(data),
+                "--tracks",
+                mode,
+                "--json",
+                "--set",
+                f"tracker.checkpoint={ckpt}",
+            ],
+        )
+        assert out.exit_code == 0, out.output
+        results[mode] = json.loads(out.stdout)
+        assert 0 <= results[mode]["expected_feature_age"] <= 1
+    # KLT at the frames corrects an untrained network's drift
+    assert results["hybrid"]["expected_feature_age"] >= results["events"]["expected_feature_age"]
+    assert results["events"]["num_tracks"] == results["klt"]["num_tracks"]
+
+
+def test_side_by_side_rig_is_refused_for_network_modes(tmp_path, aligned):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    _, ckpt = aligned
+    simulate(build_config("tiny", name="sbs", seed=2, duration_s=0.15), tmp_path)
+    out = CliRunner().invoke(
+        app,
+        [
+            "eval-tracks",
+            "-s",
+            str(tmp_path / "sbs/sbs_data.h5"),
+            "--tracks",
+            "events",
+            "--set",
+            f"tracker.checkpoint={ckpt}",
+        ],
+    )
+    assert out.exit_code == 2 and "aligned rig" in out.stderr

@@ -1,0 +1,109 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.errors import ConfigError
+from evvo.frontend.nets.tracker_net import TrackerNet
+from evvo.tools.train.tracker import (
+    TrainDataConfig,
+    TrainTrackerConfig,
+    build_sequences,
+    load_tracker,
+    load_train_config,
+    unroll_loss,
+)
+
+
+@pytest.fixture(scope="module")
+def tiny_config(tmp_path_factory):
+    cache = tmp_path_factory.mktemp("traincache")
+    return TrainTrackerConfig(
+        data=TrainDataConfig(seeds=[2, 0], speeds=[2.0], duration_s=0.6, cache_dir=cache),
+        iterations=6,
+        unroll_schedule=[(0, 2), (3, 3)],
+        checkpoint_every=3,
+        log_every=1,
+        batch_tracks=8,
+    )
+
+
+def test_a_few_training_steps_lower_the_loss_on_a_tiny_sequence(tiny_config):
+    torch.manual_seed(0)
+    seq = build_sequences(tiny_config)[0]
+    net = TrackerNet.from_preset("cpu")
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    start = max(range(len(seq.starts)), key=lambda i: len(seq.starts[i].gt_uv))
+    assert len(seq.starts[start].gt_uv) > 1
+    ids = np.arange(min(8, len(seq.starts[start].gt_uv)))
+    losses = []
+    for _ in range(25):
+        loss, _ = unroll_loss(net, seq, start, ids, 2, tiny_config, None)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
+
+
+def test_train_command_writes_checkpoints_metrics_and_resumes(tiny_config, tmp_path):
+    path = tmp_path / "train.yaml"
+    path.write_text(json.dumps(json.loads(tiny_config.model_dump_json())))  # JSON is YAML
+    out = tmp_path / "run"
+    runner = CliRunner()
+    result = runner.invoke(
+        app, ["train", "tracker", "--config", str(path), "--out", str(out), "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    assert summary["iterations"] == 6 and summary["parameters"] > 0
+    assert "median_endpoint_px" in summary["validation"]
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert rows[0].startswith("iteration,unroll,loss") and len(rows) == 7
+    net = load_tracker(out / "tracker.pt")
+    assert isinstance(net, TrackerNet) and not net.training
+    ckpt = torch.load(out / "last.pt", weights_only=False)
+    assert ckpt["iteration"] == 6 and ckpt["config"]["iterations"] == 6
+    # resume from the last checkpoint: nothing left to do, the run still finishes cleanly
+    again = runner.invoke(
+        app,
+        [
+            "train",
+            "tracker",
+            "--config",
+            str(path),
+            "--out",
+            str(out),
+            "--resume",
+            str(out / "last.pt"),
+            "--json",
+        ],
+    )
+    assert again.exit_code == 0, again.output
+
+
+def test_bad_training_configs(tmp_path):
+    path = tmp_path / "bad.yaml"
+    path.write_text("iterations: -1\n")
+    with pytest.raises(ConfigError, match="iterations"):
+        load_train_config(path)
+    path.write_text("unknown: 1\n")
+    with pytest.raises(ConfigError, match="unknown"):
+        load_train_config(path)
+    with pytest.raises(ConfigError, match="not found"):
+        load_tracker(tmp_path / "none.pt")
+    (tmp_path / "junk.pt").write_bytes(b"junk")
+    with pytest.raises(ConfigError, match="checkpoint"):
+        load_tracker(tmp_path / "junk.pt")
+
+
+def test_committed_config_is_valid():
+    from pathlib import Path
+
+    cfg = load_train_config(
+        Path(__file__).resolve().parents[3] / "configs" / "train_tracker_cpu.yaml"
+    )
+    assert cfg.preset.value == "cpu" and len(cfg.data.seeds) == 12

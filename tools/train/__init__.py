@@ -1,0 +1,1 @@
+"""Training of the frontend networks on simulated sequences (``evvo train``)."""

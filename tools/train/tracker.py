@@ -1,0 +1,319 @@
+"""``evvo train tracker``: supervised training of the tracker network on simulated sequences.
+
+Each iteration takes the tracks that start at one frame of one sequence, encodes their templates
+once, then unrolls ``unroll`` steps: an SBT-Max patch around the current estimate of each track
+(randomly rotated, scaled and shifted per step), one batched forward pass, the prediction mapped
+back through the inverse augmentation, the estimate advanced. Loss: truncated L1 between the
+predicted and true displacement (a step whose error exceeds the patch radius is ignored), mean
+over the kept steps. The unroll length grows on a schedule; Adam. Checkpoints hold the weights,
+the optimiser, the config and metrics; ``--resume`` continues from one.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import pickle
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from evvo.errors import ConfigError, TrackingError
+from evvo.frontend.events import sbt_max_patches
+from evvo.frontend.nets.tracker_net import TrackerNet, TrackerPreset, count_parameters
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.run import cached_sequence
+from evvo.tools.train.tracker_data import TrackSequence
+
+log = logging.getLogger(__name__)
+PATCH = 31
+
+
+class TrainDataConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    preset: str = "tiny"
+    duration_s: float = Field(2.0, gt=0)
+    seeds: list[int] = Field(default_factory=lambda: list(range(100, 112)))
+    speeds: list[float] = Field(default_factory=lambda: [1.0, 2.0, 4.0])
+    cache_dir: Path | None = None
+
+
+class TrainTrackerConfig(BaseModel):
+    """Everything a training run depends on (saved in every checkpoint)."""
+
+    model_config = ConfigDict(extra="forbid")
+    preset: TrackerPreset = TrackerPreset.cpu
+    data: TrainDataConfig = Field(default_factory=TrainDataConfig)
+    step_us: int = Field(10_000, gt=0, description="event window per step, us")
+    iterations: int = Field(3000, gt=0)
+    batch_tracks: int = Field(32, gt=0, description="tracks per iteration (one start frame)")
+    unroll_schedule: list[tuple[int, int]] = Field(
+        default_factory=lambda: [(0, 4), (1500, 8), (2500, 12)],
+        description="(from iteration, unroll steps)",
+    )
+    lr: float = Field(1e-3, gt=0)
+    rotation_deg: float = Field(15.0, ge=0)
+    scale: float = Field(0.1, ge=0)
+    translation_px: float = Field(3.0, ge=0)
+    seed: int = 0
+    threads: int = Field(2, gt=0)
+    checkpoint_every: int = Field(250, gt=0)
+    log_every: int = Field(25, gt=0)
+
+    def unroll_at(self, iteration: int) -> int:
+        steps = self.unroll_schedule[0][1]
+        for start, value in self.unroll_schedule:
+            if iteration >= start:
+                steps = value
+        return steps
+
+
+def load_train_config(path: Path) -> TrainTrackerConfig:
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError:
+        raise ConfigError(f"{path}: invalid YAML") from None
+    try:
+        return TrainTrackerConfig.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        key = ".".join(str(p) for p in first["loc"])
+        raise ConfigError(f"{path}: config key '{key}': {first['msg']}") from None
+
+
+def build_sequences(cfg: TrainTrackerConfig, progress: bool = False) -> list[TrackSequence]:
+    """Simulate (once, cached) and load the training sequences: every seed at every speed."""
+    max_steps = max(steps for _, steps in cfg.unroll_schedule)
+    sequences = []
+    for i, seed in enumerate(cfg.data.seeds):
+        speed = cfg.data.speeds[i % len(cfg.data.speeds)]
+        sim = build_config(
+            cfg.data.preset,
+            name=f"train_s{seed}_v{speed:g}",
+            seed=seed,
+            duration_s=cfg.data.duration_s,
+            speed=speed,
+            rig="aligned",
+        )
+        path = cached_sequence(sim, cfg.data.cache_dir, progress)
+        seq = TrackSequence(path, cfg.step_us, max_steps)
+        if seq.starts:
+            sequences.append(seq)
+        log.info("training sequence %s: %d tracks", path.name, seq.num_tracks)
+    if not sequences:
+        raise TrackingError("no training tracks: the simulated sequences are too short")
+    return sequences
+
+
+def _augment(rng: np.random.Generator, n: int, cfg: TrainTrackerConfig) -> tuple[np.ndarray, ...]:
+    """Per track: A (n, 2, 2) = scale * rotation, and a shift (n, 2) px."""
+    theta = np.deg2rad(rng.uniform(-cfg.rotation_deg, cfg.rotation_deg, n))
+    s = 1 + rng.uniform(-cfg.scale, cfg.scale, n)
+    A = (
+        np.stack(
+            [
+                np.stack([np.cos(theta), -np.sin(theta)], -1),
+                np.stack([np.sin(theta), np.cos(theta)], -1),
+            ],
+            1,
+        )
+        * s[:, None, None]
+    )
+    shift = rng.uniform(-cfg.translation_px, cfg.translation_px, (n, 2))
+    return A, shift
+
+
+def unroll_loss(
+    net: TrackerNet,
+    seq: TrackSequence,
+    start_index: int,
+    track_ids: np.ndarray,
+    steps: int,
+    cfg: TrainTrackerConfig,
+    rng: np.random.Generator | None,
+) -> tuple[torch.Tensor, dict]:
+    """Truncated L1 loss of one unroll; ``rng=None`` disables augmentation (validation)."""
+    start = seq.starts[start_index]
+    gt = start.gt_uv[track_ids]  # (K, S + 1, 2)
+    templates = torch.from_numpy(start.templates[track_ids][:, None])
+    template = net.encode_template(templates)
+    estimate = gt[:, 0].astype(np.float64).copy()
+    state = None
+    losses, errors = [], []
+    for j in range(1, steps + 1):
+        t0 = start.t_us + (j - 1) * seq.step_us
+        x, y, t, p = seq.window(t0, t0 + seq.step_us)
+        n = len(estimate)
+        if rng is not None:
+            A, shift = _augment(rng, n, cfg)
+        else:
+            A, shift = np.tile(np.eye(2), (n, 1, 1)), np.zeros((n, 2))
+        centre = estimate + shift
+        # Events of each track mapped into its augmented patch frame: c + A (e - c).
+        patches = np.empty((n, 10, PATCH, PATCH), np.float32)
+        ev = np.column_stack([x, y]).astype(np.float64)
+        for k in range(n):  # per track: its own transform (events near it only)
+            near = np.all(np.abs(ev - centre[k]) < PATCH, axis=1)
+            moved = centre[k] + (ev[near] - centre[k]) @ A[k].T
+            patches[k] = sbt_max_patches(
+                moved[:, 0],
+                moved[:, 1],
+                t[near],
+                p[near],
+                t0,
+                t0 + seq.step_us,
+                centre[k : k + 1],
+            )[0]
+        pred_aug, state = net(template, torch.from_numpy(patches), state)
+        A_inv = torch.from_numpy(np.linalg.inv(A)).float()
+        pred = torch.einsum("nij,nj->ni", A_inv, pred_aug)  # back to the image frame
+        target = torch.from_numpy((gt[:, j] - centre).astype(np.float32))
+        err = (pred - target).abs().sum(dim=1)
+        keep = (err.detach() < PATCH // 2).float()  # truncated: lost steps do not teach
+        losses.append((err * keep).sum() / keep.sum().clamp(min=1))
+        estimate = centre + pred.detach().numpy()
+        errors.append(np.linalg.norm(estimate - gt[:, j], axis=1))
+    err_end = errors[-1]
+    return torch.stack(losses).mean(), {
+        "endpoint_px": float(np.median(err_end)),
+        "tracked": float(np.mean(err_end < 3.0)),
+    }
+
+
+def train_tracker(
+    cfg: TrainTrackerConfig, out_dir: Path, resume: Path | None = None, progress: bool = False
+) -> dict:
+    """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    sequences = build_sequences(cfg, progress)
+    held_out = sequences[-1]
+    train_set = sequences[:-1] or sequences
+    net = TrackerNet.from_preset(cfg.preset)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    first = 0
+    if resume is not None:
+        ckpt = torch.load(resume, map_location="cpu", weights_only=False)
+        net.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        first = int(ckpt["iteration"])
+    metrics_path = out_dir / "metrics.csv"
+    new_file = not metrics_path.exists() or resume is None
+    started = time.perf_counter()
+    with metrics_path.open("w" if new_file else "a", newline="") as fh:
+        writer = csv.writer(fh)
+        if new_file:
+            writer.writerow(["iteration", "unroll", "loss", "endpoint_px", "tracked", "wall_s"])
+        for it in range(first, cfg.iterations):
+            net.train()
+            steps = cfg.unroll_at(it)
+            # BatchNorm needs two samples per batch in training mode: skip lone tracks
+            choices = [
+                (seq, i)
+                for seq in train_set
+                for i, s in enumerate(seq.starts)
+                if s.gt_uv.shape[1] > steps and len(s.gt_uv) > 1
+            ]
+            if not choices:
+                raise TrackingError(f"no start frame with two tracks of {steps} steps")
+            seq, si = choices[int(rng.integers(len(choices)))]
+            n = len(seq.starts[si].gt_uv)
+            ids = rng.choice(n, size=min(n, cfg.batch_tracks), replace=False)
+            loss, info = unroll_loss(net, seq, si, ids, steps, cfg, rng)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
+            if it % cfg.log_every == 0 or it == cfg.iterations - 1:
+                writer.writerow(
+                    [
+                        it,
+                        steps,
+                        f"{loss.item():.4f}",
+                        f"{info['endpoint_px']:.3f}",
+                        f"{info['tracked']:.3f}",
+                        f"{time.perf_counter() - started:.1f}",
+                    ]
+                )
+                fh.flush()
+                log.info(
+                    "it %d unroll %d loss %.3f endpoint %.2f px",
+                    it,
+                    steps,
+                    loss.item(),
+                    info["endpoint_px"],
+                )
+            if (it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1:
+                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {})
+    validation = validate(net, held_out, cfg)
+    summary = {
+        "iterations": cfg.iterations,
+        "wall_s": time.perf_counter() - started,
+        "parameters": count_parameters(net),
+        "num_train_tracks": sum(s.num_tracks for s in train_set),
+        "validation": validation,
+        "config": json.loads(cfg.model_dump_json()),
+    }
+    save_checkpoint(out_dir / "tracker.pt", net, None, cfg, cfg.iterations, summary)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+@torch.no_grad()
+def validate(net: TrackerNet, seq: TrackSequence, cfg: TrainTrackerConfig) -> dict:
+    """Endpoint error after the longest unroll on a held-out sequence, against zero motion."""
+    net.eval()
+    steps = max(s for _, s in cfg.unroll_schedule)
+    errs, zero = [], []
+    for si, start in enumerate(seq.starts):
+        ids = np.arange(len(start.gt_uv))
+        _, info = unroll_loss(net, seq, si, ids, steps, cfg, None)
+        errs.append(info["endpoint_px"])
+        zero.append(
+            float(np.median(np.linalg.norm(start.gt_uv[:, steps] - start.gt_uv[:, 0], axis=1)))
+        )
+    return {
+        "steps": steps,
+        "median_endpoint_px": float(np.median(errs)),
+        "zero_motion_median_endpoint_px": float(np.median(zero)),
+    }
+
+
+def save_checkpoint(path: Path, net, opt, cfg: TrainTrackerConfig, iteration: int, metrics: dict):
+    torch.save(
+        {
+            "model": net.state_dict(),
+            "optimizer": None if opt is None else opt.state_dict(),
+            "preset": cfg.preset.value,
+            "iteration": iteration,
+            "config": json.loads(cfg.model_dump_json()),
+            "metrics": metrics,
+            "format": "evvo-tracker-1",
+        },
+        path,
+    )
+
+
+def load_tracker(path: Path) -> TrackerNet:
+    """A trained network from a checkpoint written by :func:`train_tracker`."""
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: checkpoint not found") from None
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as err:
+        raise ConfigError(f"{path}: not a readable checkpoint ({err})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != "evvo-tracker-1":
+        raise ConfigError(f"{path}: not an evvo tracker checkpoint")
+    net = TrackerNet.from_preset(ckpt["preset"])
+    net.load_state_dict(ckpt["model"])
+    return net.eval()
