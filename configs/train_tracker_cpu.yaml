@@ -1,7 +1,7 @@
 # evvo train tracker --config configs/train_tracker_cpu.yaml --out runs/train_tracker_cpu
 # The cpu preset of the tracker network, trained on 12 simulated aligned-rig sequences
 # (tiny preset, 128x96, 2 s each, seeds 100-111, motion speeds 2/4/8/12; the last sequence is held
-# out for validation). About 35 minutes on the project's 2-core CPU.
+# out for validation). About 45 minutes on the project's 2-core CPU.
 preset: cpu
 data:
   preset: tiny
@@ -9,9 +9,9 @@ data:
   seeds: [100, 101, 102, 103, 104, 105, 106, 107, 108, 109, 110, 111]
   speeds: [2.0, 4.0, 8.0, 12.0]
 step_us: 10000
-iterations: 3000
+iterations: 2000
 batch_tracks: 32
-unroll_schedule: [[0, 4], [1500, 8], [2500, 12]]
+unroll_schedule: [[0, 4], [1200, 8], [1700, 12]]
 lr: 0.001
 rotation_deg: 15.0
 scale: 0.1
