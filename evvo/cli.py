@@ -382,11 +382,14 @@ def eval_tracks(
     data_root: DataRootOpt = None,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="write tracks.txt (id t x y) and metrics.json")
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Feature-tracking metrics of the paper (feature age, inlier ratio, expected FA) against
-    the simulator's GT tracks. Today only --tracks klt; hybrid and events need the learned
-    tracker."""
+    the simulator's GT tracks, for KLT, the learned event tracker or both (hybrid). The network
+    modes run on the aligned rig (simulate with --rig aligned) so far."""
     from evvo.config import load_config
     from evvo.errors import ConfigError
     from evvo.tools.evaluate.tracking import evaluate_tracks
@@ -394,7 +397,7 @@ def eval_tracks(
     if tracks not in ("hybrid", "klt", "events"):
         raise ConfigError(f"--tracks '{tracks}': choose hybrid, klt or events")
     cfg = load_config(config_file, overrides or [])
-    result = evaluate_tracks(sequence, data_root, tracks, cfg.tracker)
+    result = evaluate_tracks(sequence, data_root, tracks, cfg.tracker, cfg.data.window_us, out)
     if json_out:
         print_json(result)
         return

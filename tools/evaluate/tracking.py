@@ -13,7 +13,9 @@ The reported numbers are the means over the thresholds.
 
 from __future__ import annotations
 
+import json
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 
@@ -190,8 +192,13 @@ def evaluate_tracks(
     mode: str = "klt",
     config: TrackerConfig | None = None,
     window_us: int = 10_000,
+    out_dir=None,
 ) -> dict:
-    """``evvo eval-tracks``: the paper's tracking metrics of one tracker mode on a sequence."""
+    """``evvo eval-tracks``: the paper's tracking metrics of one tracker mode on a sequence.
+
+    With ``out_dir``: ``tracks.txt`` (``id t x y`` per line, t in s, sub-pixel x y) and
+    ``metrics.json``.
+    """
     from evvo.config import TrackMode
 
     config = (config or TrackerConfig()).model_copy(update={"mode": TrackMode(mode)})
@@ -216,7 +223,26 @@ def evaluate_tracks(
         zero_motion_expected_feature_age=zero["expected_feature_age"],
         zero_motion_feature_age=zero["feature_age"],
     )
+    if out_dir is not None:
+        write_tracks_txt(Path(out_dir) / "tracks.txt", predicted)
+        (Path(out_dir) / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def write_tracks_txt(path: Path, predicted: list[PredictedTrack]) -> Path:
+    """One line per track sample: ``id t x y`` (t in seconds), ordered by time then id."""
+    rows = [
+        (t, k, u, v)
+        for k, track in enumerate(predicted)
+        for t, (u, v) in zip(track.t_us.tolist(), track.uv.tolist(), strict=True)
+    ]
+    rows.sort()
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with path.open("w") as f:
+        f.write("# id t x y (t in s, x y in px on the frame camera's raw grid)\n")
+        for t, k, u, v in rows:
+            f.write(f"{k} {t / 1e6:.6f} {u:.4f} {v:.4f}\n")
+    return path
 
 
 def zero_motion(gt: list) -> list[PredictedTrack]:

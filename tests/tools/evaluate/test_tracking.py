@@ -45,7 +45,17 @@ def test_eval_tracks_klt_on_a_simulated_sequence(tmp_path):
     simulate(build_config("tiny", name="al", seed=2, rig="aligned", duration_s=0.3), tmp_path)
     runner = CliRunner()
     out = runner.invoke(
-        app, ["eval-tracks", "-s", str(tmp_path / "al/al_data.h5"), "--tracks", "klt", "--json"]
+        app,
+        [
+            "eval-tracks",
+            "-s",
+            str(tmp_path / "al/al_data.h5"),
+            "--tracks",
+            "klt",
+            "--json",
+            "--out",
+            str(tmp_path / "trk"),
+        ],
     )
     assert out.exit_code == 0, out.output
     m = json.loads(out.stdout)
@@ -53,6 +63,11 @@ def test_eval_tracks_klt_on_a_simulated_sequence(tmp_path):
         assert key in m
     assert m["num_tracks"] > 10
     assert 0.5 < m["expected_feature_age"] <= 1.0  # slow motion, clean frames: KLT holds on
+    lines = (tmp_path / "trk" / "tracks.txt").read_text().splitlines()
+    assert lines[0].startswith("# id t x y")
+    first = lines[1].split()
+    assert len(first) == 4 and "." in first[2]
+    assert json.loads((tmp_path / "trk" / "metrics.json").read_text()) == m
     bad = runner.invoke(
         app, ["eval-tracks", "-s", str(tmp_path / "al/al_data.h5"), "--tracks", "bogus"]
     )
