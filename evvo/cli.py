@@ -472,11 +472,34 @@ def bench(
     out: Annotated[
         Path | None, typer.Option("--out", help="also write the figures as JSON to this file")
     ] = None,
+    tracking: Annotated[
+        bool,
+        typer.Option(
+            "--tracking", help="only the tracking benchmark (held-out sequences, latency)"
+        ),
+    ] = False,
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
 ) -> None:
     """Measure what makes evvo fast or slow: reading LZF event windows (events/s, peak memory)
     and building SBT-Max patches (against a per-event loop). See docs/benchmarks.md."""
     from evvo.tools.bench.data_io import BenchSettings, format_report, run_data_benchmark
     from evvo.tools.bench.patches import format_patch_report, run_patch_benchmark
+
+    if tracking:
+        from evvo.config import load_config
+        from evvo.tools.bench.tracking import format_tracking_report, run_tracking_benchmark
+
+        cfg = load_config(config_file, overrides or [])
+        result = run_tracking_benchmark(cfg.tracker)
+        if out is not None:
+            out.parent.mkdir(parents=True, exist_ok=True)
+            out.write_text(json.dumps(result, indent=2))
+        if json_out:
+            print_json(result)
+        else:
+            typer.echo(format_tracking_report(result))
+        return
 
     settings = BenchSettings.quick() if quick else BenchSettings()
     if num_events is not None:

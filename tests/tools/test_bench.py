@@ -35,3 +35,27 @@ def test_bench_quick_reports_every_figure(tmp_path):
     patches = full["patches"]["rows"]
     assert [r["features"] for r in patches] == [16, 64]
     assert all(r["speedup"] > 1 and r["vectorised_ms"] > 0 for r in patches)
+
+
+def test_tracking_benchmark_reports_every_figure(tmp_path, monkeypatch):
+    import evvo.tools.bench.tracking as tb
+    from evvo.config import TrackerConfig
+    from evvo.frontend.nets.tracker_net import TrackerNet
+    from evvo.tools.train.tracker import TrainTrackerConfig, save_checkpoint
+
+    ckpt = tmp_path / "net.pt"
+    save_checkpoint(ckpt, TrackerNet.from_preset("cpu"), None, TrainTrackerConfig(), 0, {})
+    monkeypatch.setattr(tb, "SPEEDS", (2.0,))
+    monkeypatch.setattr(tb, "SEEDS", (200,))
+    real_build = tb.build_config
+    monkeypatch.setattr(
+        tb, "build_config", lambda *a, **k: real_build(*a, **{**k, "duration_s": 0.2})
+    )
+    result = tb.run_tracking_benchmark(
+        TrackerConfig(checkpoint=ckpt), tmp_path / "cache", latency_features=(2,), latency_repeats=1
+    )
+    assert [r["mode"] for r in result["rows"]] == ["klt", "events", "hybrid"]
+    assert all(0 <= r["expected_feature_age"] <= 1 for r in result["rows"])
+    assert {(r["preset"], r["features"]) for r in result["latency"]} == {("cpu", 2), ("paper", 2)}
+    assert all(r["step_ms"] > 0 for r in result["latency"])
+    assert "| hybrid |" in tb.format_tracking_report(result)

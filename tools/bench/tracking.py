@@ -1,0 +1,113 @@
+"""Tracking benchmark: klt / events / hybrid on held-out simulated sequences at three speeds,
+and the network's step latency for 16/64/256 features (cpu and paper presets, 2 threads).
+
+Held-out sequences: the ``tiny`` preset on the aligned rig, seeds 200-202 (training uses
+100-111), 1 s each, motion speed 1, 4 and 8; the median per-frame image motion of the GT tracks
+is reported beside each row.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from evvo.config import TrackerConfig
+from evvo.frontend.nets.tracker_net import TrackerNet
+from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.evaluate.tracking import evaluate_tracks
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.run import cached_sequence
+
+SPEEDS = (1.0, 4.0, 8.0)
+SEEDS = (200, 201, 202)
+
+
+def pixel_motion_per_frame(tracks_path: Path, frame_period_us: int = 40_000) -> float:
+    """Median GT image motion between consecutive frames, px."""
+    gt = TracksGroundTruth(tracks_path)
+    steps = []
+    for k in range(len(gt)):
+        tr = gt.track(k)
+        at_frames = (tr.t_us % frame_period_us == 0) & tr.visible["ovc/left"]
+        uv = tr.uv["ovc/left"][at_frames]
+        if len(uv) > 1:
+            steps.extend(np.linalg.norm(np.diff(uv, axis=0), axis=1).tolist())
+    return float(np.median(steps)) if steps else 0.0
+
+
+def run_tracking_benchmark(
+    config: TrackerConfig,
+    cache_dir: Path | None = None,
+    latency_features: tuple[int, ...] = (16, 64, 256),
+    latency_repeats: int = 5,
+) -> dict:
+    rows = []
+    for speed, seed in zip(SPEEDS, SEEDS, strict=True):
+        sim = build_config(
+            "tiny",
+            name=f"heldout_s{seed}_v{speed:g}",
+            seed=seed,
+            duration_s=1.0,
+            speed=speed,
+            rig="aligned",
+        )
+        data = cached_sequence(sim, cache_dir)
+        motion = pixel_motion_per_frame(data.parent / f"{sim.name}_tracks_gt.h5")
+        for mode in ("klt", "events", "hybrid"):
+            m = evaluate_tracks(str(data), None, mode, config)
+            rows.append(
+                {
+                    "speed": speed,
+                    "seed": seed,
+                    "px_per_frame": motion,
+                    "mode": mode,
+                    "expected_feature_age": m["expected_feature_age"],
+                    "feature_age": m["feature_age"],
+                    "inlier_ratio": m["inlier_ratio"],
+                    "num_tracks": m["num_tracks"],
+                    "zero_motion_expected_feature_age": m["zero_motion_expected_feature_age"],
+                }
+            )
+    return {"rows": rows, "latency": step_latency(latency_features, repeats=latency_repeats)}
+
+
+@torch.no_grad()
+def step_latency(features=(16, 64, 256), presets=("cpu", "paper"), repeats=5) -> list[dict]:
+    """Median time of one batched tracker step (template encoded once), 2 CPU threads."""
+    torch.set_num_threads(2)
+    out = []
+    for preset in presets:
+        net = TrackerNet.from_preset(preset).eval()
+        for n in features:
+            template = net.encode_template(torch.rand(n, 1, 31, 31))
+            events = torch.rand(n, 10, 31, 31)
+            _, state = net(template, events)  # warm-up, state allocated
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                _, state = net(template, events, state)
+                times.append(time.perf_counter() - start)
+            out.append({"preset": preset, "features": n, "step_ms": 1e3 * statistics.median(times)})
+    return out
+
+
+def format_tracking_report(result: dict) -> str:
+    lines = [
+        "| speed | px/frame | mode | expected FA | FA | inlier ratio | tracks | zero-motion EFA |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['speed']:g} | {r['px_per_frame']:.1f} | {r['mode']} | "
+            f"{r['expected_feature_age']:.3f} | {r['feature_age']:.3f} | {r['inlier_ratio']:.3f} | "
+            f"{r['num_tracks']} | {r['zero_motion_expected_feature_age']:.3f} |"
+        )
+    lines += ["", "| preset | features | step ms (2 threads) |", "|---|---|---|"]
+    lines += [
+        f"| {r['preset']} | {r['features']} | {r['step_ms']:.1f} |" for r in result["latency"]
+    ]
+    return "\n".join(lines)
