@@ -2,8 +2,9 @@
 
 Between frames the network advances every active feature at each event window (``window_us``);
 in ``hybrid`` mode, when a frame arrives, pyramidal KLT refines each feature from the previous
-frame, starting at the event prediction, with a forward-backward check; a feature KLT cannot
-confirm keeps its event prediction. ``events`` mode uses the network only. A track ends when it
+frame, once starting at the event prediction and once without it, each with a forward-backward
+check; the confirmed result with the smaller forward-backward error is kept, and a feature KLT
+cannot confirm keeps its event prediction. ``events`` mode uses the network only. A track ends when it
 leaves the image or a step exceeds ``max_step_px``.
 
 The side-by-side rig (M3ED) is not handled here yet: it needs the rectified pair and the
@@ -100,8 +101,14 @@ class HybridTracker:
         t = self.tracks
         if self.config.mode == TrackMode.hybrid and self._frame is not None and len(t):
             previous = np.array([self._position_at_last_frame(k) for k in t.ids])
-            refined, ok, _ = klt.track(self._frame, image, previous, self.config, initial=t.uv)
-            t.uv = np.where(ok[:, None], refined.astype(np.float64), t.uv)
+            # KLT from the event prediction, and plain pyramidal KLT; where both pass the
+            # forward-backward check the smaller error wins, where neither does the event
+            # prediction stays.
+            guided, ok_g, fb_g = klt.track(self._frame, image, previous, self.config, initial=t.uv)
+            plain, ok_p, fb_p = klt.track(self._frame, image, previous, self.config)
+            use_plain = ok_p & (~ok_g | (fb_p < fb_g))
+            refined = np.where(use_plain[:, None], plain, guided).astype(np.float64)
+            t.uv = np.where((ok_g | ok_p)[:, None], refined, t.uv)
             self._record(t_us, replace=True)
         self._frame = image
         self._frame_positions = {int(k): p.copy() for k, p in zip(t.ids, t.uv, strict=True)}
