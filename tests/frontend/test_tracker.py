@@ -90,3 +90,16 @@ def test_side_by_side_rig_is_refused_for_network_modes(tmp_path, aligned):
         ],
     )
     assert out.exit_code == 2 and "aligned rig" in out.stderr
+
+
+def test_committed_checkpoint_loads_and_beats_zero_motion(tmp_path):
+    from evvo.frontend.weights import DEFAULT_TRACKER
+    from evvo.tools.evaluate.tracking import evaluate_tracks
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    assert DEFAULT_TRACKER[TrackerConfig().preset].is_file()
+    cfg = build_config("tiny", name="held", seed=201, rig="aligned", speed=4.0, duration_s=0.5)
+    result = simulate(cfg, tmp_path)
+    m = evaluate_tracks(str(result.data_path), None, "events", TrackerConfig())
+    assert m["expected_feature_age"] > m["zero_motion_expected_feature_age"] + 0.1
