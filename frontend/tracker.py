@@ -4,8 +4,8 @@ Between frames the network advances every active feature at each event window (`
 in ``hybrid`` mode, when a frame arrives, pyramidal KLT refines each feature from the previous
 frame, once starting at the event prediction and once without it, each with a forward-backward
 check; the confirmed result with the smaller forward-backward error is kept, and a feature KLT
-cannot confirm keeps its event prediction. ``events`` mode uses the network only. A track ends when it
-leaves the image or a step exceeds ``max_step_px``.
+cannot confirm keeps its event prediction. ``events`` mode uses the network only. A track ends
+when it leaves the image or a step exceeds ``max_step_px``.
 
 The side-by-side rig (M3ED) is not handled here yet: it needs the rectified pair and the
 disparity module.
