@@ -147,6 +147,19 @@ class Sequence:
             return None
         return read_imu(h5.require_group(self._file, "ovc/imu"))
 
+    def is_aligned_rig(
+        self, event_camera: str = "prophesee/left", frame_camera: str = "ovc/left"
+    ) -> bool:
+        """True when the frame camera shares the event camera's optics (DAVIS, beam splitter):
+        identity extrinsics and the same intrinsics, distortion and resolution."""
+        ev, fr = self.calibration(event_camera), self.calibration(frame_camera)
+        return (
+            np.allclose(ev.T_this_other(fr), np.eye(4), atol=1e-9)
+            and np.allclose(ev.intrinsics, fr.intrinsics)
+            and np.allclose(ev.distortion, fr.distortion)
+            and ev.resolution == fr.resolution
+        )
+
     def rectification(
         self, event_camera: str = "prophesee/left", frame_camera: str = "ovc/left", alpha: float = 0
     ) -> StereoRectification:

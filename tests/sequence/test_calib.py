@@ -88,3 +88,19 @@ def test_bad_calibration(make_sequence, edit_h5, edit, message):
     edit_h5(path, edit)
     with Sequence.open(path) as seq, pytest.raises(SequenceError, match=message):
         seq.cameras
+
+
+def test_aligned_rig_detection(make_sequence, edit_h5):
+    path = make_sequence()
+    with Sequence.open(path) as seq:
+        assert not seq.is_aligned_rig()  # the fixture's frame camera sits 7 cm above
+
+    def align(f):
+        for key in ("intrinsics", "distortion_coeffs", "resolution"):
+            del f[f"ovc/left/calib/{key}"]
+            f[f"ovc/left/calib/{key}"] = f[f"prophesee/left/calib/{key}"][()]
+        f["ovc/left/calib/T_to_prophesee_left"][...] = np.eye(4)
+
+    edit_h5(path, align)
+    with Sequence.open(path) as seq:
+        assert seq.is_aligned_rig()

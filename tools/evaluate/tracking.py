@@ -141,7 +141,7 @@ def network_tracks(
     """Event (or hybrid) tracks on an aligned rig, started at the GT tracks' starts."""
     from evvo.frontend.tracker import HybridTracker
 
-    if seq.calibration("ovc/left").T_pl_cam.tolist() != np.eye(4).tolist():
+    if not seq.is_aligned_rig():
         raise ConfigError(
             f"{seq.paths.data.name}: --tracks {config.mode.value} runs on an aligned rig only so "
             "far (simulate with --rig aligned); the side-by-side rig needs the disparity module"

@@ -33,7 +33,7 @@ class TrackSequence:
 
     def __init__(self, data_path: Path, step_us: int, max_steps: int, patch: int = 31):
         with Sequence.open(data_path) as seq:
-            if seq.calibration("ovc/left").T_pl_cam.tolist() != np.eye(4).tolist():
+            if not seq.is_aligned_rig():
                 raise TrackingError(
                     f"{data_path}: training expects the aligned rig (--rig aligned)"
                 )
