@@ -213,31 +213,40 @@ def demo(
 ) -> None:
     """Build the embedded demo sequence (cached) and run what has landed on it.
 
-    The pipeline (evvo run) has not landed yet: the demo stops after simulate + info and says
-    so; it produces no trajectory and no ATE.
+    The pipeline (evvo run) has not landed yet: the demo stops after simulate, info and the KLT
+    tracking metrics, and says so; it produces no trajectory and no ATE.
     """
     from evvo.sequence.m3ed import Sequence
+    from evvo.tools.evaluate.tracking import evaluate_tracks
     from evvo.tools.simulate.config import preset as sim_preset
     from evvo.tools.simulate.run import cached_sequence
 
     data = cached_sequence(sim_preset("demo"), out, progress=not json_out and sys.stderr.isatty())
     with Sequence.open(data) as seq:
         summary = seq.info()
-    missing = ["run", "eval"]
+    tracking = evaluate_tracks(str(data), None, "klt")
+    stages = ["simulate", "info", "eval-tracks (klt)"]
     if json_out:
         print_json(
             {
                 "status": "incomplete",
-                "stages_run": ["simulate", "info"],
-                "stages_missing": missing,
+                "stages_run": stages,
+                "stages_missing": ["run", "eval"],
                 "sequence": summary,
+                "tracking": tracking,
             }
         )
         return
     typer.echo(format_info(summary))
     typer.echo(
+        f"\nKLT feature tracking against the GT tracks ({tracking['num_tracks']} tracks): "
+        f"expected feature age {tracking['expected_feature_age']:.3f}, inlier ratio "
+        f"{tracking['inlier_ratio']:.3f} (zero motion "
+        f"{tracking['zero_motion_expected_feature_age']:.3f})"
+    )
+    typer.echo(
         "\ndemo incomplete: the pipeline (evvo run) has not landed yet, so there is no "
-        "trajectory to evaluate and no ATE table. Stages run: simulate, info."
+        f"trajectory to evaluate and no ATE table. Stages run: {', '.join(stages)}."
     )
 
 

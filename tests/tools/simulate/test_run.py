@@ -273,7 +273,8 @@ def test_demo_runs_what_has_landed_and_says_so(tmp_path, monkeypatch):
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
     assert report["status"] == "incomplete"
-    assert report["stages_run"] == ["simulate", "info"]
+    assert report["stages_run"] == ["simulate", "info", "eval-tracks (klt)"]
+    assert 0 <= report["tracking"]["expected_feature_age"] <= 1
     assert report["sequence"]["cameras"]["prophesee/left"]["num_events"] > 0
     text = runner.invoke(app, ["demo", "--out", str(tmp_path)])
     assert text.exit_code == 0 and "demo incomplete" in text.stdout
