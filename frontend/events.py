@@ -44,6 +44,10 @@ def sbt_max_patches(
     out = np.zeros(n * channels * size * size, np.float32)
     if n == 0 or len(t_us) == 0:
         return out.reshape(n, channels, size, size)
+    t_all = np.asarray(t_us)
+    in_window = (t_all >= t0_us) & (t_all < t1_us)
+    if not in_window.all():  # events outside the window would land in wrong channels
+        x, y, t_us, p = (np.asarray(a)[in_window] for a in (x, y, t_us, p))
     ex = np.asarray(x, dtype=np.float64)
     order = np.argsort(ex, kind="stable")
     xs = ex[order]

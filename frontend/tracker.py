@@ -55,6 +55,12 @@ class HybridTracker:
             raise TrackingError(
                 f"HybridTracker runs events or hybrid mode, not {config.mode.value}"
             )
+        channels = net.event_encoder.stage0[0].in_channels
+        if channels != 2 * config.num_bins:
+            raise TrackingError(
+                f"the network takes {channels // 2} temporal bins, tracker.num_bins is "
+                f"{config.num_bins}"
+            )
         self.net = net.eval()
         self.config = config
         self.width, self.height = image_size
@@ -93,8 +99,8 @@ class HybridTracker:
         new = t.uv + delta
         ok = (np.linalg.norm(delta, axis=1) <= self.config.max_step_px) & self._inside(new)
         t.uv = new
+        self._keep(ok)  # a rejected step (too large, off the image) is not recorded
         self._record(t1_us)
-        self._keep(ok)
 
     def frame(self, image: np.ndarray, t_us: int) -> None:
         """A new frame: in hybrid mode, KLT refines the event predictions."""

@@ -52,3 +52,12 @@ def test_most_recent_event_wins_and_empty_inputs():
     assert sbt_max_patches(x, y, t, p, 0, 1000, np.zeros((0, 2))).shape == (0, 10, 31, 31)
     with pytest.raises(TrackingError, match="empty"):
         sbt_max_patches(x, y, t, p, 10, 10, np.array([[3.0, 3.0]]))
+
+
+def test_events_outside_the_window_are_ignored():
+    x = np.array([5, 5, 5], np.uint16)
+    y = np.array([5, 5, 5], np.uint16)
+    t = np.array([-10, 500, 1200], np.int64)
+    p = np.zeros(3, np.int8)
+    patch = sbt_max_patches(x, y, t, p, 0, 1000, np.array([[5.5, 5.5]]), patch_size=5)
+    assert np.count_nonzero(patch) == 1 and patch.max() == pytest.approx(0.5)

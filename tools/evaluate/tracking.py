@@ -3,7 +3,8 @@
 For every GT track the tracker starts at the GT position at the track's start; predictions are
 interpolated linearly to the GT sample times. For each threshold tau in 1..31 px:
 
-- a track is an inlier if its error at the second GT sample after the start is below tau;
+- a track is an inlier if its error at the first and second GT samples after the start is
+  below tau (as the reference evaluation counts it);
 - its feature age is the time until the error first exceeds tau (or the tracker loses it),
   divided by the GT track's duration;
 - feature age(tau) is the mean over inlier tracks, expected FA(tau) = inlier ratio x that.
@@ -50,10 +51,11 @@ def track_metrics(
     for k, ((t_gt, uv_gt, t_start, t_end), pred) in enumerate(zip(gt, predicted, strict=True)):
         alive = (t_gt >= t_start) & (t_gt < t_end)
         t_gt, uv_gt = t_gt[alive], uv_gt[alive]
-        if len(t_gt) < 3 or t_end <= t_start or len(pred.t_us) == 0:
-            continue
+        if len(t_gt) < 3 or t_end <= t_start:
+            continue  # too short to judge
         used += 1
-        covered = t_gt <= pred.t_us[-1]  # after the last prediction the track is lost
+        # after the last prediction the track is lost (no prediction at all: lost at once)
+        covered = t_gt <= pred.t_us[-1] if len(pred.t_us) else np.zeros(len(t_gt), bool)
         err = np.full(len(t_gt), np.inf)
         if covered.any():
             u = np.interp(t_gt[covered], pred.t_us, pred.uv[:, 0])
@@ -61,7 +63,7 @@ def track_metrics(
             err[covered] = np.hypot(u - uv_gt[covered, 0], v - uv_gt[covered, 1])
         duration = float(t_end - t_start)
         for j, tau in enumerate(thresholds_px):
-            inlier[k, j] = err[2] < tau
+            inlier[k, j] = bool(np.all(err[1:3] < tau))  # within tau at both first steps
             over = np.flatnonzero(err >= tau)
             t_fail = t_gt[over[0]] if len(over) else t_end
             ages[k, j] = min(float(t_fail - t_start), duration) / duration
@@ -160,6 +162,9 @@ def network_tracks(
     t = min(starts)
     t_end = max(g[3] for g in gt)
     while t < t_end:
+        # a window ends at the next frame at the latest, so no frame (and no start) is skipped
+        following = frames.ts_us[frames.ts_us > t]
+        t_next = min(t + window_us, int(following[0])) if len(following) else t + window_us
         if t in frame_index:
             image = frames[frame_index[t]].image
             tracker.frame(image, t)
@@ -167,9 +172,9 @@ def network_tracks(
             if new:
                 uv0 = np.array([gt[k][1][0] for k in new])
                 tracker.add(np.array(new, np.int64), uv0, image, t)
-        w = events.read(t, t + window_us)
-        tracker.step(w.x, w.y, w.t_us, w.p, t, t + window_us)
-        t += window_us
+        w = events.read(t, t_next)
+        tracker.step(w.x, w.y, w.t_us, w.p, t, t_next)
+        t = t_next
     predicted = []
     for k in range(len(gt)):
         hist = tracker.history.get(k, [])
@@ -214,6 +219,12 @@ def evaluate_tracks(
             from evvo.frontend.weights import load_tracker_weights
 
             net = load_tracker_weights(config)
+            trained = getattr(net, "trained_step_us", None)
+            if trained is not None and trained != window_us:
+                raise ConfigError(
+                    f"the tracker was trained on {trained} us event windows, not {window_us} us "
+                    f"(set data.window_us={trained})"
+                )
             gt, predicted = network_tracks(seq, gt_tracks, config, net, window_us)
     result = track_metrics(gt, predicted)
     zero = track_metrics(gt, zero_motion(gt))

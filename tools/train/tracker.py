@@ -316,4 +316,5 @@ def load_tracker(path: Path) -> TrackerNet:
         raise ConfigError(f"{path}: not an evvo tracker checkpoint")
     net = TrackerNet.from_preset(ckpt["preset"])
     net.load_state_dict(ckpt["model"])
+    net.trained_step_us = int(ckpt.get("config", {}).get("step_us", 10_000))
     return net.eval()

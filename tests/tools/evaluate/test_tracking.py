@@ -72,3 +72,23 @@ def test_eval_tracks_klt_on_a_simulated_sequence(tmp_path):
         app, ["eval-tracks", "-s", str(tmp_path / "al/al_data.h5"), "--tracks", "bogus"]
     )
     assert bad.exit_code == 2 and "--tracks 'bogus'" in bad.stderr
+
+
+def test_a_track_without_prediction_counts_as_lost():
+    gt = [_gt(), _gt(t0=50_000)]
+    pred = [
+        PredictedTrack(gt[0][0], gt[0][1]),
+        PredictedTrack(np.zeros(0, np.int64), np.zeros((0, 2))),
+    ]
+    m = track_metrics(gt, pred)
+    assert m["num_tracks"] == 2 and m["inlier_ratio"] == pytest.approx(0.5)
+    assert m["expected_feature_age"] == pytest.approx(0.5)
+
+
+def test_inlier_needs_both_first_steps():
+    t, uv, t0, t1 = _gt()
+    jumpy = uv.copy()
+    jumpy[1] += [5.0, 0.0]  # off at the first step, back at the second
+    m = track_metrics([(t, uv, t0, t1)], [PredictedTrack(t, jumpy)])
+    assert m["inlier_ratio_per_threshold"][3] == 0.0  # tau = 4 px
+    assert m["inlier_ratio_per_threshold"][5] == 1.0  # tau = 6 px
