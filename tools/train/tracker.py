@@ -17,6 +17,7 @@ import logging
 import pickle
 import time
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -26,9 +27,11 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.events import sbt_max_patches
 from evvo.frontend.nets.tracker_net import TrackerNet, TrackerPreset, count_parameters
+from evvo.sequence.calib import invert_se3
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.tracker_data import TrackSequence
+from evvo.tools.train.triangulate import triangulate_dlt
 
 log = logging.getLogger(__name__)
 PATCH = 31
@@ -60,6 +63,10 @@ class TrainTrackerConfig(BaseModel):
     rotation_deg: float = Field(15.0, ge=0)
     scale: float = Field(0.1, ge=0)
     translation_px: float = Field(3.0, ge=0)
+    supervision: Literal["tracks", "pose"] = Field(
+        "tracks", description="GT tracks, or pose supervision (DLT + reprojection, fine-tuning)"
+    )
+    init_checkpoint: Path | None = Field(None, description="start from these weights")
     seed: int = 0
     threads: int = Field(2, gt=0)
     checkpoint_every: int = Field(250, gt=0)
@@ -130,7 +137,7 @@ def _augment(rng: np.random.Generator, n: int, cfg: TrainTrackerConfig) -> tuple
     return A, shift
 
 
-def unroll_loss(
+def _unroll(
     net: TrackerNet,
     seq: TrackSequence,
     start_index: int,
@@ -138,15 +145,14 @@ def unroll_loss(
     steps: int,
     cfg: TrainTrackerConfig,
     rng: np.random.Generator | None,
-) -> tuple[torch.Tensor, dict]:
-    """Truncated L1 loss of one unroll; ``rng=None`` disables augmentation (validation)."""
+):
+    """Run the network on its own predictions; yields (step j, patch centres (K, 2), predicted
+    displacement (K, 2) tensor in the image frame) and advances the estimate after each."""
     start = seq.starts[start_index]
-    gt = start.gt_uv[track_ids]  # (K, S + 1, 2)
     templates = torch.from_numpy(start.templates[track_ids][:, None])
     template = net.encode_template(templates)
-    estimate = gt[:, 0].astype(np.float64).copy()
+    estimate = start.gt_uv[track_ids][:, 0].astype(np.float64).copy()
     state = None
-    losses, errors = [], []
     for j in range(1, steps + 1):
         t0 = start.t_us + (j - 1) * seq.step_us
         x, y, t, p = seq.window(t0, t0 + seq.step_us)
@@ -174,16 +180,79 @@ def unroll_loss(
         pred_aug, state = net(template, torch.from_numpy(patches), state)
         A_inv = torch.from_numpy(np.linalg.inv(A)).float()
         pred = torch.einsum("nij,nj->ni", A_inv, pred_aug)  # back to the image frame
-        target = torch.from_numpy((gt[:, j] - centre).astype(np.float32))
-        err = (pred - target).abs().sum(dim=1)
-        keep = (err.detach() < PATCH // 2).float()  # truncated: lost steps do not teach
-        losses.append((err * keep).sum() / keep.sum().clamp(min=1))
+        yield j, centre, pred
         estimate = centre + pred.detach().numpy()
-        errors.append(np.linalg.norm(estimate - gt[:, j], axis=1))
+
+
+def _truncated_l1(pred: torch.Tensor, target: np.ndarray) -> torch.Tensor:
+    """Mean L1 over the tracks whose error is under the patch radius (lost steps do not teach)."""
+    err = (pred - torch.from_numpy(target.astype(np.float32))).abs().sum(dim=1)
+    keep = (err.detach() < PATCH // 2).float()
+    return (err * keep).sum() / keep.sum().clamp(min=1)
+
+
+def unroll_loss(
+    net: TrackerNet,
+    seq: TrackSequence,
+    start_index: int,
+    track_ids: np.ndarray,
+    steps: int,
+    cfg: TrainTrackerConfig,
+    rng: np.random.Generator | None,
+) -> tuple[torch.Tensor, dict]:
+    """Truncated L1 loss against the GT tracks; ``rng=None`` disables augmentation."""
+    gt = seq.starts[start_index].gt_uv[track_ids]  # (K, S + 1, 2)
+    losses, errors = [], []
+    for j, centre, pred in _unroll(net, seq, start_index, track_ids, steps, cfg, rng):
+        losses.append(_truncated_l1(pred, gt[:, j] - centre))
+        errors.append(np.linalg.norm(centre + pred.detach().numpy() - gt[:, j], axis=1))
     err_end = errors[-1]
     return torch.stack(losses).mean(), {
         "endpoint_px": float(np.median(err_end)),
         "tracked": float(np.mean(err_end < 3.0)),
+    }
+
+
+def pose_supervised_loss(
+    net: TrackerNet,
+    seq: TrackSequence,
+    start_index: int,
+    track_ids: np.ndarray,
+    steps: int,
+    cfg: TrainTrackerConfig,
+    rng: np.random.Generator | None,
+) -> tuple[torch.Tensor, dict]:
+    """The paper's fine-tuning loss, without GT tracks: each predicted track is triangulated
+    (DLT) from the GT camera poses, reprojected into every pose, and the predictions are pulled
+    towards the reprojections (truncated L1)."""
+    if seq.pose_gt is None:
+        raise TrackingError("pose supervision needs pose ground truth")
+    start = seq.starts[start_index]
+    times = start.t_us + seq.step_us * np.arange(steps + 1)
+    poses = seq.pose_gt.interpolate(times)  # (S + 1, 4, 4) T_world_cam
+    centres, preds = [], []
+    for _, centre, pred in _unroll(net, seq, start_index, track_ids, steps, cfg, rng):
+        centres.append(centre)
+        preds.append(pred)
+    positions = [start.gt_uv[track_ids][:, 0]] + [
+        c + p.detach().numpy() for c, p in zip(centres, preds, strict=True)
+    ]
+    track_uv = np.stack(positions, axis=1)  # (K, S + 1, 2) predicted, start included
+    targets = np.empty_like(track_uv)
+    for k in range(len(track_uv)):
+        xy = seq.calib.unproject(track_uv[k])
+        point = triangulate_dlt(xy, poses)
+        targets[k] = seq.calib.project(
+            (invert_se3(poses)[:, :3, :3] @ point) + invert_se3(poses)[:, :3, 3]
+        )
+    losses = [
+        _truncated_l1(pred, targets[:, j + 1] - centre)
+        for j, (centre, pred) in enumerate(zip(centres, preds, strict=True))
+    ]
+    reproj = np.linalg.norm(track_uv[:, 1:] - targets[:, 1:], axis=2)
+    return torch.stack(losses).mean(), {
+        "endpoint_px": float(np.median(reproj[:, -1])),
+        "tracked": float(np.mean(reproj[:, -1] < 3.0)),
     }
 
 
@@ -200,6 +269,8 @@ def train_tracker(
     held_out = sequences[-1]
     train_set = sequences[:-1] or sequences
     net = TrackerNet.from_preset(cfg.preset)
+    if cfg.init_checkpoint is not None:
+        net.load_state_dict(load_tracker(cfg.init_checkpoint).state_dict())
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:
@@ -229,7 +300,8 @@ def train_tracker(
             seq, si = choices[int(rng.integers(len(choices)))]
             n = len(seq.starts[si].gt_uv)
             ids = rng.choice(n, size=min(n, cfg.batch_tracks), replace=False)
-            loss, info = unroll_loss(net, seq, si, ids, steps, cfg, rng)
+            loss_fn = pose_supervised_loss if cfg.supervision == "pose" else unroll_loss
+            loss, info = loss_fn(net, seq, si, ids, steps, cfg, rng)
             opt.zero_grad()
             loss.backward()
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)

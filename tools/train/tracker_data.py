@@ -42,6 +42,8 @@ class TrackSequence:
             self.x, self.y = window.x.astype(np.float32), window.y.astype(np.float32)
             self.t_us, self.p = window.t_us, window.p
             frames = seq.frames("ovc/left")
+            self.calib = seq.calibration("prophesee/left")
+            self.pose_gt = seq.pose_gt
             tracks = TracksGroundTruth(seq.paths.tracks_gt)
             self.starts = self._starts(frames, tracks, step_us, max_steps, patch)
         self.step_us = step_us

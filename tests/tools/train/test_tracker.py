@@ -107,3 +107,39 @@ def test_committed_config_is_valid():
         Path(__file__).resolve().parents[3] / "configs" / "train_tracker_cpu.yaml"
     )
     assert cfg.preset.value == "cpu" and len(cfg.data.seeds) == 12
+
+
+def test_pose_supervision_is_consistent_and_trains(tiny_config):
+    from evvo.tools.train.tracker import pose_supervised_loss
+    from evvo.tools.train.triangulate import reproject, triangulate_dlt
+
+    seq = build_sequences(tiny_config)[0]
+    start = max(range(len(seq.starts)), key=lambda i: len(seq.starts[i].gt_uv))
+    gt = seq.starts[start].gt_uv
+    # GT tracks triangulate to points that reproject onto themselves: poses and calibration agree
+    # (to about 0.1 px: the 10 Hz GT poses are interpolated to the 10 ms steps)
+    times = seq.starts[start].t_us + seq.step_us * np.arange(gt.shape[1])
+    poses = seq.pose_gt.interpolate(times)
+    xy = seq.calib.unproject(gt[0])
+    np.testing.assert_allclose(reproject(triangulate_dlt(xy, poses), poses), xy, atol=3e-3)
+    torch.manual_seed(0)
+    net = TrackerNet.from_preset("cpu")
+    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    ids = np.arange(min(8, len(gt)))
+    losses = []
+    for _ in range(20):
+        loss, info = pose_supervised_loss(net, seq, start, ids, 3, tiny_config, None)
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(loss.item())
+    assert np.isfinite(losses).all() and np.mean(losses[-5:]) < np.mean(losses[:5])
+    assert "endpoint_px" in info
+
+
+def test_committed_fine_tuning_config_is_valid():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = load_train_config(root / "configs" / "train_tracker_pose_cpu.yaml")
+    assert cfg.supervision == "pose" and cfg.lr == 1e-6 and cfg.iterations == 700
