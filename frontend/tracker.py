@@ -23,9 +23,7 @@ from evvo.config import TrackerConfig, TrackMode
 from evvo.errors import TrackingError
 from evvo.frontend import klt
 from evvo.frontend.events import sbt_max_patches
-from evvo.frontend.nets.tracker_net import TrackerNet, TrackerState
-
-PATCH = 31
+from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
 
 
 @dataclass
@@ -79,7 +77,7 @@ class HybridTracker:
             t.template = enc
         else:
             t.template = tuple(torch.cat([a, b]) for a, b in zip(t.template, enc, strict=True))
-        t.state = _grow_state(t.state, len(ids), self.net)
+        t.state = _grow_state(t.state, len(ids))
         t.ids = np.concatenate([t.ids, ids])
         t.uv = np.concatenate([t.uv, uv.astype(np.float64)])
         for k, p in zip(ids.tolist(), uv, strict=True):
@@ -149,7 +147,7 @@ class HybridTracker:
         t.state = t.state.select(keep)
 
 
-def _grow_state(state: TrackerState | None, n: int, net: TrackerNet) -> TrackerState | None:
+def _grow_state(state: TrackerState | None, n: int) -> TrackerState | None:
     """Append zero states for ``n`` new tracks (None stays None: all tracks start fresh)."""
     if state is None or state.lstm is None:
         return state

@@ -10,7 +10,7 @@ and a linear layer gives the displacement (N, 2) px for this step.
 from __future__ import annotations
 
 import enum
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import torch
 from torch import nn
@@ -46,7 +46,6 @@ class TrackerState:
 
     lstm: tuple[torch.Tensor, torch.Tensor] | None = None
     attention: torch.Tensor | None = None
-    extras: dict = field(default_factory=dict)
 
     def select(self, keep: torch.Tensor) -> TrackerState:
         """The state of the tracks where ``keep`` (N,) bool is True."""

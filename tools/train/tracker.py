@@ -26,7 +26,7 @@ from pydantic import BaseModel, ConfigDict, Field, ValidationError
 
 from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.events import sbt_max_patches
-from evvo.frontend.nets.tracker_net import TrackerNet, TrackerPreset, count_parameters
+from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset, count_parameters
 from evvo.sequence.calib import invert_se3
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
@@ -34,7 +34,6 @@ from evvo.tools.train.tracker_data import TrackSequence
 from evvo.tools.train.triangulate import triangulate_dlt
 
 log = logging.getLogger(__name__)
-PATCH = 31
 
 
 class TrainDataConfig(BaseModel):
@@ -278,6 +277,9 @@ def train_tracker(
         net.load_state_dict(ckpt["model"])
         opt.load_state_dict(ckpt["optimizer"])
         first = int(ckpt["iteration"])
+        if ckpt.get("rng") is not None:  # continue the same sampling and augmentation stream
+            rng.bit_generator.state = ckpt["rng"]
+            torch.set_rng_state(ckpt["torch_rng"])
     metrics_path = out_dir / "metrics.csv"
     new_file = not metrics_path.exists() or resume is None
     started = time.perf_counter()
@@ -326,7 +328,7 @@ def train_tracker(
                     info["endpoint_px"],
                 )
             if (it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1:
-                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {})
+                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng)
     validation = validate(net, held_out, cfg)
     summary = {
         "iterations": cfg.iterations,
@@ -361,9 +363,19 @@ def validate(net: TrackerNet, seq: TrackSequence, cfg: TrainTrackerConfig) -> di
     }
 
 
-def save_checkpoint(path: Path, net, opt, cfg: TrainTrackerConfig, iteration: int, metrics: dict):
+def save_checkpoint(
+    path: Path,
+    net,
+    opt,
+    cfg: TrainTrackerConfig,
+    iteration: int,
+    metrics: dict,
+    rng: np.random.Generator | None = None,
+):
     torch.save(
         {
+            "rng": None if rng is None else rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
             "model": net.state_dict(),
             "optimizer": None if opt is None else opt.state_dict(),
             "preset": cfg.preset.value,
