@@ -88,19 +88,26 @@ def track_metrics(
     }
 
 
+def gt_tracks_on(
+    gt_tracks: TracksGroundTruth, camera: str
+) -> tuple[list[tuple[np.ndarray, np.ndarray, int, int]], dict[int, list[int]]]:
+    """GT tracks as ``(t_us, uv, t_start_us, t_end_us)`` in ``camera``, and track ids by start."""
+    gt, starts = [], {}
+    for k in range(len(gt_tracks)):
+        tr = gt_tracks.track(k)
+        gt.append((tr.t_us, tr.uv[camera].astype(np.float64), tr.t_start_us, tr.t_end_us))
+        starts.setdefault(int(tr.t_start_us), []).append(k)
+    return gt, starts
+
+
 def klt_tracks(
     seq: Sequence, gt_tracks: TracksGroundTruth, camera: str, config: TrackerConfig
 ) -> tuple[list, list[PredictedTrack]]:
     """Frame-only KLT tracks started at each GT track's start frame and GT position."""
     frames = seq.frames(camera)
-    starts = {}
-    gt = []
-    for k in range(len(gt_tracks)):
-        tr = gt_tracks.track(k)
-        gt.append((tr.t_us, tr.uv[camera].astype(np.float64), tr.t_start_us, tr.t_end_us))
-        index = int(np.searchsorted(frames.ts_us, tr.t_start_us))
-        if index < len(frames) and frames.ts_us[index] == tr.t_start_us:
-            starts.setdefault(index, []).append(k)
+    gt, by_time = gt_tracks_on(gt_tracks, camera)
+    frame_of = {int(t): i for i, t in enumerate(frames.ts_us)}
+    starts = {frame_of[t]: ids for t, ids in by_time.items() if t in frame_of}
     paths: dict[int, list] = {k: [] for k in range(len(gt_tracks))}
     active = np.zeros(0, np.int64)
     pos = np.zeros((0, 2), np.float32)
@@ -150,14 +157,10 @@ def network_tracks(
         )
     frames = seq.frames("ovc/left")
     events = seq.events("prophesee/left")
-    gt, starts = [], {}
-    for k in range(len(gt_tracks)):
-        tr = gt_tracks.track(k)
-        gt.append((tr.t_us, tr.uv["ovc/left"].astype(np.float64), tr.t_start_us, tr.t_end_us))
-        starts.setdefault(int(tr.t_start_us), []).append(k)
+    gt, starts = gt_tracks_on(gt_tracks, "ovc/left")
     if not starts:
         raise TrackingError(f"{gt_tracks.path}: no GT tracks")
-    tracker = HybridTracker(net, config, frames_size(frames))
+    tracker = HybridTracker(net, config, (frames.width, frames.height))
     frame_index = {int(t): i for i, t in enumerate(frames.ts_us)}
     t = min(starts)
     t_end = max(g[3] for g in gt)
@@ -185,10 +188,6 @@ def network_tracks(
             )
         )
     return gt, predicted
-
-
-def frames_size(frames) -> tuple[int, int]:
-    return frames.width, frames.height
 
 
 def evaluate_tracks(

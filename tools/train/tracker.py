@@ -190,6 +190,11 @@ def _truncated_l1(pred: torch.Tensor, target: np.ndarray) -> torch.Tensor:
     return (err * keep).sum() / keep.sum().clamp(min=1)
 
 
+def _endpoint_stats(err_px: np.ndarray) -> dict:
+    """Median error at the end of an unroll and the share of tracks within 3 px."""
+    return {"endpoint_px": float(np.median(err_px)), "tracked": float(np.mean(err_px < 3.0))}
+
+
 def unroll_loss(
     net: TrackerNet,
     seq: TrackSequence,
@@ -205,11 +210,7 @@ def unroll_loss(
     for j, centre, pred in _unroll(net, seq, start_index, track_ids, steps, cfg, rng):
         losses.append(_truncated_l1(pred, gt[:, j] - centre))
         errors.append(np.linalg.norm(centre + pred.detach().numpy() - gt[:, j], axis=1))
-    err_end = errors[-1]
-    return torch.stack(losses).mean(), {
-        "endpoint_px": float(np.median(err_end)),
-        "tracked": float(np.mean(err_end < 3.0)),
-    }
+    return torch.stack(losses).mean(), _endpoint_stats(errors[-1])
 
 
 def pose_supervised_loss(
@@ -238,21 +239,16 @@ def pose_supervised_loss(
     ]
     track_uv = np.stack(positions, axis=1)  # (K, S + 1, 2) predicted, start included
     targets = np.empty_like(track_uv)
+    T_cam_world = invert_se3(poses)
     for k in range(len(track_uv)):
-        xy = seq.calib.unproject(track_uv[k])
-        point = triangulate_dlt(xy, poses)
-        targets[k] = seq.calib.project(
-            (invert_se3(poses)[:, :3, :3] @ point) + invert_se3(poses)[:, :3, 3]
-        )
+        point = triangulate_dlt(seq.calib.unproject(track_uv[k]), poses)
+        targets[k] = seq.calib.project(T_cam_world[:, :3, :3] @ point + T_cam_world[:, :3, 3])
     losses = [
         _truncated_l1(pred, targets[:, j + 1] - centre)
         for j, (centre, pred) in enumerate(zip(centres, preds, strict=True))
     ]
     reproj = np.linalg.norm(track_uv[:, 1:] - targets[:, 1:], axis=2)
-    return torch.stack(losses).mean(), {
-        "endpoint_px": float(np.median(reproj[:, -1])),
-        "tracked": float(np.mean(reproj[:, -1] < 3.0)),
-    }
+    return torch.stack(losses).mean(), _endpoint_stats(reproj[:, -1])
 
 
 def train_tracker(

@@ -10,10 +10,10 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-import cv2
 import numpy as np
 
 from evvo.errors import TrackingError
+from evvo.frontend.tracker import templates_from_frame
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
 
@@ -67,15 +67,7 @@ class TrackSequence:
             index = int(np.searchsorted(frames.ts_us, t_start))
             image = frames[index].image
             gt = np.stack(uvs).astype(np.float32)
-            templates = (
-                np.stack(
-                    [
-                        cv2.getRectSubPix(image, (patch, patch), tuple(map(float, uv[0])))
-                        for uv in gt
-                    ]
-                ).astype(np.float32)
-                / 255.0
-            )
+            templates = templates_from_frame(image, gt[:, 0]).numpy()[:, 0]
             starts.append(Start(index, t_start, gt, templates))
         return starts
 
