@@ -501,32 +501,28 @@ def bench(
 
         cfg = load_config(config_file, overrides or [])
         result = run_tracking_benchmark(cfg.tracker)
-        if out is not None:
-            out.parent.mkdir(parents=True, exist_ok=True)
-            out.write_text(json.dumps(result, indent=2))
-        if json_out:
-            print_json(result)
-        else:
-            typer.echo(format_tracking_report(result))
-        return
-
-    settings = BenchSettings.quick() if quick else BenchSettings()
-    if num_events is not None:
-        settings = settings.with_events(num_events)
-    data = run_data_benchmark(settings, workdir, progress=not json_out and sys.stderr.isatty())
-    patches = (
-        run_patch_benchmark(num_features=(16, 64), num_events=30_000, loop_events=3_000, repeats=2)
-        if quick
-        else run_patch_benchmark()
-    )
-    result = {"data": data, "patches": patches}
+        text = format_tracking_report(result)
+    else:
+        settings = BenchSettings.quick() if quick else BenchSettings()
+        if num_events is not None:
+            settings = settings.with_events(num_events)
+        data = run_data_benchmark(settings, workdir, progress=not json_out and sys.stderr.isatty())
+        patches = (
+            run_patch_benchmark(
+                num_features=(16, 64), num_events=30_000, loop_events=3_000, repeats=2
+            )
+            if quick
+            else run_patch_benchmark()
+        )
+        result = {"data": data, "patches": patches}
+        text = format_report(data) + "\n\n" + format_patch_report(patches)
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2))
     if json_out:
         print_json(result)
     else:
-        typer.echo(format_report(data) + "\n\n" + format_patch_report(patches))
+        typer.echo(text)
 
 
 def main() -> None:
