@@ -1,0 +1,69 @@
+"""SE(3) helpers shared by PnP, the smoother and the pipeline.
+
+Poses are (4, 4) float64 matrices ``T_a_b`` (points from frame b into frame a).
+"""
+
+from __future__ import annotations
+
+import gtsam
+import numpy as np
+from scipy.spatial.transform import Rotation
+
+from evvo.sequence.calib import invert_se3
+
+
+def to_pose3(T: np.ndarray) -> gtsam.Pose3:
+    return gtsam.Pose3(np.asarray(T, dtype=np.float64))
+
+
+def from_pose3(pose: gtsam.Pose3) -> np.ndarray:
+    return np.asarray(pose.matrix(), dtype=np.float64)
+
+
+def se3_log(T: np.ndarray) -> np.ndarray:
+    """(6,) twist (rotation vector, translation) of a relative motion, a small-motion log."""
+    return np.concatenate([Rotation.from_matrix(T[:3, :3]).as_rotvec(), T[:3, 3]])
+
+
+def se3_exp(xi: np.ndarray) -> np.ndarray:
+    T = np.eye(4)
+    T[:3, :3] = Rotation.from_rotvec(xi[:3]).as_matrix()
+    T[:3, 3] = xi[3:]
+    return T
+
+
+def extrapolate(
+    T_world_a: np.ndarray, t_a_us: int, T_world_b: np.ndarray, t_b_us: int, t_us: int
+) -> np.ndarray:
+    """Constant-velocity prediction of the pose at ``t_us`` from poses at ``t_a`` < ``t_b``."""
+    if t_b_us <= t_a_us:
+        return T_world_b.copy()
+    ratio = (t_us - t_b_us) / (t_b_us - t_a_us)
+    delta = se3_log(invert_se3(T_world_a) @ T_world_b)  # motion a -> b in frame a
+    return T_world_b @ se3_exp(delta * ratio)
+
+
+def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
+    """(N, 3) points from frame b into frame a."""
+    return p_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]
+
+
+def project_pinhole(K: np.ndarray, p_cam: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Pinhole projection of (N, 3) camera points: (N, 2) pixels and (N,) z > 0 flags."""
+    z = p_cam[:, 2]
+    in_front = z > 1e-6
+    zs = np.where(in_front, z, 1.0)
+    uv = np.stack([K[0, 0] * p_cam[:, 0] / zs + K[0, 2], K[1, 1] * p_cam[:, 1] / zs + K[1, 2]], 1)
+    return uv, in_front
+
+
+def pose_is_sane(T: np.ndarray, max_translation_m: float = 1e4) -> bool:
+    """Finite, rigid and not absurdly far: guards against exploding estimates."""
+    if not np.all(np.isfinite(T)):
+        return False
+    R = T[:3, :3]
+    return bool(
+        np.allclose(R @ R.T, np.eye(3), atol=1e-5)
+        and abs(np.linalg.det(R) - 1) < 1e-5
+        and np.linalg.norm(T[:3, 3]) < max_translation_m
+    )

@@ -1,0 +1,246 @@
+"""The backend: a pose for every tracker step from tracked features and their depths.
+
+Each step gives track ids and undistorted pixels in one camera of the rig. Tracks with a live
+landmark give 2D-3D correspondences for PnP (first estimate; constant-velocity prediction when
+PnP fails). At keyframes the sliding window (:mod:`evvo.backend.smoother`) adds the pose with
+all its observations and new landmarks (tracks without one that have a valid depth), and the
+optimised pose is the step's output; observations that reproject badly retire their landmark.
+When too little is tracked, the window restarts at the predicted pose and the failure is kept in
+``Odometry.failures``.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from evvo.backend.geometry import extrapolate, transform_points
+from evvo.backend.keyframes import KeyframeRef, keyframe_reason
+from evvo.backend.pnp import solve_pnp
+from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
+from evvo.config import BackendConfig
+from evvo.errors import BackendError
+
+log = logging.getLogger(__name__)
+
+# depth_fn(mask) -> (depth_m, sigma_m), each (mask.sum(),), along the observing camera's z;
+# NaN where there is no valid depth
+DepthFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+MAX_CONSECUTIVE_PNP_FAILURES = 5
+
+
+@dataclass(frozen=True)
+class StepPose:
+    """The backend's output for one step: ``T_world_body`` (4, 4) and how it was obtained."""
+
+    t_us: int
+    T_world_body: np.ndarray
+    source: str  # "keyframe", "pnp", "predicted"
+    num_inliers: int
+    num_landmarks_seen: int
+    is_keyframe: bool
+
+
+@dataclass
+class Failure:
+    t_us: int
+    kind: str
+    detail: str
+
+    def to_dict(self) -> dict:
+        return {"t_s": self.t_us * 1e-6, "kind": self.kind, "detail": self.detail}
+
+
+@dataclass
+class OdometryCounts:
+    steps: int = 0
+    keyframes: int = 0
+    pnp_ok: int = 0
+    pnp_failed: int = 0
+    landmarks_created: int = 0
+    landmarks_rejected: int = 0
+    depth_rejected: int = 0
+    resets: int = 0
+
+
+@dataclass
+class _History:
+    poses: list[tuple[int, np.ndarray]] = field(default_factory=list)
+
+    def add(self, t_us: int, T: np.ndarray) -> None:
+        self.poses.append((t_us, T))
+        del self.poses[:-2]
+
+    def predict(self, t_us: int) -> np.ndarray:
+        if not self.poses:
+            return np.eye(4)
+        if len(self.poses) == 1:
+            return self.poses[-1][1].copy()
+        (ta, Ta), (tb, Tb) = self.poses
+        return extrapolate(Ta, ta, Tb, tb, t_us)
+
+
+class Odometry:
+    """Consumes steps in time order; keeps the landmark map and the sliding window."""
+
+    def __init__(self, cameras: dict[str, PinholeCamera], config: BackendConfig):
+        self.cameras = cameras
+        self.config = config
+        self.window = SlidingWindow(cameras, config)
+        self.counts = OdometryCounts()
+        self.failures: list[Failure] = []
+        self.keyframes: list[tuple[int, int]] = []  # (keyframe index, t_us)
+        self._track_landmark: dict[int, int] = {}
+        self._retired_tracks: set[int] = set()
+        self._next_landmark = 0
+        self._ref: KeyframeRef | None = None
+        self._history = _History()
+        self._pnp_failures = 0
+
+    @property
+    def landmarks(self) -> dict[int, np.ndarray]:
+        """Live landmarks: id -> world point (3,)."""
+        return self.window.state.landmarks
+
+    def process(
+        self, t_us: int, camera: str, track_ids: np.ndarray, uv_px: np.ndarray, depth_fn: DepthFn
+    ) -> StepPose:
+        """One step: track ids (N,) seen by ``camera`` at undistorted pixels (N, 2)."""
+        self.counts.steps += 1
+        track_ids = np.asarray(track_ids, np.int64)
+        uv_px = np.asarray(uv_px, np.float64).reshape(-1, 2)
+        lm = np.array([self._landmark_of(k) for k in track_ids.tolist()], np.int64)
+        seen = lm >= 0
+        guess = self._history.predict(t_us)
+        T, source, inliers = guess, "predicted", np.zeros(len(lm), bool)
+        if not self.window.is_empty:
+            points = np.array([self.landmarks[j] for j in lm[seen]]).reshape(-1, 3)
+            result = solve_pnp(
+                points,
+                uv_px[seen],
+                self.cameras[camera].K,
+                self.cameras[camera].T_body_cam,
+                self.config,
+                guess,
+            )
+            if result.ok:
+                T, source = result.T_world_body, "pnp"
+                inliers[np.flatnonzero(seen)] = result.inliers
+                self.counts.pnp_ok += 1
+                self._pnp_failures = 0
+            else:
+                self.counts.pnp_failed += 1
+                self._pnp_failures += 1
+                self._fail(t_us, "pnp", result.reason)
+        reason = keyframe_reason(self._ref, t_us, track_ids, uv_px, int(seen.sum()), self.config)
+        use = inliers if source == "pnp" else seen
+        if self._pnp_failures >= MAX_CONSECUTIVE_PNP_FAILURES:
+            self._restart(t_us, f"{self._pnp_failures} PnP failures in a row")
+            reason, lm, use = "restart", np.full_like(lm, -1), np.zeros(len(lm), bool)
+        is_keyframe = bool(reason)
+        if is_keyframe:
+            T = self._keyframe(t_us, camera, track_ids, uv_px, lm, use, T, depth_fn)
+            if source == "pnp":  # landmarks PnP rejected at a keyframe: their tracks drifted
+                self._retire(lm[seen & ~inliers])
+            source = "keyframe"
+        self._history.add(t_us, T)
+        return StepPose(t_us, T, source, int(inliers.sum()), int(seen.sum()), is_keyframe)
+
+    # --- keyframes ----------------------------------------------------------------------------
+
+    def _keyframe(self, t_us, camera, track_ids, uv_px, lm, use, T_guess, depth_fn) -> np.ndarray:
+        k = len(self.keyframes)
+        t_s = t_us * 1e-6
+        new, new_idx = self._new_landmarks(camera, track_ids, uv_px, lm, T_guess, depth_fn)
+        obs = Observations(
+            camera, np.concatenate([lm[use], new.ids]), np.concatenate([uv_px[use], uv_px[new_idx]])
+        )
+        try:
+            T = self.window.update(k, t_s, T_guess, [obs], new)
+        except BackendError as err:
+            self._restart(t_us, str(err))
+            fresh = np.full_like(lm, -1)
+            new, new_idx = self._new_landmarks(camera, track_ids, uv_px, fresh, T_guess, depth_fn)
+            obs = Observations(camera, new.ids, uv_px[new_idx])
+            T = self.window.update(k, t_s, T_guess, [obs], new)  # a fresh window cannot fail
+        for tid, j in zip(track_ids[new_idx].tolist(), new.ids.tolist(), strict=True):
+            self._track_landmark[tid] = j
+        self.counts.landmarks_created += len(new.ids)
+        self._reject_outliers(k, obs)
+        # ended tracks never come back: keep the maps as small as the current tracks
+        current = set(track_ids.tolist())
+        self._retired_tracks &= current
+        self._track_landmark = {
+            t: j for t, j in self._track_landmark.items() if t in current and j in self.landmarks
+        }
+        self.keyframes.append((k, t_us))
+        self.counts.keyframes += 1
+        n_lm = sum(1 for tid in track_ids.tolist() if self._landmark_of(tid) >= 0)
+        self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm)
+        return T
+
+    def _new_landmarks(self, camera, track_ids, uv_px, lm, T_world_body, depth_fn):
+        candidates = (lm < 0) & ~np.isin(track_ids, list(self._retired_tracks))
+        if not candidates.any():
+            return NewLandmarks.empty(), np.zeros(0, np.int64)
+        z, sigma = depth_fn(candidates)
+        valid = np.isfinite(z) & (z > 0) & np.isfinite(sigma) & (sigma > 0)
+        self.counts.depth_rejected += int((~valid).sum())
+        idx = np.flatnonzero(candidates)[valid]
+        z, sigma = z[valid], sigma[valid]
+        cam = self.cameras[camera]
+        K = cam.K
+        rays = np.stack(
+            [
+                (uv_px[idx, 0] - K[0, 2]) / K[0, 0],
+                (uv_px[idx, 1] - K[1, 2]) / K[1, 1],
+                np.ones(len(idx)),
+            ],
+            axis=1,
+        )
+        p_cam = rays * z[:, None]
+        p_body = transform_points(cam.T_body_cam, p_cam)
+        range_m = np.linalg.norm(p_body, axis=1)
+        range_sigma = sigma * range_m / z
+        ids = np.arange(self._next_landmark, self._next_landmark + len(idx), dtype=np.int64)
+        self._next_landmark += len(idx)
+        p_world = transform_points(T_world_body, p_body)
+        return NewLandmarks(ids, p_world, range_m, range_sigma), idx
+
+    def _reject_outliers(self, k: int, obs: Observations) -> None:
+        err = self.window.reprojection_errors(k, obs)
+        self._retire(obs.ids[np.isfinite(err) & (err > self.config.max_reprojection_px)])
+
+    def _retire(self, bad: np.ndarray) -> None:
+        bad = bad[np.isin(bad, list(self.landmarks))]
+        if len(bad):
+            self.window.discard(bad)
+            self.counts.landmarks_rejected += len(bad)
+            bad_set = set(bad.tolist())
+            for tid in [t for t, j in self._track_landmark.items() if j in bad_set]:
+                self._retired_tracks.add(tid)  # its track drifted: never a landmark again
+                del self._track_landmark[tid]
+
+    def _landmark_of(self, track_id: int) -> int:
+        j = self._track_landmark.get(track_id, -1)
+        if j >= 0 and j not in self.landmarks:  # marginalised or discarded
+            del self._track_landmark[track_id]
+            return -1
+        return j
+
+    def _restart(self, t_us: int, why: str) -> None:
+        log.warning("t=%.3f s: restarting the sliding window (%s)", t_us * 1e-6, why)
+        self._fail(t_us, "restart", why)
+        self.window.reset()
+        self._track_landmark.clear()
+        self._ref = None
+        self._pnp_failures = 0
+        self.counts.resets += 1
+
+    def _fail(self, t_us: int, kind: str, detail: str) -> None:
+        if len(self.failures) < 1000:  # bounded on long sequences; counts keep the total
+            self.failures.append(Failure(t_us, kind, detail))

@@ -1,0 +1,241 @@
+"""Sliding-window bundle adjustment: a gtsam fixed-lag smoother over keyframes and landmarks.
+
+Variables are keyframe poses ``x<k>`` (``T_world_body``, the body being the left event camera)
+and landmarks ``l<j>`` (world points). Factors:
+
+- a projection factor (``GenericProjectionFactorCal3_S2`` with the camera's ``body_P_sensor``,
+  Huber kernel) per observation, in any camera of the rig;
+- a range factor (``RangeFactor3D``) when a landmark is created, from the depth the disparity
+  module (or GT) gave, which fixes the scale;
+- a prior on the first pose (and on the first pose after a reset) and a weak between factor
+  from one keyframe to the next, so a keyframe that sees few landmarks stays determined.
+
+Every observed landmark's timestamp is refreshed at each update; what leaves the lag is
+marginalised by the smoother, and :meth:`SlidingWindow.update` drops it from ``landmarks``, so
+no factor ever refers to a marginalised key.
+"""
+
+from __future__ import annotations
+
+import logging
+from dataclasses import dataclass, field
+
+import gtsam
+import numpy as np
+
+from evvo.backend.geometry import from_pose3, pose_is_sane, to_pose3
+from evvo.config import BackendConfig, SmootherKind
+from evvo.errors import BackendError
+from evvo.sequence.calib import invert_se3
+
+log = logging.getLogger(__name__)
+
+PRIOR_SIGMAS = np.array([1e-3] * 3 + [1e-3] * 3)  # rotation rad, translation m (gtsam order)
+BETWEEN_SIGMAS = np.array([0.3] * 3 + [0.5] * 3)  # weak: only keeps sparse keyframes determined
+
+
+def X(k: int) -> int:
+    return gtsam.symbol("x", k)
+
+
+def L(j: int) -> int:
+    return gtsam.symbol("l", j)
+
+
+@dataclass(frozen=True)
+class PinholeCamera:
+    """An undistorted pinhole camera on the rig: ``K`` (3, 3), ``T_body_cam`` (4, 4)."""
+
+    K: np.ndarray
+    T_body_cam: np.ndarray
+
+    def cal3(self) -> gtsam.Cal3_S2:
+        K = self.K
+        return gtsam.Cal3_S2(K[0, 0], K[1, 1], K[0, 1], K[0, 2], K[1, 2])
+
+
+@dataclass
+class Observations:
+    """Landmarks ``ids`` (N,) seen by ``camera`` at undistorted pixels ``uv_px`` (N, 2)."""
+
+    camera: str
+    ids: np.ndarray
+    uv_px: np.ndarray
+
+
+@dataclass
+class NewLandmarks:
+    """Landmarks created at this keyframe: ``ids`` (M,), world points (M, 3) as initial values,
+    range from the body origin (M,) m with its sigma (M,) m."""
+
+    ids: np.ndarray
+    p_world: np.ndarray
+    range_m: np.ndarray
+    range_sigma_m: np.ndarray
+
+    @staticmethod
+    def empty() -> NewLandmarks:
+        return NewLandmarks(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0), np.zeros(0))
+
+
+@dataclass
+class WindowState:
+    """Current estimates: keyframe poses by index and landmark positions by id."""
+
+    poses: dict[int, np.ndarray] = field(default_factory=dict)
+    landmarks: dict[int, np.ndarray] = field(default_factory=dict)
+
+
+class SlidingWindow:
+    """Keyframe poses and landmarks inside ``backend.lag_s``, optimised by gtsam."""
+
+    def __init__(self, cameras: dict[str, PinholeCamera], config: BackendConfig):
+        self.cameras = cameras
+        self.config = config
+        self._cal = {name: cam.cal3() for name, cam in cameras.items()}
+        self._body_P = {name: to_pose3(cam.T_body_cam) for name, cam in cameras.items()}
+        base = gtsam.noiseModel.Isotropic.Sigma(2, config.pixel_sigma_px)
+        huber = gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k)
+        self._pixel_noise = gtsam.noiseModel.Robust.Create(huber, base)
+        self.state = WindowState()
+        self._last_seen_s: dict[int, float] = {}
+        self._last_keyframe: tuple[int, float] | None = None
+        self.num_updates = 0
+        self.reset()
+
+    def reset(self) -> None:
+        """Start an empty window (after tracking loss); keyframe indices keep counting."""
+        if self.config.smoother == SmootherKind.incremental:
+            params = gtsam.ISAM2Params()
+            params.setRelinearizeThreshold(0.01)
+            params.relinearizeSkip = 1
+            self._smoother = gtsam.IncrementalFixedLagSmoother(self.config.lag_s, params)
+        else:
+            self._smoother = gtsam.BatchFixedLagSmoother(self.config.lag_s)
+        self.state = WindowState()
+        self._last_seen_s = {}
+        self._last_keyframe = None
+
+    @property
+    def is_empty(self) -> bool:
+        return self._last_keyframe is None
+
+    def update(
+        self,
+        keyframe: int,
+        t_s: float,
+        guess_T_world_body: np.ndarray,
+        observations: list[Observations],
+        new: NewLandmarks,
+    ) -> np.ndarray:
+        """Add keyframe ``keyframe`` at ``t_s`` with its observations; returns its optimised
+        ``T_world_body``. Observations of landmarks not in the window are ignored.
+
+        Raises:
+            BackendError: gtsam could not solve the window (the caller resets it).
+        """
+        self._forget_old(t_s)
+        graph = gtsam.NonlinearFactorGraph()
+        values = gtsam.Values()
+        stamps: dict[int, float] = {}
+        xk = X(keyframe)
+        values.insert(xk, to_pose3(guess_T_world_body))
+        stamps[xk] = t_s
+        if self._last_keyframe is None:
+            prior = gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
+            graph.add(gtsam.PriorFactorPose3(xk, to_pose3(guess_T_world_body), prior))
+        else:
+            k_prev, _ = self._last_keyframe
+            relative = invert_se3(self.state.poses[k_prev]) @ guess_T_world_body
+            between = gtsam.noiseModel.Diagonal.Sigmas(BETWEEN_SIGMAS)
+            graph.add(gtsam.BetweenFactorPose3(X(k_prev), xk, to_pose3(relative), between))
+        for j, p, r, s in zip(
+            new.ids.tolist(), new.p_world, new.range_m, new.range_sigma_m, strict=True
+        ):
+            if j in self.state.landmarks:
+                continue
+            values.insert(L(j), np.asarray(p, np.float64))
+            noise = gtsam.noiseModel.Isotropic.Sigma(1, float(s))
+            graph.add(gtsam.RangeFactor3D(xk, L(j), float(r), noise))
+            self.state.landmarks[j] = np.asarray(p, np.float64)
+        for obs in observations:
+            cal, body_P = self._cal[obs.camera], self._body_P[obs.camera]
+            for j, uv in zip(obs.ids.tolist(), obs.uv_px, strict=True):
+                if j not in self.state.landmarks:
+                    continue
+                graph.add(
+                    gtsam.GenericProjectionFactorCal3_S2(
+                        np.asarray(uv, np.float64),
+                        self._pixel_noise,
+                        xk,
+                        L(j),
+                        cal,
+                        False,
+                        False,
+                        body_P,
+                    )
+                )
+                stamps[L(j)] = t_s
+                self._last_seen_s[j] = t_s
+        try:
+            self._smoother.update(graph, values, stamps)
+            estimate = self._smoother.calculateEstimate()
+        except RuntimeError as err:
+            raise BackendError(f"smoother update at t={t_s:.3f} s failed: {err}") from None
+        self.num_updates += 1
+        self._read(estimate)
+        pose = self.state.poses.get(keyframe)
+        if pose is None or not pose_is_sane(pose):
+            raise BackendError(f"smoother gave no valid pose for keyframe {keyframe}")
+        self._last_keyframe = (keyframe, t_s)
+        return pose
+
+    def reprojection_errors(self, keyframe: int, obs: Observations) -> np.ndarray:
+        """(N,) px error of each observation against the current estimates (inf if unknown)."""
+        cam = self.cameras[obs.camera]
+        T_world_body = self.state.poses[keyframe]
+        T_cam_world = invert_se3(T_world_body @ cam.T_body_cam)
+        err = np.full(len(obs.ids), np.inf)
+        for i, j in enumerate(obs.ids.tolist()):
+            p = self.state.landmarks.get(j)
+            if p is None:
+                continue
+            q = T_cam_world[:3, :3] @ p + T_cam_world[:3, 3]
+            if q[2] <= 1e-6:
+                continue
+            uv = cam.K[:2, :2] @ (q[:2] / q[2]) + cam.K[:2, 2]
+            err[i] = float(np.linalg.norm(uv - obs.uv_px[i]))
+        return err
+
+    def discard(self, ids: np.ndarray) -> None:
+        """Stop using landmarks (outliers): no new factors; the smoother marginalises them."""
+        for j in ids.tolist():
+            self.state.landmarks.pop(int(j), None)
+
+    @property
+    def window_size(self) -> tuple[int, int]:
+        """(keyframe poses, landmarks) currently in the smoother."""
+        return len(self.state.poses), len(self.state.landmarks)
+
+    def _forget_old(self, t_s: float) -> None:
+        # the smoother marginalises keys older than t - lag in this update: never refer to them
+        horizon = t_s - self.config.lag_s + 1e-6
+        for j in [j for j, seen in self._last_seen_s.items() if seen <= horizon]:
+            self._last_seen_s.pop(j)
+            self.state.landmarks.pop(j, None)
+        if self._last_keyframe is not None and self._last_keyframe[1] <= horizon:
+            # the previous keyframe leaves the window: the new one needs its own prior
+            self._last_keyframe = None
+
+    def _read(self, estimate: gtsam.Values) -> None:
+        poses, landmarks = {}, {}
+        for key in estimate.keys():
+            sym = gtsam.Symbol(key)
+            if chr(sym.chr()) == "x":
+                poses[int(sym.index())] = from_pose3(estimate.atPose3(key))
+            elif chr(sym.chr()) == "l":
+                j = int(sym.index())
+                if j in self.state.landmarks:  # discarded ones are not read back
+                    landmarks[j] = np.asarray(estimate.atPoint3(key), np.float64)
+        self.state.poses = poses
+        self.state.landmarks = landmarks

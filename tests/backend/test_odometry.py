@@ -1,0 +1,123 @@
+"""Backend on synthetic landmarks: known poses, noisy observations with outliers."""
+
+import numpy as np
+import pytest
+
+from evvo.backend.geometry import project_pinhole, se3_exp, transform_points
+from evvo.backend.odometry import Odometry
+from evvo.backend.pnp import solve_pnp
+from evvo.backend.smoother import PinholeCamera
+from evvo.config import BackendConfig, SmootherKind
+from evvo.sequence.calib import invert_se3
+
+K = np.array([[250.0, 0, 160], [0, 250.0, 90], [0, 0, 1]])
+SIZE = (320, 180)
+
+
+def _trajectory(n: int, dt_us: int = 20_000) -> list[tuple[int, np.ndarray]]:
+    """Body poses T_world_body: forward and sideways motion with a slow yaw."""
+    out = []
+    for i in range(n):
+        t = i * dt_us * 1e-6
+        xi = np.array(
+            [0.02 * np.sin(t), 0.1 * np.sin(0.7 * t), 0.0, 0.3 * np.sin(t), 0.05 * t, 0.4 * t]
+        )
+        out.append((i * dt_us, se3_exp(xi)))
+    return out
+
+
+def _world_points(rng: np.random.Generator, n: int) -> np.ndarray:
+    return np.stack([rng.uniform(-4, 4, n), rng.uniform(-2.5, 2.5, n), rng.uniform(4, 12, n)], 1)
+
+
+def _observe(points, T_world_body, T_body_cam, rng, noise_px, drift=None):
+    """Visible ids, noisy pixels and depths; ``drift`` (N, 2) px is added (drifting tracks)."""
+    p_cam = transform_points(invert_se3(T_world_body @ T_body_cam), points)
+    uv, front = project_pinhole(K, p_cam)
+    visible = front & (uv[:, 0] > 0) & (uv[:, 0] < SIZE[0]) & (uv[:, 1] > 0) & (uv[:, 1] < SIZE[1])
+    uv = uv + rng.normal(0, noise_px, uv.shape)
+    if drift is not None:
+        uv = uv + drift
+    return np.flatnonzero(visible), uv[visible], p_cam[visible, 2]
+
+
+@pytest.mark.parametrize("smoother", [SmootherKind.incremental, SmootherKind.batch])
+def test_odometry_recovers_known_poses(smoother):
+    rng = np.random.default_rng(3)
+    points = _world_points(rng, 400)
+    T_body_frame = se3_exp(np.array([0.01, -0.005, 0.0, 0.0, -0.07, 0.0]))  # camera above
+    cameras = {"ev": PinholeCamera(K, np.eye(4)), "fr": PinholeCamera(K, T_body_frame)}
+    config = BackendConfig(smoother=smoother, lag_s=0.6)
+    odo = Odometry(cameras, config)
+    T0 = _trajectory(1)[0][1]
+    errors, sizes = [], []
+    drifting = rng.random(len(points)) < 0.08
+    direction = rng.normal(size=(len(points), 2))
+    for i, (t_us, T_true) in enumerate(_trajectory(120)):
+        T_rel = invert_se3(T0) @ T_true  # world = body at the first step
+        camera = "fr" if (t_us // 20_000) % 3 == 0 else "ev"
+        ids, uv, z = _observe(
+            transform_points(invert_se3(T0), points),
+            T_rel,
+            cameras[camera].T_body_cam,
+            rng,
+            0.5,
+            drifting[:, None] * direction * 0.5 * i,  # drifting tracks: 0.5 px per step
+        )
+        zn = z * (1 + rng.normal(0, 0.01, len(z)))
+
+        def depth_fn(mask, zn=zn):
+            return zn[mask], 0.01 * zn[mask]
+
+        pose = odo.process(t_us, camera, ids, uv, depth_fn)
+        errors.append(np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]))
+        sizes.append(odo.window.window_size)
+    errors = np.array(errors)
+    path = 0.3 * np.sin(2.4) + 0.05 * 2.4 + 0.4 * 2.4
+    assert errors.max() < 0.02 * path, errors.max()
+    assert odo.counts.keyframes >= 4 and odo.counts.resets == 0
+    assert odo.counts.landmarks_rejected > 0  # drifting tracks were found
+    assert not any(drifting[t] for t in odo._track_landmark)  # and none is still used
+    # the window stays bounded: lag 0.6 s at most ~ 0.6 / 0.02 keyframes
+    assert max(s[0] for s in sizes) <= 31
+
+
+def test_pnp_exact_and_failure():
+    rng = np.random.default_rng(0)
+    points = _world_points(rng, 50)
+    T_true = se3_exp(np.array([0.05, -0.02, 0.01, 0.2, -0.1, 0.3]))
+    ids, uv, _ = _observe(points, T_true, np.eye(4), rng, 0.0)
+    config = BackendConfig()
+    res = solve_pnp(points[ids], uv, K, np.eye(4), config)
+    assert res.ok and np.allclose(res.T_world_body, T_true, atol=1e-6)
+    few = solve_pnp(points[ids[:5]], uv[:5], K, np.eye(4), config)
+    assert not few.ok and "correspondences" in few.reason
+    garbage = solve_pnp(points[ids], rng.uniform(0, 300, uv.shape), K, np.eye(4), config)
+    assert not garbage.ok and garbage.T_world_body is None
+
+
+def test_odometry_survives_tracking_loss():
+    """Steps with nothing tracked: predicted poses, a restart, never NaN."""
+    rng = np.random.default_rng(1)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    traj = _trajectory(60)
+    T0 = traj[0][1]
+    for i, (t_us, T_true) in enumerate(traj):
+        T_rel = invert_se3(T0) @ T_true
+        if 20 <= i < 30:
+            ids, uv, z = np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0)
+        else:
+            ids, uv, z = _observe(
+                transform_points(invert_se3(T0), points), T_rel, np.eye(4), rng, 0.3
+            )
+            ids = ids + (1000 if i >= 30 else 0)  # new tracks after the loss
+
+        def depth_fn(mask, z=z):
+            return z[mask], 0.01 * z[mask]
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+        assert np.all(np.isfinite(pose.T_world_body))
+    assert odo.counts.resets >= 1
+    assert any(f.kind == "restart" for f in odo.failures)
+    assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.5
