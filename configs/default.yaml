@@ -39,6 +39,7 @@ disparity:
   min_disparity_px: 0.0
   max_disparity_px: 90.0
   max_track_std_px: 2.0
+  gt_relative_sigma: 0.01
 backend:
   smoother: incremental
   lag_s: 1.0

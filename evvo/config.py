@@ -122,6 +122,9 @@ class DisparityConfig(_Section):
     max_track_std_px: float = Field(
         2.0, gt=0, description="reject tracks whose disparity varies more"
     )
+    gt_relative_sigma: float = Field(
+        0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
+    )
 
     @model_validator(mode="after")
     def _check_range(self) -> DisparityConfig:

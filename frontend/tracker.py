@@ -48,7 +48,15 @@ def templates_from_frame(image: np.ndarray, uv: np.ndarray) -> torch.Tensor:
 class HybridTracker:
     """Feeds events, frames and new features; records every track's positions over time."""
 
-    def __init__(self, net: TrackerNet, config: TrackerConfig, image_size: tuple[int, int]):
+    def __init__(
+        self,
+        net: TrackerNet,
+        config: TrackerConfig,
+        image_size: tuple[int, int],
+        record_history: bool = True,
+    ):
+        """``record_history``: keep every track's positions in ``history`` (for evaluation;
+        the pipeline reads ``tracks`` at each step instead, so memory stays bounded)."""
         if config.mode not in (TrackMode.events, TrackMode.hybrid):
             raise TrackingError(
                 f"HybridTracker runs events or hybrid mode, not {config.mode.value}"
@@ -64,7 +72,9 @@ class HybridTracker:
         self.width, self.height = image_size
         self.tracks = TrackSet()
         self.history: dict[int, list[tuple[int, np.ndarray]]] = {}
+        self.record_history = record_history
         self._frame: np.ndarray | None = None
+        self._frame_positions: dict[int, np.ndarray] = {}
 
     @torch.no_grad()
     def add(self, ids: np.ndarray, uv: np.ndarray, frame: np.ndarray, t_us: int) -> None:
@@ -81,7 +91,9 @@ class HybridTracker:
         t.ids = np.concatenate([t.ids, ids])
         t.uv = np.concatenate([t.uv, uv.astype(np.float64)])
         for k, p in zip(ids.tolist(), uv, strict=True):
-            self.history[k] = [(t_us, p.astype(np.float64))]
+            self._frame_positions[k] = p.astype(np.float64)
+            if self.record_history:
+                self.history[k] = [(t_us, p.astype(np.float64))]
 
     @torch.no_grad()
     def step(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> None:
@@ -118,7 +130,7 @@ class HybridTracker:
         self._frame_positions = {int(k): p.copy() for k, p in zip(t.ids, t.uv, strict=True)}
 
     def _position_at_last_frame(self, track_id: int) -> np.ndarray:
-        return self._frame_positions.get(int(track_id), self.history[int(track_id)][0][1])
+        return self._frame_positions[int(track_id)]
 
     def _inside(self, uv: np.ndarray) -> np.ndarray:
         margin = 1.0
@@ -130,6 +142,8 @@ class HybridTracker:
         )
 
     def _record(self, t_us: int, replace: bool = False) -> None:
+        if not self.record_history:
+            return
         for k, p in zip(self.tracks.ids.tolist(), self.tracks.uv, strict=True):
             hist = self.history[k]
             if replace and hist and hist[-1][0] == t_us:

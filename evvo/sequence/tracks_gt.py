@@ -77,6 +77,9 @@ class TracksGroundTruth:
             )
         if m and (rows.min() < 0 or rows.max() >= n):
             raise SequenceError(f"{self.path.name}:/samples/track: ids outside 0..{n - 1}")
+        self._rows = rows
+        if m and np.any(np.diff(self._t) < 0):
+            raise SequenceError(f"{self.path.name}:/samples/t_us: samples not ordered by time")
         # rows are ordered by time; a stable sort by track keeps each track in time order
         self._order = np.argsort(rows, kind="stable")
         self._bounds = np.searchsorted(rows[self._order], np.arange(n + 1))
@@ -87,6 +90,24 @@ class TracksGroundTruth:
     @property
     def disparity_axis(self) -> str:
         return self.attrs.get("disparity_axis", "")
+
+    def sample_times_us(self) -> np.ndarray:
+        """(T,) int64 distinct sample times, us, increasing."""
+        return np.unique(self._t)
+
+    def samples_at(
+        self, t_us: int, camera: str
+    ) -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+        """All tracks sampled at ``t_us`` in ``camera``: track indices (K,), raw pixels (K, 2),
+        visible (K,) bool and depth (K,) m along the camera's z."""
+        lo, hi = np.searchsorted(self._t, [t_us, t_us + 1])
+        col = self._cols
+        return (
+            self._rows[lo:hi].astype(np.int64),
+            col[f"{camera}/uv"][lo:hi].astype(np.float64),
+            col[f"{camera}/visible"][lo:hi].astype(bool),
+            col[f"{camera}/depth_m"][lo:hi].astype(np.float64),
+        )
 
     def track(self, index: int) -> TrackSamples:
         if not 0 <= index < len(self):

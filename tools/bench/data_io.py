@@ -28,6 +28,7 @@ from pathlib import Path
 import h5py
 import numpy as np
 
+from evvo.progress import ProgressBar
 from evvo.sequence.calib import CameraCalibration
 from evvo.sequence.chunks import fast_path_available
 from evvo.sequence.writer import EVENT_CHUNK, M3EDWriter
@@ -98,7 +99,7 @@ def write_benchmark_file(
     tmp = path.with_suffix(".partial")
     chunk = 25 * EVENT_CHUNK
     t_next = 0.0
-    bar = _progress_bar(progress, num_events, f"writing {path.name}")
+    bar = ProgressBar(progress, num_events, f"writing {path.name}").advance
     with M3EDWriter(tmp, attrs={"generator": "evvo bench"}) as writer:
         appender = writer.add_event_camera(_event_camera())
         written = 0
@@ -111,23 +112,6 @@ def write_benchmark_file(
             bar(n)
     tmp.replace(path)
     return path
-
-
-def _progress_bar(enabled: bool, total: int, label: str):
-    if not enabled:
-        return lambda n: None
-    from rich.progress import Progress
-
-    progress = Progress(transient=True)
-    progress.start()
-    task = progress.add_task(label, total=total)
-
-    def advance(n: int) -> None:
-        progress.update(task, advance=n)
-        if progress.tasks[task].finished:
-            progress.stop()
-
-    return advance
 
 
 def read_pass(path: Path, window_ms: int, fast_io: bool = True) -> dict:

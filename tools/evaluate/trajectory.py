@@ -118,14 +118,39 @@ def read_tum(path: Path | str, name: str | None = None) -> Trajectory:
 
 def write_tum(path: Path | str, trajectory: Trajectory, header: str | None = None) -> Path:
     """Write a TUM file: stamps with microsecond precision, positions and quaternions."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    quat = Rotation.from_matrix(trajectory.T_world_cam[:, :3, :3]).as_quat()
-    with path.open("w") as f:
-        f.write(f"# {header or 'timestamp tx ty tz qx qy qz qw'}\n")
-        for t, p, q in zip(trajectory.t_s, trajectory.positions, quat, strict=True):
-            f.write(
+    with TumWriter(path, header) as writer:
+        writer.write(trajectory.t_s, trajectory.T_world_cam)
+    return Path(path)
+
+
+class TumWriter:
+    """Appends poses to a TUM file as they come (flushed), so a long run keeps what it wrote."""
+
+    def __init__(self, path: Path | str, header: str | None = None):
+        self.path = Path(path)
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._file = self.path.open("w")
+        self._file.write(f"# {header or 'timestamp tx ty tz qx qy qz qw'}\n")
+        self.count = 0
+
+    def write(self, t_s: np.ndarray | float, T_world_cam: np.ndarray) -> None:
+        """Poses (P, 4, 4) (or one (4, 4)) at stamps (P,) s."""
+        T = np.asarray(T_world_cam, np.float64).reshape(-1, 4, 4)
+        stamps = np.atleast_1d(np.asarray(t_s, np.float64))
+        quat = Rotation.from_matrix(T[:, :3, :3]).as_quat()
+        for t, p, q in zip(stamps, T[:, :3, 3], quat, strict=True):
+            self._file.write(
                 f"{t:.6f} {p[0]:.9f} {p[1]:.9f} {p[2]:.9f} "
                 f"{q[0]:.9f} {q[1]:.9f} {q[2]:.9f} {q[3]:.9f}\n"
             )
-    return path
+        self.count += len(stamps)
+        self._file.flush()
+
+    def close(self) -> None:
+        self._file.close()
+
+    def __enter__(self) -> TumWriter:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        self.close()

@@ -18,6 +18,7 @@ import h5py
 import numpy as np
 
 from evvo.errors import EvvoError
+from evvo.progress import ProgressBar
 from evvo.sequence.events import EventStream
 from evvo.sequence.rectify import rectify_pair
 from evvo.sequence.writer import M3EDWriter, write_pose_gt
@@ -254,7 +255,8 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
     folder = Path(out_root) / cfg.name
     data_path = folder / f"{cfg.name}_data.h5"
     sim = _Simulation(cfg)
-    advance, close_bar = _progress(progress, sim.duration_us, f"simulating {cfg.name}")
+    bar = ProgressBar(progress, sim.duration_us, f"simulating {cfg.name}")
+    advance, close_bar = bar.advance, bar.close
     tmp_path = data_path.with_name(data_path.name + ".partial")
     attrs = {"simulator": "evvo simulate", "simulation_config": cfg.model_dump_json()}
     detections: list[Detection] = []
@@ -311,17 +313,6 @@ def _write_ground_truth(sim: _Simulation, folder: Path, data_path: Path) -> None
         stream = EventStream(f["prophesee/left"], "prophesee/left")
         write_pose_gt(folder / f"{cfg.name}_pose_gt.h5", t_gt, poses, stream)
         write_pose_gt(folder / f"{cfg.name}_depth_gt.h5", t_gt, poses, stream, depth=depth_maps)
-
-
-def _progress(enabled: bool, total: float, label: str):
-    if not enabled:
-        return (lambda n: None), (lambda: None)
-    from rich.progress import Progress
-
-    bar = Progress(transient=True)
-    bar.start()
-    task = bar.add_task(label, total=total)
-    return (lambda n: bar.update(task, advance=n)), bar.stop
 
 
 def default_cache_dir() -> Path:

@@ -1,0 +1,89 @@
+"""What a run writes, streamed so memory stays bounded and a crash keeps what was written.
+
+- ``trajectory.tum``: every step's pose (:class:`~evvo.tools.evaluate.trajectory.TumWriter`);
+- ``keyframes.tum``: each keyframe's final estimate, written when it leaves the window;
+- ``landmarks.ply``: each landmark's final position, kept in a side file while the run goes on
+  and turned into a binary PLY at the end.
+"""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+
+from evvo.tools.evaluate.trajectory import TumWriter
+
+
+class LandmarkSink:
+    """Collects landmark estimates; those that leave the window go to disk for good."""
+
+    def __init__(self, path: Path):
+        self.path = path
+        self._side = path.with_name(path.name + ".partial")
+        self._file = self._side.open("wb")
+        self._live: dict[int, np.ndarray] = {}
+        self.count = 0
+
+    def update(self, live: dict[int, np.ndarray]) -> None:
+        """``live``: the window's landmarks now; the ones no longer there are final."""
+        gone = [j for j in self._live if j not in live]
+        self._dump([self._live.pop(j) for j in gone])
+        self._live.update({j: p.copy() for j, p in live.items()})
+
+    def close(self) -> Path:
+        """Write ``landmarks.ply`` (binary little-endian float32 x y z)."""
+        self._dump(list(self._live.values()))
+        self._live.clear()
+        self._file.close()
+        points = np.fromfile(self._side, dtype="<f4").reshape(-1, 3)
+        header = (
+            "ply\nformat binary_little_endian 1.0\ncomment evvo landmarks, world frame = the "
+            f"left event camera at the first processed time, m\nelement vertex {len(points)}\n"
+            "property float x\nproperty float y\nproperty float z\nend_header\n"
+        )
+        with self.path.open("wb") as f:
+            f.write(header.encode("ascii"))
+            f.write(points.astype("<f4").tobytes())
+        self._side.unlink()
+        return self.path
+
+    def _dump(self, points: list[np.ndarray]) -> None:
+        finite = [p for p in points if np.all(np.isfinite(p))]
+        if finite:
+            self._file.write(np.asarray(finite, "<f4").tobytes())
+            self.count += len(finite)
+
+
+class KeyframeSink:
+    """Keyframe poses: written to ``keyframes.tum`` once they leave the window (final)."""
+
+    def __init__(self, path: Path):
+        self._writer = TumWriter(path, "keyframes: timestamp tx ty tz qx qy qz qw")
+        self._pending: dict[int, tuple[int, np.ndarray]] = {}
+
+    def update(self, keyframe_times: dict[int, int], poses: dict[int, np.ndarray]) -> None:
+        """``poses``: keyframe index -> pose in the window now (times from ``keyframe_times``)."""
+        for k in sorted(self._pending):
+            if k not in poses:
+                self._write(k)
+        for k, T in poses.items():
+            self._pending[k] = (keyframe_times[k], T.copy())
+
+    def close(self) -> None:
+        for k in sorted(self._pending):
+            self._write(k)
+        self._writer.close()
+
+    def _write(self, k: int) -> None:
+        t_us, T = self._pending.pop(k)
+        self._writer.write(t_us * 1e-6, T)
+
+
+def read_ply_points(path: Path) -> np.ndarray:
+    """(N, 3) float32 points of a binary PLY written by :class:`LandmarkSink`."""
+    data = Path(path).read_bytes()
+    end = data.index(b"end_header\n") + len(b"end_header\n")
+    header = data[:end].decode("ascii").splitlines()
+    count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
+    return np.frombuffer(data[end:], dtype="<f4").reshape(count, 3)

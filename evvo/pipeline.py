@@ -1,0 +1,204 @@
+"""``evvo run``: sequence -> frontend (tracks, depth) -> backend (poses) -> outputs.
+
+The loop reads as the data flow: the track source yields a :class:`TrackStep` per tracker step,
+its raw pixels are undistorted for the camera they lie in, the odometry turns them (with depths
+for new landmarks) into the pose of the left event camera, and the outputs are streamed. World
+is the event camera at the first processed step. ``run.json`` is written even when the run
+fails, with what was done until then.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import resource
+import time
+from collections import defaultdict
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from evvo.backend.odometry import Odometry
+from evvo.backend.smoother import PinholeCamera
+from evvo.config import EvvoConfig, config_to_dict
+from evvo.errors import ConfigError, EvvoError, SequenceError
+from evvo.frontend.depth import depth_source
+from evvo.frontend.track_sources import track_steps
+from evvo.outputs import KeyframeSink, LandmarkSink
+from evvo.progress import ProgressBar
+from evvo.sequence.calib import undistort_points
+from evvo.sequence.m3ed import Sequence
+from evvo.tools.evaluate.trajectory import TumWriter
+
+log = logging.getLogger(__name__)
+
+TRAJECTORY = "trajectory.tum"
+KEYFRAMES = "keyframes.tum"
+LANDMARKS = "landmarks.ply"
+RUN_INFO = "run.json"
+
+
+class StageTimer:
+    """Wall time per stage, s."""
+
+    def __init__(self) -> None:
+        self.seconds: dict[str, float] = defaultdict(float)
+
+    def timed(self, stage: str, fn, *args):
+        start = time.perf_counter()
+        try:
+            return fn(*args)
+        finally:
+            self.seconds[stage] += time.perf_counter() - start
+
+
+def rig_cameras(seq: Sequence, config: EvvoConfig) -> dict[str, PinholeCamera]:
+    """The event and frame cameras as undistorted pinholes on the body (the event camera)."""
+    ev = config.data.event_camera
+    return {
+        name: PinholeCamera(seq.calibration(name).K, seq.transform(ev, name))
+        for name in (ev, config.data.frame_camera)
+    }
+
+
+def time_span_us(seq: Sequence, config: EvvoConfig) -> tuple[int, int]:
+    """[t0, t1) in the sequence clock from ``data.t0_s``/``t1_s`` (relative to its start)."""
+    start, end = seq.time_range_us()
+    t0 = start + round((config.data.t0_s or 0.0) * 1e6)
+    t1 = end + 1 if config.data.t1_s is None else start + round(config.data.t1_s * 1e6)
+    t1 = min(t1, end + 1)
+    if t0 >= t1:
+        raise ConfigError(
+            f"{seq.name}: nothing to process between t0={(t0 - start) / 1e6:.3f} s and "
+            f"t1={(t1 - start) / 1e6:.3f} s (the sequence lasts {(end - start) / 1e6:.3f} s)"
+        )
+    return t0, t1
+
+
+def run_pipeline(
+    sequence: str,
+    config: EvvoConfig,
+    out_dir: Path,
+    data_root: Path | None = None,
+    progress: bool = False,
+    recorder=None,
+) -> dict:
+    """Run the whole pipeline on one sequence; returns the content of ``run.json``."""
+    out_dir = Path(out_dir)
+    try:
+        out_dir.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{out_dir}: cannot create the output folder ({err.strerror})") from None
+    wall = time.perf_counter()
+    info: dict = {
+        "status": "running",
+        "sequence": sequence,
+        "tracks": config.tracker.mode.value,
+        "disparity": config.disparity.method.value,
+        "config": config_to_dict(config),
+    }
+    timer = StageTimer()
+    with Sequence.open(sequence, data_root) as seq:
+        info["sequence"] = _sequence_key(sequence, seq)
+        if sequence.startswith("m3ed/"):
+            info["data_root"] = str(seq.paths.data.parent.parent.resolve())
+        t0, t1 = time_span_us(seq, config)
+        info.update(t0_s=t0 * 1e-6, t1_s=t1 * 1e-6)
+        cameras = rig_cameras(seq, config)
+        calib = {name: seq.calibration(name) for name in cameras}
+        odometry = Odometry(cameras, config.backend)
+        depth = depth_source(seq, config)
+        steps = track_steps(seq, config, t0, t1)
+        trajectory = TumWriter(out_dir / TRAJECTORY, "event camera pose: t tx ty tz qx qy qz qw")
+        landmarks = LandmarkSink(out_dir / LANDMARKS)
+        keyframes = KeyframeSink(out_dir / KEYFRAMES)
+        keyframe_times: dict[int, int] = {}
+        bar = ProgressBar(progress, (t1 - t0) * 1e-6, f"{seq.name} [{info['tracks']}]")
+        t_done = t0
+        try:
+            while True:
+                step = timer.timed("frontend", next, steps, None)
+                if step is None:
+                    break
+                uv = undistort_points(
+                    step.uv_px,
+                    calib[step.camera].K,
+                    calib[step.camera].distortion,
+                    P=calib[step.camera].K,
+                )
+
+                def depth_fn(mask, step=step):
+                    return timer.timed("depth", depth, step, mask)
+
+                start = time.perf_counter()
+                pose = odometry.process(step.t_us, step.camera, step.ids, uv, depth_fn)
+                timer.seconds["backend"] += time.perf_counter() - start
+                start = time.perf_counter()
+                trajectory.write(step.t_us * 1e-6, pose.T_world_body)
+                if pose.is_keyframe:
+                    keyframe_times[odometry.keyframes[-1][0]] = step.t_us
+                    keyframes.update(keyframe_times, odometry.window.state.poses)
+                    landmarks.update(odometry.landmarks)
+                    keyframe_times = {k: keyframe_times[k] for k in odometry.window.state.poses}
+                if recorder is not None:
+                    recorder.log_step(step, pose, odometry, cameras)
+                timer.seconds["output"] += time.perf_counter() - start
+                elapsed = time.perf_counter() - wall
+                processed = (step.t_us - t0) * 1e-6
+                rtf = elapsed / processed if processed > 0 else float("nan")
+                bar.advance((step.t_us - t_done) * 1e-6, f"{processed:.2f} s, x{rtf:.2f} real time")
+                t_done = step.t_us
+            info["status"] = "ok"
+        except EvvoError as err:
+            info.update(status="failed", error=str(err).splitlines()[0])
+            raise
+        except Exception as err:
+            info.update(status="failed", error=f"internal error: {type(err).__name__}: {err}")
+            raise
+        finally:
+            bar.close()
+            trajectory.close()
+            keyframes.close()
+            landmarks.close()
+            if recorder is not None:
+                recorder.close()
+            _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_dir)
+    return info
+
+
+def _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_dir) -> None:
+    # the depth look-ups run inside the backend's process(): count them once
+    timer.seconds["backend"] -= timer.seconds.get("depth", 0.0)
+    total = time.perf_counter() - wall
+    processed_s = (t_done - t0) * 1e-6
+    failures = [f.to_dict() for f in odometry.failures]
+    info.update(
+        processed_s=processed_s,
+        num_poses=trajectory.count,
+        num_keyframes=odometry.counts.keyframes,
+        num_landmarks=landmarks.count,
+        counts=asdict(odometry.counts),
+        num_failures=len(failures),
+        failures=failures,
+        timings_s={**{k: round(v, 4) for k, v in timer.seconds.items()}, "total": round(total, 4)},
+        realtime_factor=total / processed_s if processed_s > 0 else None,
+        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        outputs={"trajectory": TRAJECTORY, "keyframes": KEYFRAMES, "landmarks": LANDMARKS},
+    )
+    if info["status"] == "ok" and trajectory.count == 0:
+        info.update(status="failed", error="no tracker step in the processed time span")
+    (out_dir / RUN_INFO).write_text(json.dumps(info, indent=2, default=_json_default))
+    if info["status"] == "ok" and trajectory.count == 0:
+        raise SequenceError(f"{info['sequence']}: no tracker step between t0 and t1")
+
+
+def _sequence_key(sequence: str, seq: Sequence) -> str:
+    """How run.json names the sequence: ``m3ed/<name>`` as given, else the data file's path."""
+    return sequence if sequence.startswith("m3ed/") else str(seq.paths.data.resolve())
+
+
+def _json_default(value):
+    if isinstance(value, np.generic):
+        return value.item()
+    raise TypeError(f"{type(value).__name__} is not JSON serialisable")
