@@ -19,7 +19,7 @@ features:
   grid_rows: 3
   border_px: 16
 tracker:
-  mode: hybrid
+  mode: klt
   preset: cpu
   checkpoint: null
   patch_size_px: 31
@@ -32,7 +32,7 @@ tracker:
   device: cpu
   num_threads: 2
 disparity:
-  method: learned
+  method: gt
   preset: cpu
   checkpoint: null
   template_size_px: 63

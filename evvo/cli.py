@@ -203,51 +203,131 @@ def simulate(
     )
 
 
+TracksOpt = Annotated[
+    str | None, typer.Option("--tracks", help="hybrid | klt | events | gt (default: config)")
+]
+DisparityOpt = Annotated[
+    str | None, typer.Option("--disparity", help="learned | classical | gt (default: config)")
+]
+
+
+def run_config(
+    config_file: Path | None,
+    overrides: list[str],
+    tracks: str | None = None,
+    disparity: str | None = None,
+    t0: float | None = None,
+    t1: float | None = None,
+):
+    """The config of ``evvo run``: file, then --set, then the dedicated options."""
+    from evvo.config import load_config
+
+    extra = list(overrides)
+    for key, value in (
+        ("tracker.mode", tracks),
+        ("disparity.method", disparity),
+        ("data.t0_s", t0),
+        ("data.t1_s", t1),
+    ):
+        if value is not None:
+            extra.append(f"{key}={float(value) if key.startswith('data.') else value}")
+    return load_config(config_file, extra)
+
+
+@app.command()
+@handle_errors
+def run(
+    sequence: SequenceOpt,
+    data_root: DataRootOpt = None,
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", "-o", help="output folder (default runs/<name>)")
+    ] = None,
+    t0: Annotated[
+        float | None, typer.Option("--t0", help="first processed time, s from the start")
+    ] = None,
+    t1: Annotated[
+        float | None, typer.Option("--t1", help="last processed time, s from the start")
+    ] = None,
+    tracks: TracksOpt = None,
+    disparity: DisparityOpt = None,
+    rerun_file: Annotated[
+        Path | None, typer.Option("--rerun", help="also record a rerun .rrd file here")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Visual odometry on a sequence: the pose of the left event camera at every tracker step.
+
+    Writes OUT/trajectory.tum (TUM, s; world = the event camera at the first processed time),
+    keyframes.tum, landmarks.ply and run.json (config, timings, realtime_factor, counts,
+    failures). Evaluate with: evvo eval --est OUT/trajectory.tum --sequence SEQ.
+    """
+    from evvo.pipeline import run_pipeline
+    from evvo.sequence.naming import resolve_sequence
+
+    cfg = run_config(config_file, overrides or [], tracks, disparity, t0, t1)
+    if rerun_file is None and cfg.output.rerun_path is not None:
+        rerun_file = cfg.output.rerun_path
+    out = out if out is not None else Path("runs") / resolve_sequence(sequence, data_root).name
+    show_bar = cfg.output.progress and not json_out and sys.stderr.isatty()
+    recorder = None
+    if rerun_file is not None:
+        from evvo.recording import RunRecorder
+
+        recorder = RunRecorder(rerun_file)
+    result = run_pipeline(sequence, cfg, out, data_root, show_bar, recorder)
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(format_run(result, out))
+
+
+def format_run(result: dict, out: Path) -> str:
+    t = result["timings_s"]
+    stages = ", ".join(f"{k} {v:.2f} s" for k, v in t.items() if k != "total")
+    lines = [
+        f"{result['processed_s']:.2f} s of {Path(result['sequence']).name} with "
+        f"{result['tracks']} tracks and {result['disparity']} disparity: {result['num_poses']} "
+        f"poses, {result['num_keyframes']} keyframes, {result['num_landmarks']} landmarks",
+        f"compute {t['total']:.2f} s = {result['realtime_factor']:.2f} x real time ({stages}); "
+        f"peak memory {result['peak_rss_mb']:.0f} MB",
+    ]
+    if result["num_failures"]:
+        kinds: dict[str, int] = {}
+        for f in result["failures"]:
+            kinds[f["kind"]] = kinds.get(f["kind"], 0) + 1
+        first = result["failures"][0]
+        lines.append(
+            f"struggled: {', '.join(f'{n} {k}' for k, n in kinds.items())} (first at "
+            f"{first['t_s']:.3f} s: {first['detail']})"
+        )
+    lines.append(f"wrote {out}/ (trajectory.tum, keyframes.tum, landmarks.ply, run.json)")
+    return "\n".join(lines)
+
+
 @app.command()
 @handle_errors
 def demo(
     out: Annotated[
-        Path | None, typer.Option("--out", help="cache folder for the demo sequence")
+        Path, typer.Option("--out", help="folder for the runs and their reports")
+    ] = Path("evvo-demo"),
+    cache: Annotated[
+        Path | None,
+        typer.Option("--cache", help="cache folder for the demo sequence (~/.cache/evvo)"),
     ] = None,
     json_out: JsonOpt = False,
 ) -> None:
-    """Build the embedded demo sequence (cached) and run what has landed on it.
+    """Simulate the embedded demo sequence (3 s, cached after the first time), run the pipeline
+    in each mode that runs on its rig, evaluate against the GT and print the ATE table.
+    --json prints the evaluation of the default mode with every mode's row under "runs"."""
+    from evvo.demo import format_demo, run_demo
 
-    The pipeline (evvo run) has not landed yet: the demo stops after simulate, info and the KLT
-    tracking metrics, and says so; it produces no trajectory and no ATE.
-    """
-    from evvo.sequence.m3ed import Sequence
-    from evvo.tools.evaluate.tracking import evaluate_tracks
-    from evvo.tools.simulate.config import preset as sim_preset
-    from evvo.tools.simulate.run import cached_sequence
-
-    data = cached_sequence(sim_preset("demo"), out, progress=not json_out and sys.stderr.isatty())
-    with Sequence.open(data) as seq:
-        summary = seq.info()
-    tracking = evaluate_tracks(str(data), None, "klt")
-    stages = ["simulate", "info", "eval-tracks (klt)"]
+    result = run_demo(out, cache, progress=not json_out and sys.stderr.isatty())
     if json_out:
-        print_json(
-            {
-                "status": "incomplete",
-                "stages_run": stages,
-                "stages_missing": ["run", "eval"],
-                "sequence": summary,
-                "tracking": tracking,
-            }
-        )
+        print_json(result)
         return
-    typer.echo(format_info(summary))
-    typer.echo(
-        f"\nKLT feature tracking against the GT tracks ({tracking['num_tracks']} tracks): "
-        f"expected feature age {tracking['expected_feature_age']:.3f}, inlier ratio "
-        f"{tracking['inlier_ratio']:.3f} (zero motion "
-        f"{tracking['zero_motion_expected_feature_age']:.3f})"
-    )
-    typer.echo(
-        "\ndemo incomplete: the pipeline (evvo run) has not landed yet, so there is no "
-        f"trajectory to evaluate and no ATE table. Stages run: {', '.join(stages)}."
-    )
+    typer.echo(format_demo(result))
 
 
 AlignOpt = Annotated[
@@ -330,6 +410,9 @@ def eval_batch(
         ),
     ] = None,
     config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    tracks: TracksOpt = None,
+    disparity: DisparityOpt = None,
     backend: Annotated[str, typer.Option("--backend", help="local (process pool) | ray")] = "local",
     address: Annotated[
         str | None, typer.Option("--address", help="Ray cluster address (with --backend ray)")
@@ -348,33 +431,39 @@ def eval_batch(
 ) -> None:
     """Evaluate several runs in parallel processes and summarise them.
 
-    --run DIR takes a run folder (trajectory.tum and run.json with the key "sequence"). A failing
-    run is reported with its error and the others go on; exit code 0 when at least one
-    succeeded. --sequence (run the pipeline first) needs evvo run, which has not landed yet.
+    --run DIR takes a run folder (trajectory.tum and run.json with the key "sequence");
+    --sequence SEQ runs the pipeline on SEQ first (config from --config, --set, --tracks,
+    --disparity), into OUT/<name>-<hash>/run. A failing run is reported with its error and the
+    others go on; exit code 0 when at least one succeeded.
     """
-    from evvo.config import load_config
+    from evvo.config import config_to_dict
     from evvo.errors import ConfigError
     from evvo.tools.evaluate.evaluate import evaluate_batch, format_summary
 
-    if config_file is not None:
-        load_config(config_file)  # validated now, so a bad file fails before any work
-    if sequences:
-        raise ConfigError(
-            "--sequence needs the pipeline (evvo run), which has not landed yet; evaluate "
-            "existing run folders with --run DIR"
-        )
+    # validated now, so a bad file or key fails before any work
+    cfg = run_config(config_file, overrides or [], tracks, disparity)
     if backend != "local":
         if backend == "ray":
             raise ConfigError("--backend ray is not available yet; use --backend local")
         raise ConfigError(f"--backend '{backend}': choose local or ray")
     if address is not None:
         raise ConfigError("--address is only used with --backend ray")
-    if not runs:
-        raise ConfigError("give at least one --run DIR")
+    if not runs and not sequences:
+        raise ConfigError("give at least one --run DIR or --sequence SEQ")
     if workers < 1:
         raise ConfigError(f"--workers {workers}: must be at least 1")
     options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
-    summary = evaluate_batch(runs, out, data_root, workers, resume, options)
+    cfg.output.progress = False
+    summary = evaluate_batch(
+        runs or [],
+        out,
+        data_root,
+        workers,
+        resume,
+        options,
+        sequences or [],
+        config_to_dict(cfg),
+    )
     if json_out:
         print_json(summary)
     else:

@@ -92,7 +92,8 @@ class FeatureConfig(_Section):
 class TrackerConfig(_Section):
     """The hybrid event/frame tracker and its network."""
 
-    mode: TrackMode = Field(TrackMode.hybrid, strict=False)
+    # klt until the rectified-pair event tracker lands: hybrid/events need an aligned rig so far
+    mode: TrackMode = Field(TrackMode.klt, strict=False)
     preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
     checkpoint: Path | None = Field(
         None, strict=False, description="weights file (None: the committed cpu one)"
@@ -113,7 +114,8 @@ class TrackerConfig(_Section):
 class DisparityConfig(_Section):
     """The sparse disparity module between frame camera and event camera."""
 
-    method: DisparityMethod = Field(DisparityMethod.learned, strict=False)
+    # gt (simulator files, M3ED's lidar depth) until the disparity module lands
+    method: DisparityMethod = Field(DisparityMethod.gt, strict=False)
     preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
     checkpoint: Path | None = Field(None, strict=False, description="weights file")
     template_size_px: int = Field(63, gt=4, le=255, description="frame template side, px")

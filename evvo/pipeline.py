@@ -114,6 +114,8 @@ def run_pipeline(
         landmarks = LandmarkSink(out_dir / LANDMARKS)
         keyframes = KeyframeSink(out_dir / KEYFRAMES)
         keyframe_times: dict[int, int] = {}
+        if recorder is not None:
+            recorder.attach(seq, config, t0)
         bar = ProgressBar(progress, (t1 - t0) * 1e-6, f"{seq.name} [{info['tracks']}]")
         t_done = t0
         try:
@@ -142,7 +144,7 @@ def run_pipeline(
                     landmarks.update(odometry.landmarks)
                     keyframe_times = {k: keyframe_times[k] for k in odometry.window.state.poses}
                 if recorder is not None:
-                    recorder.log_step(step, pose, odometry, cameras)
+                    recorder.log_step(step, pose, odometry)
                 timer.seconds["output"] += time.perf_counter() - start
                 elapsed = time.perf_counter() - wall
                 processed = (step.t_us - t0) * 1e-6

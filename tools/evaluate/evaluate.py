@@ -24,21 +24,38 @@ RUN_INFO = "run.json"
 
 
 def reference_from_sequence(sequence: str, data_root: Path | None, est: Trajectory) -> Trajectory:
-    """GT poses of ``sequence`` interpolated (SE3) to the estimate's stamps inside the GT range."""
+    """GT poses of ``sequence`` at its own stamps inside the estimate's time range."""
     with Sequence.open(sequence, data_root) as seq:
         gt = seq.pose_gt
         if gt is None:
             raise TrajectoryError(f"sequence '{sequence}': no pose ground truth (a test sequence?)")
-    t_us = est.t_s * 1e6
-    inside = gt.covers(t_us)
+    t_gt = gt.t_us / 1e6
+    inside = (t_gt >= est.t_s[0] - 1e-9) & (t_gt <= est.t_s[-1] + 1e-9)
     if not inside.any():
         raise TrajectoryError(
-            f"{est.name}: no stamp inside the GT range [{gt.t_us[0] / 1e6:.3f}, "
-            f"{gt.t_us[-1] / 1e6:.3f}] s of '{sequence}'"
+            f"{est.name}: no stamp inside the GT range [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s of "
+            f"'{sequence}'"
         )
-    if not inside.all():
-        log.info("%s: %d stamps outside the GT range ignored", est.name, int((~inside).sum()))
-    return Trajectory(est.t_s[inside], gt.interpolate(t_us[inside]), name=f"{sequence} GT")
+    return Trajectory(t_gt[inside], gt.T_world_cam[inside], name=f"{sequence} GT")
+
+
+def estimate_at(est: Trajectory, t_s: np.ndarray, max_diff_s: float) -> Trajectory:
+    """The estimate at stamps ``t_s`` (SE3 interpolation between its two neighbours, both
+    within ``max_diff_s``; stamps without such neighbours are left out)."""
+    from evvo.sequence.groundtruth import PoseGroundTruth
+
+    i = np.clip(np.searchsorted(est.t_s, t_s, side="right") - 1, 0, len(est) - 1)
+    j = np.minimum(i + 1, len(est) - 1)
+    exact = np.abs(est.t_s[i] - t_s) <= 1e-9
+    bracketed = (est.t_s[i] <= t_s) & (est.t_s[j] >= t_s)
+    close = (t_s - est.t_s[i] <= max_diff_s) & (est.t_s[j] - t_s <= max_diff_s)
+    keep = exact | (bracketed & close)
+    if len(est) < 2:
+        return est.subset(np.flatnonzero(keep[:1] if len(est) else keep))
+    t_us = np.round(est.t_s * 1e6).astype(np.int64)
+    unique = np.concatenate([[True], np.diff(t_us) > 0])
+    poses = PoseGroundTruth(t_us=t_us[unique], T_world_cam=est.T_world_cam[unique])
+    return Trajectory(t_s[keep], poses.interpolate(t_s[keep] * 1e6), name=est.name)
 
 
 def evaluate_files(
@@ -58,7 +75,14 @@ def evaluate_files(
     if gt_path is not None:
         ref = read_tum(gt_path, name=str(gt_path))
     else:
+        # at the GT's own stamps: interpolating a 10 Hz GT to a 100 Hz estimate would add
+        # the GT's interpolation error; the estimate is interpolated over max_diff at most
         ref = reference_from_sequence(sequence, data_root, est)
+        est = estimate_at(est, ref.t_s, max_diff_s)
+        if len(est) == 0:
+            raise TrajectoryError(
+                f"{est.name}: no estimate within {max_diff_s} s of any GT stamp of '{sequence}'"
+            )
     return evaluate(ref, est, align_mode, max_diff_s, rpe_delta, rpe_unit)
 
 
@@ -82,15 +106,8 @@ def evaluate_run(run_dir: Path, out_dir: Path, data_root: Path | None, options: 
     ``--resume`` can skip it.
     """
     run_dir = Path(run_dir).resolve()
-    entry = {
-        "run": str(run_dir),
-        "sequence": None,
-        "status": "failed",
-        "error": None,
-        "ate_trans_rmse_m": None,
-        "path_length_m": None,
-        "realtime_factor": None,
-    }
+    entry = _failed_entry(str(run_dir), None, "")
+    entry["error"] = None
     try:
         info = _read_run_info(run_dir)
         entry["sequence"] = info["sequence"]
@@ -172,6 +189,36 @@ def _output_name(run_dir: Path) -> str:
     return f"{resolved.name or 'run'}-{digest}"
 
 
+def run_and_evaluate(
+    sequence: str, run_out: Path, data_root: Path | None, config: dict, options: dict
+) -> dict:
+    """Run the pipeline on ``sequence`` into ``run_out/run``, then evaluate it (never raises)."""
+    from evvo.config import EvvoConfig
+    from evvo.pipeline import run_pipeline
+
+    try:
+        run_pipeline(sequence, EvvoConfig.model_validate(config), run_out / "run", data_root)
+    except EvvoError as err:
+        return _failed_entry(str(run_out / "run"), sequence, str(err))
+    except Exception as err:
+        return _failed_entry(
+            str(run_out / "run"), sequence, f"internal error: {type(err).__name__}: {err}"
+        )
+    return evaluate_run(run_out / "run", run_out, data_root, options)
+
+
+def _failed_entry(run: str, sequence: str | None, error: str) -> dict:
+    return {
+        "run": run,
+        "sequence": sequence,
+        "status": "failed",
+        "error": error.splitlines()[0] if error else "failed",
+        "ate_trans_rmse_m": None,
+        "path_length_m": None,
+        "realtime_factor": None,
+    }
+
+
 def evaluate_batch(
     run_dirs: list[Path],
     out_dir: Path,
@@ -179,10 +226,16 @@ def evaluate_batch(
     workers: int = 2,
     resume: bool = False,
     options: dict | None = None,
+    sequences: list[str] | None = None,
+    config: dict | None = None,
 ) -> dict:
-    """Evaluate run folders in parallel processes; writes summary.json and summary.md.
+    """Evaluate run folders, and run then evaluate ``sequences`` (with ``config``, a dict of
+    :class:`~evvo.config.EvvoConfig`), in parallel processes; writes summary.json and
+    summary.md.
 
     A run that fails, or whose worker process dies, is reported as failed and the others go on.
+    With ``resume``, results saved by an earlier batch for the same run files, options (and, for
+    sequences, config) are reused.
     """
     out_dir = Path(out_dir)
     try:
@@ -192,11 +245,31 @@ def evaluate_batch(
             f"{out_dir}: cannot create the output folder ({err.strerror})"
         ) from None
     options = options or {}
-    targets = {str(Path(r).resolve()): (Path(r), out_dir / _output_name(r)) for r in run_dirs}
+    # key -> (job, job arguments, run folder, output folder)
+    targets: dict[str, tuple] = {}
+    for r in run_dirs:
+        run_out = out_dir / _output_name(r)
+        targets[str(Path(r).resolve())] = (
+            evaluate_run,
+            (Path(r), run_out, data_root, options),
+            Path(r),
+            run_out,
+        )
+    for sequence in sequences or []:
+        digest = hashlib.sha1(
+            json.dumps([sequence, config], sort_keys=True, default=str).encode()
+        ).hexdigest()[:8]
+        run_out = out_dir / f"{Path(sequence).name.removesuffix('_data.h5')}-{digest}"
+        targets[f"sequence:{sequence}"] = (
+            run_and_evaluate,
+            (sequence, run_out, data_root, config or {}, options),
+            run_out / "run",
+            run_out,
+        )
     results: dict[str, dict] = {}
     todo = []
-    for key, (_, run_out) in targets.items():
-        saved = _saved_entry(Path(key), run_out, options) if resume else None
+    for key, (_, _, run_dir, run_out) in targets.items():
+        saved = _saved_entry(run_dir.resolve(), run_out, options) if resume else None
         if saved is not None:
             results[key] = saved
         else:
@@ -204,22 +277,14 @@ def evaluate_batch(
             todo.append(key)
     if todo:
         with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo)))) as pool:
-            futures = {
-                key: pool.submit(evaluate_run, *targets[key], data_root, options) for key in todo
-            }
+            futures = {key: pool.submit(targets[key][0], *targets[key][1]) for key in todo}
             for key, future in futures.items():
                 try:
                     results[key] = future.result()
                 except Exception as err:
-                    results[key] = {
-                        "run": key,
-                        "sequence": None,
-                        "status": "failed",
-                        "error": f"worker failed: {type(err).__name__}: {err}",
-                        "ate_trans_rmse_m": None,
-                        "path_length_m": None,
-                        "realtime_factor": None,
-                    }
+                    results[key] = _failed_entry(
+                        key, None, f"worker failed: {type(err).__name__}: {err}"
+                    )
     ordered = [results[key] for key in targets]
     ok = [r for r in ordered if r["status"] == "ok"]
     summary = {

@@ -32,7 +32,7 @@ def sim_root(tmp_path_factory):
 
     root = tmp_path_factory.mktemp("evalsim")
     for name, seed in (("s1", 1), ("s2", 2)):
-        simulate(build_config("tiny", name=name, seed=seed, duration_s=0.3), root)
+        simulate(build_config("tiny", name=name, seed=seed, duration_s=0.3, pose_rate_hz=100), root)
     return root
 
 
@@ -242,10 +242,10 @@ def test_relative_paths_in_run_json_resolve_against_the_run_folder(sim_root, tmp
 
 def test_eval_batch_option_errors(tmp_path):
     cases = [
-        (["--sequence", "m3ed/x"], "needs the pipeline"),
         (["--run", str(tmp_path), "--backend", "ray"], "--backend ray is not available"),
         (["--run", str(tmp_path), "--backend", "spark"], "choose local or ray"),
-        ([], "at least one --run"),
+        ([], "at least one --run DIR or --sequence"),
+        (["--sequence", "m3ed/x", "--tracks", "fast"], "config key 'tracker.mode'"),
         (["--run", str(tmp_path), "--max-diff", "nan"], "--max-diff nan"),
     ]
     for args, message in cases:
@@ -292,3 +292,24 @@ def test_unwritable_output(sim_root, tmp_path):
         app, ["eval", "--est", str(est), "--gt", str(est), "--out", str(blocker)]
     )
     assert result.exit_code == 2 and "cannot write the report" in result.stderr
+
+
+def test_eval_batch_runs_the_pipeline(sim_root, tmp_path):
+    """--sequence: run then evaluate each; a broken one is reported, resume skips finished."""
+    broken = tmp_path / "broken" / "broken_data.h5"
+    broken.parent.mkdir()
+    broken.write_bytes(b"not hdf5")
+    args = ["eval-batch", "-s", "m3ed/s1", "-s", "m3ed/s2", "-s", str(broken)]
+    args += ["--data-root", str(sim_root), "--tracks", "gt", "--out", str(tmp_path / "b")]
+    result = runner.invoke(app, [*args, "--json"])
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    status = [r["status"] for r in summary["results"]]
+    assert status == ["ok", "ok", "failed"], summary
+    assert "broken_data.h5" in summary["results"][2]["error"]
+    for r in summary["results"][:2]:
+        assert r["ate_trans_rmse_m"] < 0.02 and r["realtime_factor"] > 0
+    again = runner.invoke(app, [*args, "--json", "--resume"])
+    assert json.loads(again.stdout)["results"][:2] == summary["results"][:2]
+    entries = sorted((tmp_path / "b").glob("s1-*/run/run.json"))
+    assert len(entries) == 1  # resumed: no second run folder for the same config

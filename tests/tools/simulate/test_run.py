@@ -1,4 +1,5 @@
 import json
+from pathlib import Path
 
 import h5py
 import numpy as np
@@ -261,7 +262,7 @@ def test_cli_simulate_and_errors(tmp_path):
     assert bad.exit_code == 2 and "--preset 'huge'" in bad.stderr
 
 
-def test_demo_runs_what_has_landed_and_says_so(tmp_path, monkeypatch):
+def test_demo_runs_the_pipeline_and_prints_the_ate_table(tmp_path, monkeypatch):
     import evvo.tools.simulate.config as sim_config
 
     real = sim_config.preset
@@ -269,15 +270,17 @@ def test_demo_runs_what_has_landed_and_says_so(tmp_path, monkeypatch):
         sim_config, "preset", lambda name: real("tiny").model_copy(update={"name": "demo"})
     )
     runner = CliRunner()
-    result = runner.invoke(app, ["demo", "--out", str(tmp_path), "--json"])
+    args = ["demo", "--out", str(tmp_path / "out"), "--cache", str(tmp_path / "cache")]
+    result = runner.invoke(app, [*args, "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
-    assert report["status"] == "incomplete"
-    assert report["stages_run"] == ["simulate", "info", "eval-tracks (klt)"]
-    assert 0 <= report["tracking"]["expected_feature_age"] <= 1
-    assert report["sequence"]["cameras"]["prophesee/left"]["num_events"] > 0
-    text = runner.invoke(app, ["demo", "--out", str(tmp_path)])
-    assert text.exit_code == 0 and "demo incomplete" in text.stdout
+    assert report["ate_trans_rmse_m"] < 0.2 * report["path_length_m"]
+    assert [(r["tracks"], r["disparity"]) for r in report["runs"]] == [("gt", "gt"), ("klt", "gt")]
+    for row in report["runs"]:
+        assert (Path(row["run_dir"]) / "trajectory.tum").is_file()
+        assert (Path(row["run_dir"]) / "eval" / "report.md").is_file()
+    text = runner.invoke(app, args)
+    assert text.exit_code == 0 and "| klt | gt |" in text.stdout
 
 
 def test_right_cameras(tmp_path):

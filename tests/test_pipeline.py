@@ -1,0 +1,153 @@
+"""End to end: `evvo run` on simulated sequences writes every output, and they evaluate."""
+
+import json
+import os
+import shutil
+import subprocess
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.outputs import read_ply_points
+from evvo.tools.evaluate.trajectory import read_tum
+
+runner = CliRunner()
+RUN_KEYS = (
+    "sequence",
+    "config",
+    "timings_s",
+    "realtime_factor",
+    "counts",
+    "failures",
+    "num_poses",
+    "num_keyframes",
+    "num_landmarks",
+    "status",
+)
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    root = tmp_path_factory.mktemp("runsim")
+    simulate(build_config("tiny", name="side", seed=5, duration_s=0.6, pose_rate_hz=50), root)
+    simulate(build_config("tiny", name="aligned", seed=6, duration_s=0.4, rig="aligned"), root)
+    return root
+
+
+def _run(sim_root, out, *args):
+    result = runner.invoke(
+        app, ["run", "-s", "m3ed/side", "--data-root", str(sim_root), "--out", str(out), *args]
+    )
+    return result
+
+
+@pytest.mark.parametrize("tracks", ["gt", "klt"])
+def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks):
+    out = tmp_path / tracks
+    result = _run(sim_root, out, "--tracks", tracks, "--disparity", "gt", "--json")
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.stdout)
+    assert all(k in info for k in RUN_KEYS)
+    assert info["status"] == "ok" and info["tracks"] == tracks
+    assert json.loads((out / "run.json").read_text()) == info
+    traj = read_tum(out / "trajectory.tum")
+    assert len(traj) == info["num_poses"] > 10
+    assert np.allclose(traj.T_world_cam[0], np.eye(4))  # world = the first processed pose
+    assert len(read_tum(out / "keyframes.tum")) == info["num_keyframes"] >= 1
+    points = read_ply_points(out / "landmarks.ply")
+    assert len(points) == info["num_landmarks"] > 10 and np.isfinite(points).all()
+    assert 0 < info["realtime_factor"] < 20
+    ev = runner.invoke(
+        app,
+        [
+            "eval",
+            "--est",
+            str(out / "trajectory.tum"),
+            "-s",
+            "m3ed/side",
+            "--data-root",
+            str(sim_root),
+            "--json",
+        ],
+    )
+    assert ev.exit_code == 0, ev.output
+    report = json.loads(ev.stdout)
+    # loose: 0.6 s of a tiny 128x96 sequence; gt tracks are far better than this
+    assert report["ate_trans_rmse_m"] < 0.1 * report["path_length_m"], report
+
+
+def test_run_part_and_rerun_recording(sim_root, tmp_path):
+    rrd = tmp_path / "rec.rrd"
+    out = tmp_path / "part"
+    result = _run(
+        sim_root, out, "--tracks", "gt", "--t0", "0.1", "--t1", "0.4", "--rerun", str(rrd)
+    )
+    assert result.exit_code == 0, result.output
+    assert "real time" in result.stdout and "wrote" in result.stdout
+    traj = read_tum(out / "trajectory.tum")
+    assert 0.1 - 1e-6 <= traj.t_s[0] and traj.t_s[-1] < 0.4
+    assert rrd.stat().st_size > 1000
+    if shutil.which("rerun"):
+        env = {**os.environ, "HOME": str(tmp_path)}  # the rerun CLI writes config under $HOME
+        verify = subprocess.run(
+            ["rerun", "rrd", "verify", str(rrd)], capture_output=True, text=True, env=env
+        )
+        assert verify.returncode == 0, verify.stderr
+
+
+def test_run_events_mode_on_the_aligned_rig(sim_root, tmp_path):
+    out = tmp_path / "ev"
+    result = runner.invoke(
+        app,
+        [
+            "run",
+            "-s",
+            "m3ed/aligned",
+            "--data-root",
+            str(sim_root),
+            "--out",
+            str(out),
+            "--tracks",
+            "hybrid",
+            "--json",
+        ],
+    )
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.stdout)
+    # the network steps at every 10 ms event window, not only at frames
+    assert info["num_poses"] > 30 and info["counts"]["keyframes"] >= 1
+
+
+@pytest.mark.parametrize(
+    ("args", "message"),
+    [
+        (["--t0", "5", "--t1", "6"], "nothing to process"),
+        (["--tracks", "hybrid"], "needs an aligned rig"),
+        (["--disparity", "learned"], "not available yet"),
+        (["--tracks", "warp"], "config key 'tracker.mode'"),
+        (["--rerun", "x.txt"], "must end in .rrd"),
+    ],
+)
+def test_run_bad_input(sim_root, tmp_path, args, message):
+    result = _run(sim_root, tmp_path / "o", *args)
+    assert result.exit_code == 2, result.output
+    assert message in result.stderr and "Traceback" not in result.output
+
+
+def test_run_on_untrackable_frames_finishes_and_reports(make_sequence, tmp_path):
+    """Frames of pure noise: KLT loses everything at every frame; the run still finishes,
+    with finite poses, and run.json says where it struggled."""
+    data = make_sequence(depth_gt=True, duration_us=600_000)
+    out = tmp_path / "noise"
+    result = runner.invoke(app, ["run", "-s", str(data), "--out", str(out), "--json"])
+    assert result.exit_code == 0, result.output
+    info = json.loads(result.stdout)
+    traj = read_tum(out / "trajectory.tum")
+    assert np.isfinite(traj.T_world_cam).all() and len(traj) == info["num_poses"] > 5
+    assert info["num_failures"] > 0 or info["counts"]["pnp_failed"] > 0
+    assert json.loads((out / "run.json").read_text())["status"] == "ok"
