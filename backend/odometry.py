@@ -107,9 +107,19 @@ class Odometry:
         return self.window.state.landmarks
 
     def process(
-        self, t_us: int, camera: str, track_ids: np.ndarray, uv_px: np.ndarray, depth_fn: DepthFn
+        self,
+        t_us: int,
+        camera: str,
+        track_ids: np.ndarray,
+        uv_px: np.ndarray,
+        depth_fn: DepthFn,
+        keyframe_allowed: bool = True,
     ) -> StepPose:
-        """One step: track ids (N,) seen by ``camera`` at undistorted pixels (N, 2)."""
+        """One step: track ids (N,) seen by ``camera`` at undistorted pixels (N, 2).
+
+        ``keyframe_allowed``: False defers a wanted keyframe to a later step (the hybrid
+        tracker's positions are best at frames, after the KLT refinement).
+        """
         self.counts.steps += 1
         track_ids = np.asarray(track_ids, np.int64)
         uv_px = np.asarray(uv_px, np.float64).reshape(-1, 2)
@@ -137,6 +147,8 @@ class Odometry:
                 self._pnp_failures += 1
                 self._fail(t_us, "pnp", result.reason)
         reason = keyframe_reason(self._ref, t_us, track_ids, uv_px, int(seen.sum()), self.config)
+        if not keyframe_allowed and not self.window.is_empty:
+            reason = ""
         use = inliers if source == "pnp" else seen
         if self._pnp_failures >= MAX_CONSECUTIVE_PNP_FAILURES:
             self._restart(t_us, f"{self._pnp_failures} PnP failures in a row")

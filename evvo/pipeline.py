@@ -21,7 +21,7 @@ import numpy as np
 
 from evvo.backend.odometry import Odometry
 from evvo.backend.smoother import PinholeCamera
-from evvo.config import EvvoConfig, config_to_dict
+from evvo.config import EvvoConfig, TrackMode, config_to_dict
 from evvo.errors import ConfigError, EvvoError, SequenceError
 from evvo.frontend.depth import depth_source
 from evvo.frontend.track_sources import track_steps
@@ -134,7 +134,9 @@ def run_pipeline(
                     return timer.timed("depth", depth, step, mask)
 
                 start = time.perf_counter()
-                pose = odometry.process(step.t_us, step.camera, step.ids, uv, depth_fn)
+                # hybrid positions are best at frames (KLT-refined): keyframes only there
+                allowed = step.frame is not None or config.tracker.mode != TrackMode.hybrid
+                pose = odometry.process(step.t_us, step.camera, step.ids, uv, depth_fn, allowed)
                 timer.seconds["backend"] += time.perf_counter() - start
                 start = time.perf_counter()
                 trajectory.write(step.t_us * 1e-6, pose.T_world_body)

@@ -101,10 +101,39 @@ def _lookup(depth_map: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
 
 def depth_source(seq: Sequence, config: EvvoConfig):
     """The callable ``(step, mask) -> (depth_m, sigma_m)`` for ``disparity.method``."""
-    method = config.disparity.method
-    if method == DisparityMethod.gt:
-        return GTDepth(seq, config)
-    raise ConfigError(
-        f"--disparity {method.value} is not available yet (the disparity module is still to "
-        "land); use --disparity gt"
-    )
+    _require_available(config.disparity.method)
+    return GTDepth(seq, config)
+
+
+def disparity_source(seq: Sequence, config: EvvoConfig, rect):
+    """The callable ``(which, uv_rect, t_us) -> disparity_px`` the side-by-side tracker uses."""
+    _require_available(config.disparity.method)
+    depth = GTDepth(seq, config)
+    return GTDisparity(depth, rect, config.data.event_camera, config.data.frame_camera).at
+
+
+def _require_available(method: DisparityMethod) -> None:
+    if method != DisparityMethod.gt:
+        raise ConfigError(
+            f"--disparity {method.value} is not available yet (the disparity module is still "
+            "to land); use --disparity gt"
+        )
+
+
+class GTDisparity:
+    """GT disparity (px) of rectified positions in either camera of the pair, from the GT
+    depth maps: ``d = f * baseline / Z`` with Z along the rectified optical axis."""
+
+    def __init__(self, depth: GTDepth, rect, event_camera: str, frame_camera: str):
+        self.depth, self.rect = depth, rect
+        self.cameras = {"event": (event_camera, rect.event), "frame": (frame_camera, rect.frame)}
+
+    def at(self, which: str, uv_rect: np.ndarray, t_us: int) -> np.ndarray:
+        """(N,) disparity at (N, 2) rectified positions of the ``event`` or ``frame`` camera."""
+        name, cam = self.cameras[which]
+        uv_raw = cam.unrectify_points(uv_rect)
+        z = self.depth.from_maps(name, uv_raw, t_us)
+        rays = np.column_stack([cam.calib.unproject(uv_raw), np.ones(len(uv_raw))])
+        z_rect = (rays * z[:, None]) @ cam.R_rect_cam[2]
+        with np.errstate(invalid="ignore", divide="ignore"):
+            return np.where(z_rect > 0, self.rect.depth_to_disparity(z_rect), np.nan)

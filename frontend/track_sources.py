@@ -93,59 +93,65 @@ def klt_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iter
         yield TrackStep(frame.t_us, camera, ids.copy(), uv.copy(), frame)
 
 
-def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:
-    """The learned tracker (``events`` or ``hybrid``) at every event window; at each frame,
-    KLT refinement (``hybrid``) and new features where tracks were lost."""
-    from evvo.frontend.tracker import HybridTracker
+def load_network(config: EvvoConfig):
+    """The tracker network of ``config``, checked against the event window it was trained on."""
     from evvo.frontend.weights import load_tracker_weights
 
-    ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
-    if not seq.is_aligned_rig(ev_cam, fr_cam):
-        raise ConfigError(
-            f"{seq.name}: --tracks {config.tracker.mode.value} needs an aligned rig so far; on "
-            "this side-by-side rig use --tracks klt or gt (the rectified-pair event tracker "
-            "needs the disparity module)"
-        )
     net = load_tracker_weights(config.tracker)
     trained = getattr(net, "trained_step_us", None)
-    window_us = config.data.window_us
-    if trained is not None and trained != window_us:
+    if trained is not None and trained != config.data.window_us:
         raise ConfigError(
-            f"the tracker was trained on {trained} us event windows, not {window_us} us "
-            f"(set data.window_us={trained})"
+            f"the tracker was trained on {trained} us event windows, not "
+            f"{config.data.window_us} us (set data.window_us={trained})"
         )
-    frames = seq.frames(fr_cam)
-    events = seq.events(ev_cam)
-    tracker = HybridTracker(net, config.tracker, (frames.width, frames.height), False)
+    return net
+
+
+def rig_tracker(seq: Sequence, config: EvvoConfig, net, record_history: bool = False):
+    """A :class:`RigTracker` for the sequence's rig, with the configured disparity source."""
+    from evvo.frontend.depth import disparity_source
+    from evvo.frontend.rig_tracker import RigTracker
+
+    ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
+    disparity = None
+    if not seq.is_aligned_rig(ev_cam, fr_cam):
+        rect = seq.rectification(ev_cam, fr_cam, config.data.rectify_alpha)
+        disparity = disparity_source(seq, config, rect)
+    return RigTracker(
+        net,
+        config.tracker,
+        seq,
+        ev_cam,
+        fr_cam,
+        disparity,
+        config.data.rectify_alpha,
+        record_history,
+    )
+
+
+def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:
+    """The learned tracker (``events`` or ``hybrid``) at every event window; at each frame,
+    KLT refinement (``hybrid``) and new features where tracks were lost. Works on both rigs
+    (:mod:`evvo.frontend.rig_tracker`); positions are reported in the raw frame camera at
+    frames and in the raw event camera between them."""
+    from evvo.frontend.rig_tracker import drive
+
+    ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
+    tracker = rig_tracker(seq, config, load_network(config))
     ids_gen = _Ids()
-    frame_times = frames.ts_us
-    t = t0_us
-    next_frame = int(np.searchsorted(frame_times, t0_us))
-    started = False
-    while t < t1_us:
-        frame = None
-        if next_frame < len(frames) and frame_times[next_frame] <= t:
-            frame = frames[next_frame]
-            next_frame += 1
-            tracker.frame(frame.image, frame.t_us)
-            new = features.detect(frame.image, config.features, tracker.tracks.uv)
-            tracker.add(ids_gen.take(len(new)), new.astype(np.float64), frame.image, frame.t_us)
-            started = True
-        # a window ends at the next frame at the latest, so every frame is used at its time
-        t_next = t + window_us
-        if next_frame < len(frames):
-            t_next = min(t_next, int(frame_times[next_frame]))
-        t_next = min(t_next, t1_us)
-        if started:
-            if frame is not None:  # the frame's own step, before the events move on
-                tr = tracker.tracks
-                yield TrackStep(t, ev_cam, tr.ids.copy(), tr.uv.copy(), frame)
-            w = events.read(t, t_next)
-            tracker.step(w.x, w.y, w.t_us, w.p, t, t_next)
-            if next_frame >= len(frames) or frame_times[next_frame] > t_next:
-                tr = tracker.tracks
-                yield TrackStep(t_next, ev_cam, tr.ids.copy(), tr.uv.copy(), None)
-        t = t_next
+
+    def start_new(frame, image):
+        new = tracker.detect(image, config.features)
+        tracker.start(ids_gen.take(len(new)), new, image, frame.t_us)
+
+    frames, events = seq.frames(fr_cam), seq.events(ev_cam)
+    for t, frame in drive(tracker, frames, events, t0_us, t1_us, config.data.window_us, start_new):
+        if frame is not None:  # at a frame the tracks are measured in the frame (KLT)
+            ids, uv = tracker.frame_positions()
+            yield TrackStep(t, fr_cam, ids, uv, frame)
+        else:
+            ids, uv = tracker.positions()
+            yield TrackStep(t, ev_cam, ids, uv, None)
 
 
 STEP_SOURCES = {

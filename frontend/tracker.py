@@ -1,4 +1,9 @@
-"""The event / hybrid feature tracker on an aligned rig (frames and events share pixels).
+"""The event / hybrid feature tracker in one image plane.
+
+Positions ``uv`` live in the event image plane; each track also has an ``offset`` to its position
+in the frame image plane (``frame = event + offset``): zero on an aligned rig, where frames and
+events share pixels, and the disparity along the epipolar axis in a rectified side-by-side pair
+(:mod:`evvo.frontend.rig_tracker` sets it up).
 
 Between frames the network advances every active feature at each event window (``window_us``);
 in ``hybrid`` mode, when a frame arrives, pyramidal KLT refines each feature from the previous
@@ -7,8 +12,7 @@ check; the confirmed result with the smaller forward-backward error is kept, and
 cannot confirm keeps its event prediction. ``events`` mode uses the network only. A track ends
 when it leaves the image or a step exceeds ``max_step_px``.
 
-The side-by-side rig (M3ED) is not handled here yet: it needs the rectified pair and the
-disparity module.
+Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
 """
 
 from __future__ import annotations
@@ -32,6 +36,7 @@ class TrackSet:
 
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float64))
+    offset: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float64))
     template: tuple[torch.Tensor, torch.Tensor] | None = None
     state: TrackerState | None = None
 
@@ -77,11 +82,21 @@ class HybridTracker:
         self._frame_positions: dict[int, np.ndarray] = {}
 
     @torch.no_grad()
-    def add(self, ids: np.ndarray, uv: np.ndarray, frame: np.ndarray, t_us: int) -> None:
-        """Start tracks ``ids`` at ``uv`` (N, 2) with templates from ``frame`` at ``t_us``."""
+    def add(
+        self,
+        ids: np.ndarray,
+        uv: np.ndarray,
+        frame: np.ndarray,
+        t_us: int,
+        offset: np.ndarray | None = None,
+    ) -> None:
+        """Start tracks ``ids`` at event-plane ``uv`` (N, 2) with templates from ``frame`` at
+        ``uv + offset`` (frame plane; offset (N, 2), default 0) at ``t_us``."""
         if len(ids) == 0:
             return
-        enc = self.net.encode_template(templates_from_frame(frame, uv))
+        uv = np.asarray(uv, np.float64).reshape(-1, 2)
+        offset = np.zeros_like(uv) if offset is None else np.asarray(offset, np.float64)
+        enc = self.net.encode_template(templates_from_frame(frame, uv + offset))
         t = self.tracks
         if t.template is None:
             t.template = enc
@@ -89,9 +104,10 @@ class HybridTracker:
             t.template = tuple(torch.cat([a, b]) for a, b in zip(t.template, enc, strict=True))
         t.state = _grow_state(t.state, len(ids))
         t.ids = np.concatenate([t.ids, ids])
-        t.uv = np.concatenate([t.uv, uv.astype(np.float64)])
-        for k, p in zip(ids.tolist(), uv, strict=True):
-            self._frame_positions[k] = p.astype(np.float64)
+        t.uv = np.concatenate([t.uv, uv])
+        t.offset = np.concatenate([t.offset, offset])
+        for k, p, o in zip(ids.tolist(), uv, offset, strict=True):
+            self._frame_positions[k] = p + o
             if self.record_history:
                 self.history[k] = [(t_us, p.astype(np.float64))]
 
@@ -112,22 +128,35 @@ class HybridTracker:
         self._keep(ok)  # a rejected step (too large, off the image) is not recorded
         self._record(t1_us)
 
-    def frame(self, image: np.ndarray, t_us: int) -> None:
-        """A new frame: in hybrid mode, KLT refines the event predictions."""
+    def frame(self, image: np.ndarray, t_us: int, offset: np.ndarray | None = None) -> None:
+        """A new frame (frame plane): in hybrid mode, KLT refines the event predictions.
+
+        ``offset``: new (N, 2) frame-plane offsets of the active tracks at this frame (their
+        disparity changed); a track whose new offset is NaN keeps its previous one.
+        """
         t = self.tracks
+        if offset is not None and len(t):
+            offset = np.asarray(offset, np.float64).reshape(-1, 2)
+            known = np.isfinite(offset).all(axis=1)
+            t.offset = np.where(known[:, None], offset, t.offset)
         if self.config.mode == TrackMode.hybrid and self._frame is not None and len(t):
             previous = np.array([self._position_at_last_frame(k) for k in t.ids])
             # KLT from the event prediction, and plain pyramidal KLT; where both pass the
             # forward-backward check the smaller error wins, where neither does the event
             # prediction stays.
-            guided, ok_g, fb_g = klt.track(self._frame, image, previous, self.config, initial=t.uv)
+            predicted = t.uv + t.offset
+            guided, ok_g, fb_g = klt.track(
+                self._frame, image, previous, self.config, initial=predicted
+            )
             plain, ok_p, fb_p = klt.track(self._frame, image, previous, self.config)
             use_plain = ok_p & (~ok_g | (fb_p < fb_g))
             refined = np.where(use_plain[:, None], plain, guided).astype(np.float64)
-            t.uv = np.where((ok_g | ok_p)[:, None], refined, t.uv)
+            t.uv = np.where((ok_g | ok_p)[:, None], refined, predicted) - t.offset
             self._record(t_us, replace=True)
         self._frame = image
-        self._frame_positions = {int(k): p.copy() for k, p in zip(t.ids, t.uv, strict=True)}
+        self._frame_positions = {
+            int(k): p + o for k, p, o in zip(t.ids, t.uv, t.offset, strict=True)
+        }
 
     def _position_at_last_frame(self, track_id: int) -> np.ndarray:
         return self._frame_positions[int(track_id)]
@@ -156,9 +185,10 @@ class HybridTracker:
         if ok.all():
             return
         keep = torch.from_numpy(ok)
-        t.ids, t.uv = t.ids[ok], t.uv[ok]
+        t.ids, t.uv, t.offset = t.ids[ok], t.uv[ok], t.offset[ok]
         t.template = tuple(a[keep] for a in t.template)
-        t.state = t.state.select(keep)
+        if t.state is not None:
+            t.state = t.state.select(keep)
 
 
 def _grow_state(state: TrackerState | None, n: int) -> TrackerState | None:

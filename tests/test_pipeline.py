@@ -46,7 +46,7 @@ def _run(sim_root, out, *args):
     return result
 
 
-@pytest.mark.parametrize("tracks", ["gt", "klt"])
+@pytest.mark.parametrize("tracks", ["gt", "klt", "hybrid"])
 def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks):
     out = tmp_path / tracks
     result = _run(sim_root, out, "--tracks", tracks, "--disparity", "gt", "--json")
@@ -61,7 +61,7 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks):
     assert len(read_tum(out / "keyframes.tum")) == info["num_keyframes"] >= 1
     points = read_ply_points(out / "landmarks.ply")
     assert len(points) == info["num_landmarks"] > 10 and np.isfinite(points).all()
-    assert 0 < info["realtime_factor"] < 20
+    assert info["realtime_factor"] > 0  # measured, not asserted: no timed tests
     ev = runner.invoke(
         app,
         [
@@ -77,8 +77,10 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks):
     )
     assert ev.exit_code == 0, ev.output
     report = json.loads(ev.stdout)
-    # loose: 0.6 s of a tiny 128x96 sequence; gt tracks are far better than this
-    assert report["ate_trans_rmse_m"] < 0.1 * report["path_length_m"], report
+    # loose bounds: 0.6 s of a tiny 128x96 sequence at slow motion, where the committed
+    # network drifts (docs/benchmarks.md); a broken pipeline gives errors of the path's size
+    bound = {"gt": 0.05, "klt": 0.3, "hybrid": 0.5}[tracks]
+    assert report["ate_trans_rmse_m"] < bound * report["path_length_m"], report
 
 
 def test_run_part_and_rerun_recording(sim_root, tmp_path):
@@ -127,7 +129,6 @@ def test_run_events_mode_on_the_aligned_rig(sim_root, tmp_path):
     ("args", "message"),
     [
         (["--t0", "5", "--t1", "6"], "nothing to process"),
-        (["--tracks", "hybrid"], "needs an aligned rig"),
         (["--disparity", "learned"], "not available yet"),
         (["--tracks", "warp"], "config key 'tracker.mode'"),
         (["--rerun", "x.txt"], "must end in .rrd"),

@@ -71,25 +71,52 @@ def test_eval_tracks_events_and_hybrid(aligned):
     assert results["events"]["num_tracks"] == results["klt"]["num_tracks"]
 
 
-def test_side_by_side_rig_is_refused_for_network_modes(tmp_path, aligned):
+@pytest.fixture(scope="module")
+def side_by_side(tmp_path_factory):
     from evvo.tools.simulate.config import build_config
     from evvo.tools.simulate.run import simulate
 
-    _, ckpt = aligned
-    simulate(build_config("tiny", name="sbs", seed=2, duration_s=0.15), tmp_path)
-    out = CliRunner().invoke(
-        app,
-        [
-            "eval-tracks",
-            "-s",
-            str(tmp_path / "sbs/sbs_data.h5"),
-            "--tracks",
-            "events",
-            "--set",
-            f"tracker.checkpoint={ckpt}",
-        ],
-    )
-    assert out.exit_code == 2 and "aligned rig" in out.stderr
+    root = tmp_path_factory.mktemp("sbs")
+    cfg = build_config("tiny", name="sbs", seed=201, speed=4.0, duration_s=0.5)
+    return simulate(cfg, root).data_path
+
+
+def test_side_by_side_tracks_start_at_the_gt_event_position(side_by_side):
+    """Frame position + GT disparity along the rectified axis = the GT event position; the
+    GT depth maps give the same disparity as the GT tracks."""
+    from evvo.config import EvvoConfig
+    from evvo.frontend.track_sources import rig_tracker
+    from evvo.sequence.m3ed import Sequence
+    from evvo.sequence.tracks_gt import TracksGroundTruth
+
+    with Sequence.open(side_by_side) as seq:
+        gt = TracksGroundTruth(seq.paths.tracks_gt)
+        t0 = int(gt.t_start_us.min())
+        ks = [k for k in range(len(gt)) if gt.t_start_us[k] == t0][:20]
+        tracks = [gt.track(k) for k in ks]
+        config = EvvoConfig()
+        config.tracker.mode = TrackMode.events
+        rt = rig_tracker(seq, config, TrackerNet.from_preset("cpu"))
+        assert not rt.aligned
+        image = rt.frame_plane(seq.frames("ovc/left").at(t0).image)
+        uv_frame = rt.frame_plane_points(np.array([tr.uv["ovc/left"][0] for tr in tracks]))
+        d_gt = np.array([tr.disparity_px[0] for tr in tracks])
+        ok = rt.start(np.arange(len(ks)), uv_frame, image, t0, d_gt)
+        assert ok.all()
+        expected = np.array([tr.uv_rect["prophesee/left"][0] for tr in tracks])
+        np.testing.assert_allclose(rt.tracker.tracks.uv, expected, atol=0.05)
+        d_maps = rt.disparity("frame", uv_frame, t0)
+        good = np.isfinite(d_maps)
+        assert good.mean() > 0.7  # the rest sit near depth edges
+        np.testing.assert_allclose(d_maps[good], d_gt[good], rtol=0.03, atol=0.1)
+
+
+def test_committed_checkpoint_tracks_on_the_side_by_side_rig(side_by_side):
+    from evvo.tools.evaluate.tracking import evaluate_tracks
+
+    m = evaluate_tracks(str(side_by_side), None, "events", TrackerConfig())
+    assert m["camera"].startswith("prophesee/left")
+    assert m["expected_feature_age"] > m["zero_motion_expected_feature_age"] + 0.05
 
 
 def test_committed_checkpoint_loads_and_beats_zero_motion(tmp_path):

@@ -21,7 +21,7 @@ from pathlib import Path
 import numpy as np
 
 from evvo.config import TrackerConfig
-from evvo.errors import ConfigError, GroundTruthError, TrackingError
+from evvo.errors import GroundTruthError, TrackingError
 from evvo.frontend import klt
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
@@ -89,13 +89,15 @@ def track_metrics(
 
 
 def gt_tracks_on(
-    gt_tracks: TracksGroundTruth, camera: str
+    gt_tracks: TracksGroundTruth, camera: str, rectified: bool = False
 ) -> tuple[list[tuple[np.ndarray, np.ndarray, int, int]], dict[int, list[int]]]:
-    """GT tracks as ``(t_us, uv, t_start_us, t_end_us)`` in ``camera``, and track ids by start."""
+    """GT tracks as ``(t_us, uv, t_start_us, t_end_us)`` in ``camera`` (raw or rectified
+    pixels), and track ids by start."""
     gt, starts = [], {}
     for k in range(len(gt_tracks)):
         tr = gt_tracks.track(k)
-        gt.append((tr.t_us, tr.uv[camera].astype(np.float64), tr.t_start_us, tr.t_end_us))
+        uv = tr.uv_rect[camera] if rectified else tr.uv[camera]
+        gt.append((tr.t_us, uv.astype(np.float64), tr.t_start_us, tr.t_end_us))
         starts.setdefault(int(tr.t_start_us), []).append(k)
     return gt, starts
 
@@ -146,48 +148,37 @@ def network_tracks(
     config: TrackerConfig,
     net,
     window_us: int = 10_000,
-) -> tuple[list, list[PredictedTrack]]:
-    """Event (or hybrid) tracks on an aligned rig, started at the GT tracks' starts."""
-    from evvo.frontend.tracker import HybridTracker
+) -> tuple[list, list[PredictedTrack], str]:
+    """Event (or hybrid) tracks started at the GT tracks' starts, on either rig.
 
-    if not seq.is_aligned_rig():
-        raise ConfigError(
-            f"{seq.paths.data.name}: --tracks {config.mode.value} runs on an aligned rig only so "
-            "far (simulate with --rig aligned); the side-by-side rig needs the disparity module"
-        )
-    frames = seq.frames("ovc/left")
-    events = seq.events("prophesee/left")
+    Aligned rig: predictions and GT in the frame camera's pixels. Side-by-side rig: tracks
+    start at the GT frame position with the GT disparity and are followed in the rectified event
+    image; they are compared with the GT tracks' rectified event-camera positions (the
+    disparity of running tracks comes from the GT depth maps). Returns (GT, predictions, the
+    plane they are compared in).
+    """
+    from evvo.config import EvvoConfig
+    from evvo.tools.evaluate.tracking_rig import plane_of, run_rig_tracker
+
+    evvo_config = EvvoConfig(tracker=config)
+    evvo_config.data.window_us = window_us
+    plane = plane_of(seq)
     gt, starts = gt_tracks_on(gt_tracks, "ovc/left")
     if not starts:
         raise TrackingError(f"{gt_tracks.path}: no GT tracks")
-    tracker = HybridTracker(net, config, (frames.width, frames.height))
-    frame_index = {int(t): i for i, t in enumerate(frames.ts_us)}
-    t = min(starts)
-    t_end = max(g[3] for g in gt)
-    while t < t_end:
-        # a window ends at the next frame at the latest, so no frame (and no start) is skipped
-        following = frames.ts_us[frames.ts_us > t]
-        t_next = min(t + window_us, int(following[0])) if len(following) else t + window_us
-        if t in frame_index:
-            image = frames[frame_index[t]].image
-            tracker.frame(image, t)
-            new = starts.get(t, [])
-            if new:
-                uv0 = np.array([gt[k][1][0] for k in new])
-                tracker.add(np.array(new, np.int64), uv0, image, t)
-        w = events.read(t, t_next)
-        tracker.step(w.x, w.y, w.t_us, w.p, t, t_next)
-        t = t_next
+    history = run_rig_tracker(seq, gt_tracks, evvo_config, net, starts)
+    if plane != "ovc/left":
+        gt, _ = gt_tracks_on(gt_tracks, "prophesee/left", rectified=True)
     predicted = []
     for k in range(len(gt)):
-        hist = tracker.history.get(k, [])
+        hist = history.get(k, [])
         predicted.append(
             PredictedTrack(
                 np.array([h[0] for h in hist], np.int64),
                 np.array([h[1] for h in hist], np.float64).reshape(-1, 2),
             )
         )
-    return gt, predicted
+    return gt, predicted, plane
 
 
 def evaluate_tracks(
@@ -213,23 +204,21 @@ def evaluate_tracks(
             )
         gt_tracks = TracksGroundTruth(seq.paths.tracks_gt)
         if mode == "klt":
-            gt, predicted = klt_tracks(seq, gt_tracks, "ovc/left", config)
+            plane = "ovc/left"
+            gt, predicted = klt_tracks(seq, gt_tracks, plane, config)
         else:
-            from evvo.frontend.weights import load_tracker_weights
+            from evvo.config import EvvoConfig
+            from evvo.frontend.track_sources import load_network
 
-            net = load_tracker_weights(config)
-            trained = getattr(net, "trained_step_us", None)
-            if trained is not None and trained != window_us:
-                raise ConfigError(
-                    f"the tracker was trained on {trained} us event windows, not {window_us} us "
-                    f"(set data.window_us={trained})"
-                )
-            gt, predicted = network_tracks(seq, gt_tracks, config, net, window_us)
+            evvo_config = EvvoConfig(tracker=config)
+            evvo_config.data.window_us = window_us
+            net = load_network(evvo_config)
+            gt, predicted, plane = network_tracks(seq, gt_tracks, config, net, window_us)
     result = track_metrics(gt, predicted)
     zero = track_metrics(gt, zero_motion(gt))
     result.update(
         tracks=mode,
-        camera="ovc/left",
+        camera=plane,
         zero_motion_expected_feature_age=zero["expected_feature_age"],
         zero_motion_feature_age=zero["feature_age"],
     )

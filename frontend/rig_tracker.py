@@ -1,0 +1,160 @@
+"""The hybrid tracker on either rig geometry, read from the calibration.
+
+- aligned (DAVIS, beam splitter): frames and events share pixels; one plane, zero offsets.
+- side by side (M3ED: the frame camera above the event camera): both cameras are rectified
+  (:mod:`evvo.sequence.rectify`); a feature at ``f`` in the rectified frame image sits at
+  ``f + sign * d`` along the disparity axis in the rectified event image. The network follows it
+  in the event image from a frame template; KLT refines it in the next rectified frame, starting
+  from the event prediction moved by the disparity; the disparity of every track is refreshed at
+  each frame. Both positions are kept per track (``uv`` and ``uv + offset``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Iterator
+
+import numpy as np
+
+from evvo.config import FeatureConfig, TrackerConfig
+from evvo.frontend import features
+from evvo.frontend.tracker import HybridTracker
+from evvo.sequence.events import EventWindow
+from evvo.sequence.m3ed import Sequence
+
+# disparity(which, uv_rect (N, 2), t_us) -> (N,) px, NaN where unknown; which: "event"/"frame"
+DisparityFn = Callable[[str, np.ndarray, int], np.ndarray]
+
+
+class RigTracker:
+    """Feeds frames and event windows to a :class:`HybridTracker` in the right image planes."""
+
+    def __init__(
+        self,
+        net,
+        config: TrackerConfig,
+        seq: Sequence,
+        event_camera: str,
+        frame_camera: str,
+        disparity: DisparityFn | None = None,
+        rectify_alpha: float = 0.0,
+        record_history: bool = False,
+    ):
+        self.aligned = seq.is_aligned_rig(event_camera, frame_camera)
+        self.rect = None
+        if self.aligned:
+            size = seq.calibration(frame_camera).resolution
+        else:
+            self.rect = seq.rectification(event_camera, frame_camera, rectify_alpha)
+            size = self.rect.size
+            if disparity is None:
+                raise ValueError("the side-by-side rig needs a disparity source")
+        self.disparity = disparity
+        self.tracker = HybridTracker(net, config, size, record_history)
+        self.event_calib = seq.calibration(event_camera)
+
+    # --- image planes ---------------------------------------------------------------------
+
+    def frame_plane(self, image: np.ndarray) -> np.ndarray:
+        return image if self.aligned else self.rect.frame.rectify_image(image)
+
+    def frame_plane_points(self, uv_frame_raw: np.ndarray) -> np.ndarray:
+        return uv_frame_raw if self.aligned else self.rect.frame.rectify_points(uv_frame_raw)
+
+    def event_raw(self, uv_event_plane: np.ndarray) -> np.ndarray:
+        """Raw event-camera pixels of event-plane positions."""
+        if self.aligned:
+            return uv_event_plane.copy()
+        return self.rect.event.unrectify_points(uv_event_plane)
+
+    # --- feeding ----------------------------------------------------------------------------
+
+    def frame(self, image_plane: np.ndarray, t_us: int) -> None:
+        """A frame (already in the frame plane): refresh disparities, then KLT (hybrid)."""
+        tr = self.tracker.tracks
+        offset = None
+        if not self.aligned and len(tr):
+            d = self.disparity("event", tr.uv, t_us)
+            offset = self.rect.frame_from_event(tr.uv, d) - tr.uv
+        self.tracker.frame(image_plane, t_us, offset)
+
+    def start(
+        self,
+        ids: np.ndarray,
+        uv_frame_plane: np.ndarray,
+        image_plane: np.ndarray,
+        t_us: int,
+        disparity_px: np.ndarray | None = None,
+    ) -> np.ndarray:
+        """Start tracks at frame-plane positions; returns the (N,) bool of those started (a
+        side-by-side track needs a valid disparity: given, or from the disparity source)."""
+        uv_f = np.asarray(uv_frame_plane, np.float64).reshape(-1, 2)
+        if self.aligned:
+            self.tracker.add(ids, uv_f, image_plane, t_us)
+            return np.ones(len(uv_f), bool)
+        d = self.disparity("frame", uv_f, t_us) if disparity_px is None else disparity_px
+        ok = np.isfinite(d) & (d > 0)
+        uv_e = self.rect.frame_from_event(uv_f[ok], -np.asarray(d)[ok])  # event = frame + s d
+        self.tracker.add(np.asarray(ids)[ok], uv_e, image_plane, t_us, uv_f[ok] - uv_e)
+        return ok
+
+    def detect(self, image_plane: np.ndarray, config: FeatureConfig) -> np.ndarray:
+        """New corners in the frame plane away from the current tracks' frame positions."""
+        tr = self.tracker.tracks
+        return features.detect(image_plane, config, tr.uv + tr.offset).astype(np.float64)
+
+    def events(self, window: EventWindow) -> None:
+        if self.aligned:
+            x, y = window.x, window.y
+        else:
+            xy = self.rect.event.rectify_events(window.x, window.y)
+            x, y = xy[:, 0], xy[:, 1]
+        self.tracker.step(x, y, window.t_us, window.p, window.t0_us, window.t1_us)
+
+    def positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ids (N,), raw event-camera pixels (N, 2)) of the active tracks."""
+        tr = self.tracker.tracks
+        return tr.ids.copy(), self.event_raw(tr.uv)
+
+    def frame_positions(self) -> tuple[np.ndarray, np.ndarray]:
+        """(ids (N,), raw frame-camera pixels (N, 2)): where the tracks are in the frame."""
+        tr = self.tracker.tracks
+        uv = tr.uv + tr.offset
+        return tr.ids.copy(), (uv.copy() if self.aligned else self.rect.frame.unrectify_points(uv))
+
+
+def drive(
+    tracker: RigTracker,
+    frames,
+    events,
+    t0_us: int,
+    t1_us: int,
+    window_us: int,
+    on_frame: Callable[[object, np.ndarray], None],
+) -> Iterator[tuple[int, object | None]]:
+    """Feed frames and event windows in time order from the first frame at or after ``t0_us``.
+
+    At each frame: disparity refresh and KLT (:meth:`RigTracker.frame`), then
+    ``on_frame(frame, image_plane)`` (to start tracks), then ``(t, frame)`` is yielded. Windows
+    are ``window_us`` long and end at the next frame at the latest; after a window that does not
+    end at a frame, ``(t, None)`` is yielded.
+    """
+    times = frames.ts_us
+    i = int(np.searchsorted(times, t0_us))
+    if i >= len(frames) or times[i] >= t1_us:
+        return
+    t = int(times[i])
+    while t < t1_us:
+        if i < len(frames) and times[i] <= t:
+            frame = frames[i]
+            i += 1
+            image = tracker.frame_plane(frame.image)
+            tracker.frame(image, frame.t_us)
+            on_frame(frame, image)
+            yield t, frame
+        t_next = min(t + window_us, t1_us)
+        if i < len(frames):
+            t_next = min(t_next, int(times[i]))
+        tracker.events(events.read(t, t_next))
+        if t_next < t1_us and (i >= len(frames) or times[i] > t_next):
+            yield t_next, None
+        t = t_next
