@@ -576,15 +576,39 @@ def bench(
             "--tracking", help="only the tracking benchmark (held-out sequences, latency)"
         ),
     ] = False,
+    pipeline: Annotated[
+        bool,
+        typer.Option(
+            "--pipeline", help="only the odometry benchmark (evvo run + ATE per mode, held out)"
+        ),
+    ] = False,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
     """Measure what makes evvo fast or slow: reading LZF event windows (events/s, peak memory)
-    and building SBT-Max patches (against a per-event loop). See docs/benchmarks.md."""
+    and building SBT-Max patches (against a per-event loop); --tracking: feature tracking on
+    held-out sequences and step latency; --pipeline: evvo run per mode on held-out sequences
+    (ATE, real-time factor, per-stage time). See docs/benchmarks.md."""
     from evvo.tools.bench.data_io import BenchSettings, format_report, run_data_benchmark
     from evvo.tools.bench.patches import format_patch_report, run_patch_benchmark
 
-    if tracking:
+    if pipeline:
+        from evvo.tools.bench.pipeline import format_pipeline_report, run_pipeline_benchmark
+
+        work = workdir or Path("runs") / "bench-pipeline"
+        if quick:
+            result = run_pipeline_benchmark(
+                work,
+                seeds=(300,),
+                modes=(("gt", "gt"), ("klt", "gt")),
+                preset="tiny",
+                duration_s=0.5,
+                overrides=tuple(overrides or ()),
+            )
+        else:
+            result = run_pipeline_benchmark(work, overrides=tuple(overrides or ()))
+        text = format_pipeline_report(result)
+    elif tracking:
         from evvo.config import load_config
         from evvo.tools.bench.tracking import format_tracking_report, run_tracking_benchmark
 

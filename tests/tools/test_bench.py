@@ -47,6 +47,7 @@ def test_tracking_benchmark_reports_every_figure(tmp_path, monkeypatch):
     save_checkpoint(ckpt, TrackerNet.from_preset("cpu"), None, TrainTrackerConfig(), 0, {})
     monkeypatch.setattr(tb, "SPEEDS", (2.0,))
     monkeypatch.setattr(tb, "SEEDS", (200,))
+    monkeypatch.setattr(tb, "RIGS", ("aligned", "m3ed"))
     real_build = tb.build_config
     monkeypatch.setattr(
         tb, "build_config", lambda *a, **k: real_build(*a, **{**k, "duration_s": 0.2})
@@ -54,8 +55,28 @@ def test_tracking_benchmark_reports_every_figure(tmp_path, monkeypatch):
     result = tb.run_tracking_benchmark(
         TrackerConfig(checkpoint=ckpt), tmp_path / "cache", latency_features=(2,), latency_repeats=1
     )
-    assert [r["mode"] for r in result["rows"]] == ["klt", "events", "hybrid"]
+    assert [r["mode"] for r in result["rows"]] == ["klt", "events", "hybrid"] * 2
+    assert [r["rig"] for r in result["rows"]] == ["aligned"] * 3 + ["m3ed"] * 3
     assert all(0 <= r["expected_feature_age"] <= 1 for r in result["rows"])
     assert {(r["preset"], r["features"]) for r in result["latency"]} == {("cpu", 2), ("paper", 2)}
     assert all(r["step_ms"] > 0 for r in result["latency"])
     assert "| hybrid |" in tb.format_tracking_report(result)
+
+
+def test_pipeline_benchmark_reports_every_mode(tmp_path):
+    from evvo.tools.bench.pipeline import format_pipeline_report, run_pipeline_benchmark
+
+    result = run_pipeline_benchmark(
+        tmp_path / "work",
+        seeds=(300,),
+        modes=(("gt", "gt"), ("klt", "gt")),
+        preset="tiny",
+        duration_s=0.4,
+        cache_dir=tmp_path / "cache",
+    )
+    assert [(r["tracks"], r["disparity"]) for r in result["rows"]] == [("gt", "gt"), ("klt", "gt")]
+    for r in result["rows"]:
+        assert r["ate_trans_rmse_m"] >= 0 and r["realtime_factor"] > 0
+        assert {"frontend", "backend", "total"} <= set(r["timings_s"])
+    text = format_pipeline_report(result)
+    assert "| klt | gt |" in text and "| 300 | gt | gt |" in text

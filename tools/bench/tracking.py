@@ -1,9 +1,10 @@
 """Tracking benchmark: klt / events / hybrid on held-out simulated sequences at three speeds,
 and the network's step latency for 16/64/256 features (cpu and paper presets, 2 threads).
 
-Held-out sequences: the ``tiny`` preset on the aligned rig, seeds 200-202 (training uses
-100-111), 1 s each, motion speed 1, 4 and 8; the median per-frame image motion of the GT tracks
-is reported beside each row.
+Held-out sequences: the ``tiny`` preset, seeds 200-202 (training uses 100-114), 1 s each,
+motion speed 1, 4 and 8, on both rigs: ``aligned`` (frames and events share pixels, as in the
+paper's experiments) and ``m3ed`` (side by side; the tracker works in the rectified pair with the
+GT disparity). The median per-frame image motion of the GT tracks is reported beside each row.
 """
 
 from __future__ import annotations
@@ -24,6 +25,7 @@ from evvo.tools.simulate.run import cached_sequence
 
 SPEEDS = (1.0, 4.0, 8.0)
 SEEDS = (200, 201, 202)
+RIGS = ("aligned", "m3ed")
 
 
 def pixel_motion_per_frame(tracks_path: Path, frame_period_us: int = 40_000) -> float:
@@ -46,14 +48,22 @@ def run_tracking_benchmark(
     latency_repeats: int = 5,
 ) -> dict:
     rows = []
+    for rig in RIGS:
+        rows.extend(_rig_rows(config, rig, cache_dir))
+    return {"rows": rows, "latency": step_latency(latency_features, repeats=latency_repeats)}
+
+
+def _rig_rows(config: TrackerConfig, rig: str, cache_dir: Path | None) -> list[dict]:
+    rows = []
     for speed, seed in zip(SPEEDS, SEEDS, strict=True):
+        suffix = "" if rig == "aligned" else f"_{rig}"
         sim = build_config(
             "tiny",
-            name=f"heldout_s{seed}_v{speed:g}",
+            name=f"heldout_s{seed}_v{speed:g}{suffix}",
             seed=seed,
             duration_s=1.0,
             speed=speed,
-            rig="aligned",
+            rig=rig,
         )
         data = cached_sequence(sim, cache_dir)
         motion = pixel_motion_per_frame(data.parent / f"{sim.name}_tracks_gt.h5")
@@ -61,6 +71,7 @@ def run_tracking_benchmark(
             m = evaluate_tracks(str(data), None, mode, config)
             rows.append(
                 {
+                    "rig": rig,
                     "speed": speed,
                     "seed": seed,
                     "px_per_frame": motion,
@@ -72,7 +83,7 @@ def run_tracking_benchmark(
                     "zero_motion_expected_feature_age": m["zero_motion_expected_feature_age"],
                 }
             )
-    return {"rows": rows, "latency": step_latency(latency_features, repeats=latency_repeats)}
+    return rows
 
 
 @torch.no_grad()
@@ -97,12 +108,13 @@ def step_latency(features=(16, 64, 256), presets=("cpu", "paper"), repeats=5) ->
 
 def format_tracking_report(result: dict) -> str:
     lines = [
-        "| speed | px/frame | mode | expected FA | FA | inlier ratio | tracks | zero-motion EFA |",
-        "|---|---|---|---|---|---|---|---|",
+        "| rig | speed | px/frame | mode | expected FA | FA | inlier ratio | tracks "
+        "| zero-motion EFA |",
+        "|---|---|---|---|---|---|---|---|---|",
     ]
     for r in result["rows"]:
         lines.append(
-            f"| {r['speed']:g} | {r['px_per_frame']:.1f} | {r['mode']} | "
+            f"| {r['rig']} | {r['speed']:g} | {r['px_per_frame']:.1f} | {r['mode']} | "
             f"{r['expected_feature_age']:.3f} | {r['feature_age']:.3f} | {r['inlier_ratio']:.3f} | "
             f"{r['num_tracks']} | {r['zero_motion_expected_feature_age']:.3f} |"
         )

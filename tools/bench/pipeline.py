@@ -1,0 +1,116 @@
+"""Visual-odometry benchmark: ``evvo run`` + ATE on held-out simulated sequences, per mode.
+
+Held-out sequences: the ``demo`` preset (320x180 events, 320x200 frames, M3ED-like
+side-by-side rig), seeds 300-302 (never used for training or tuning), 3 s each at motion speed
+1. Each (tracks, disparity) mode runs with the default config otherwise; the ATE is after SE3
+alignment at the GT's own 10 Hz stamps. The real-time factor is compute time / sequence time on
+this machine, with the per-stage breakdown from run.json.
+"""
+
+from __future__ import annotations
+
+import statistics
+from pathlib import Path
+
+from evvo.config import load_config
+from evvo.pipeline import run_pipeline
+from evvo.tools.evaluate.evaluate import evaluate_files
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.run import cached_sequence
+
+SEEDS = (300, 301, 302)
+MODES = (("gt", "gt"), ("klt", "gt"), ("hybrid", "gt"), ("events", "gt"))
+
+
+def run_pipeline_benchmark(
+    work_dir: Path,
+    seeds: tuple[int, ...] = SEEDS,
+    modes: tuple[tuple[str, str], ...] = MODES,
+    duration_s: float = 3.0,
+    preset: str = "demo",
+    cache_dir: Path | None = None,
+    overrides: tuple[str, ...] = (),
+) -> dict:
+    rows = []
+    for seed in seeds:
+        sim = build_config(preset, name=f"vo_heldout_s{seed}", seed=seed, duration_s=duration_s)
+        data = cached_sequence(sim, cache_dir)
+        for tracks, disparity in modes:
+            cfg = load_config(
+                None, [f"tracker.mode={tracks}", f"disparity.method={disparity}", *overrides]
+            )
+            run_dir = Path(work_dir) / f"s{seed}" / f"{tracks}-{disparity}"
+            info = run_pipeline(str(data), cfg, run_dir)
+            ev = evaluate_files(run_dir / "trajectory.tum", sequence=str(data)).to_dict()
+            rows.append(
+                {
+                    "seed": seed,
+                    "tracks": tracks,
+                    "disparity": disparity,
+                    "ate_trans_rmse_m": ev["ate_trans_rmse_m"],
+                    "ate_pct_of_path": 100 * ev["ate_trans_rmse_m"] / ev["path_length_m"],
+                    "path_length_m": ev["path_length_m"],
+                    "rpe_trans_rmse_m": ev["rpe_trans_rmse_m"],
+                    "realtime_factor": info["realtime_factor"],
+                    "timings_s": info["timings_s"],
+                    "processed_s": info["processed_s"],
+                    "num_failures": info["num_failures"],
+                    "resets": info["counts"]["resets"],
+                    "num_landmarks": info["num_landmarks"],
+                    "peak_rss_mb": info["peak_rss_mb"],
+                }
+            )
+    return {"preset": preset, "seeds": list(seeds), "duration_s": duration_s, "rows": rows}
+
+
+def summarise(result: dict) -> list[dict]:
+    """Means over the seeds, one row per mode."""
+    out = []
+    modes = dict.fromkeys((r["tracks"], r["disparity"]) for r in result["rows"])
+    for tracks, disparity in modes:
+        rows = [r for r in result["rows"] if (r["tracks"], r["disparity"]) == (tracks, disparity)]
+        stages = sorted({k for r in rows for k in r["timings_s"] if k != "total"})
+        out.append(
+            {
+                "tracks": tracks,
+                "disparity": disparity,
+                "ate_trans_rmse_m": statistics.mean(r["ate_trans_rmse_m"] for r in rows),
+                "ate_pct_of_path": statistics.mean(r["ate_pct_of_path"] for r in rows),
+                "realtime_factor": statistics.mean(r["realtime_factor"] for r in rows),
+                "stage_s_per_s": {
+                    k: statistics.mean(r["timings_s"].get(k, 0.0) / r["processed_s"] for r in rows)
+                    for k in stages
+                },
+                "failures": sum(r["num_failures"] for r in rows),
+                "resets": sum(r["resets"] for r in rows),
+                "peak_rss_mb": max(r["peak_rss_mb"] for r in rows),
+            }
+        )
+    return out
+
+
+def format_pipeline_report(result: dict) -> str:
+    lines = [
+        f"Visual odometry on held-out `{result['preset']}` sequences (seeds "
+        f"{', '.join(map(str, result['seeds']))}, {result['duration_s']:g} s each); means over "
+        "the seeds; ATE after SE3 alignment at the GT stamps:",
+        "",
+        "| tracks | disparity | ATE RMSE [m] | ATE [% path] | real-time factor | per-stage s/s "
+        "| failures (resets) | peak RSS [MB] |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
+    for r in summarise(result):
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in r["stage_s_per_s"].items())
+        lines.append(
+            f"| {r['tracks']} | {r['disparity']} | {r['ate_trans_rmse_m']:.4f} | "
+            f"{r['ate_pct_of_path']:.2f} | {r['realtime_factor']:.2f} | {stages} | "
+            f"{r['failures']} ({r['resets']}) | {r['peak_rss_mb']:.0f} |"
+        )
+    lines += ["", "| seed | tracks | disparity | ATE RMSE [m] | ATE [% path] | path [m] |"]
+    lines.append("|---|---|---|---|---|---|")
+    for r in result["rows"]:
+        lines.append(
+            f"| {r['seed']} | {r['tracks']} | {r['disparity']} | {r['ate_trans_rmse_m']:.4f} | "
+            f"{r['ate_pct_of_path']:.2f} | {r['path_length_m']:.2f} |"
+        )
+    return "\n".join(lines)
