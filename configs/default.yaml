@@ -40,6 +40,10 @@ disparity:
   max_disparity_px: 90.0
   max_track_std_px: 2.0
   gt_relative_sigma: 0.01
+  sigma_px: 0.5
+  classical_patch_px: 21
+  classical_window_us: 20000
+  classical_min_score: 0.3
 backend:
   smoother: incremental
   lag_s: 1.0

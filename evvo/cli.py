@@ -507,6 +507,42 @@ def eval_tracks(
     )
 
 
+@app.command(name="eval-disparity")
+@handle_errors
+def eval_disparity(
+    sequence: SequenceOpt,
+    disparity: Annotated[
+        str, typer.Option("--disparity", help="learned | classical")
+    ] = "classical",
+    data_root: DataRootOpt = None,
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", help="write metrics.json here")] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Sparse disparity between the frame camera and the event camera against the simulator's
+    GT tracks: MAE, RMSE, 1PE and 4PE (px), at every frame (side-by-side rig only)."""
+    from evvo.config import load_config
+    from evvo.errors import ConfigError
+    from evvo.tools.evaluate.disparity import evaluate_disparity
+
+    if disparity not in ("learned", "classical"):
+        raise ConfigError(f"--disparity '{disparity}': choose learned or classical")
+    cfg = load_config(config_file, overrides or [])
+    result = evaluate_disparity(sequence, data_root, disparity, cfg, out)
+    if json_out:
+        print_json(result)
+        return
+    if not result["num_points"]:
+        typer.echo(f"{disparity}: no point got a disparity")
+        return
+    typer.echo(
+        f"{disparity} disparity on {result['num_points']} points (coverage "
+        f"{result['coverage']:.2f}): MAE {result['mae_px']:.3f} px, RMSE {result['rmse_px']:.3f} "
+        f"px, 1PE {result['pe1']:.3f}, 4PE {result['pe4']:.3f}"
+    )
+
+
 train_app = typer.Typer(
     help="Train the frontend networks on simulated sequences.", no_args_is_help=True
 )

@@ -127,6 +127,14 @@ class DisparityConfig(_Section):
     gt_relative_sigma: float = Field(
         0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
     )
+    sigma_px: float = Field(0.5, gt=0, description="disparity noise of learned/classical, px")
+    classical_patch_px: int = Field(21, ge=5, le=127, description="classical ZNCC patch side, px")
+    classical_window_us: int = Field(
+        20_000, gt=0, description="events around the frame for the classical match, us"
+    )
+    classical_min_score: float = Field(
+        0.3, ge=-1, le=1, description="ZNCC score below which a match is rejected"
+    )
 
     @model_validator(mode="after")
     def _check_range(self) -> DisparityConfig:

@@ -99,27 +99,6 @@ def _lookup(depth_map: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
     return out
 
 
-def depth_source(seq: Sequence, config: EvvoConfig):
-    """The callable ``(step, mask) -> (depth_m, sigma_m)`` for ``disparity.method``."""
-    _require_available(config.disparity.method)
-    return GTDepth(seq, config)
-
-
-def disparity_source(seq: Sequence, config: EvvoConfig, rect):
-    """The callable ``(which, uv_rect, t_us) -> disparity_px`` the side-by-side tracker uses."""
-    _require_available(config.disparity.method)
-    depth = GTDepth(seq, config)
-    return GTDisparity(depth, rect, config.data.event_camera, config.data.frame_camera).at
-
-
-def _require_available(method: DisparityMethod) -> None:
-    if method != DisparityMethod.gt:
-        raise ConfigError(
-            f"--disparity {method.value} is not available yet (the disparity module is still "
-            "to land); use --disparity gt"
-        )
-
-
 class GTDisparity:
     """GT disparity (px) of rectified positions in either camera of the pair, from the GT
     depth maps: ``d = f * baseline / Z`` with Z along the rectified optical axis."""
@@ -137,3 +116,88 @@ class GTDisparity:
         z_rect = (rays * z[:, None]) @ cam.R_rect_cam[2]
         with np.errstate(invalid="ignore", divide="ignore"):
             return np.where(z_rect > 0, self.rect.depth_to_disparity(z_rect), np.nan)
+
+
+class ClassicalMatcher:
+    """Disparity of features at a frame from the frame and the events around it (ZNCC)."""
+
+    def __init__(self, seq: Sequence, config: EvvoConfig, rect):
+        self.rect = rect
+        self.config = config.disparity
+        self.events = seq.events(config.data.event_camera)
+        self._cache: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, frame, uv_frame_rect: np.ndarray) -> np.ndarray:
+        from evvo.frontend.disparity_classical import (
+            event_count_image,
+            gradient_image,
+            match_disparity,
+        )
+
+        if self._cache is None or self._cache[0] != frame.t_us:
+            half = self.config.classical_window_us // 2
+            w = self.events.read(max(0, frame.t_us - half), frame.t_us + half)
+            xy = self.rect.event.rectify_events(w.x, w.y)
+            grad = gradient_image(self.rect.frame.rectify_image(frame.image))
+            self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))
+        _, grad, events = self._cache
+        d, _ = match_disparity(grad, events, uv_frame_rect, self.rect, self.config)
+        return d
+
+
+class DisparityDepth:
+    """Depth of features at frames from a disparity matcher (classical or learned):
+    ``Z_rect = f * baseline / d``, turned into the depth along the feature's camera."""
+
+    def __init__(self, seq: Sequence, config: EvvoConfig, matcher_cls):
+        ev, fr = config.data.event_camera, config.data.frame_camera
+        if seq.is_aligned_rig(ev, fr):
+            raise ConfigError(
+                f"{seq.name}: --disparity {config.disparity.method.value} needs a side-by-side "
+                "rig (an aligned rig has no baseline); use --disparity gt"
+            )
+        self.rect = seq.rectification(ev, fr, config.data.rectify_alpha)
+        self.frame_camera = fr
+        self.config = config.disparity
+        self.matcher = matcher_cls(seq, config, self.rect)
+
+    def __call__(self, step: TrackStep, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        n = int(mask.sum())
+        if step.frame is None or step.camera != self.frame_camera or n == 0:
+            return np.full(n, np.nan), np.full(n, np.nan)
+        uv_rect = self.rect.frame.rectify_points(step.uv_px[mask])
+        d = self.matcher(step.frame, uv_rect)
+        c = self.config
+        d = np.where((d >= max(c.min_disparity_px, 0.5)) & (d <= c.max_disparity_px), d, np.nan)
+        z_rect = self.rect.disparity_to_depth(d)
+        rays = np.linalg.solve(self.rect.K_rect, np.column_stack([uv_rect, np.ones(n)]).T).T
+        p_cam = (rays * z_rect[:, None]) @ self.rect.frame.R_rect_cam  # R^T p, row-wise
+        z = p_cam[:, 2]
+        sigma = z * c.sigma_px / d  # dZ = Z^2 / (f b) dd = Z dd / d
+        return z, sigma
+
+
+def depth_source(seq: Sequence, config: EvvoConfig):
+    """The callable ``(step, mask) -> (depth_m, sigma_m)`` for ``disparity.method``."""
+    method = config.disparity.method
+    if method == DisparityMethod.classical:
+        return DisparityDepth(seq, config, ClassicalMatcher)
+    _require_available(method)
+    return GTDepth(seq, config)
+
+
+def disparity_source(seq: Sequence, config: EvvoConfig, rect):
+    """The callable ``(which, uv_rect, t_us) -> disparity_px`` the side-by-side tracker uses.
+
+    The running tracks' disparity comes from the GT depth until the learned module lands (the
+    classical matcher needs a frame and runs only where features start)."""
+    depth = GTDepth(seq, config)
+    return GTDisparity(depth, rect, config.data.event_camera, config.data.frame_camera).at
+
+
+def _require_available(method: DisparityMethod) -> None:
+    if method == DisparityMethod.learned:
+        raise ConfigError(
+            "--disparity learned is not available yet (the learned disparity module is still "
+            "to land); use --disparity classical or gt"
+        )

@@ -1,0 +1,82 @@
+"""Classical sparse disparity between the frame camera and the event camera (the baseline).
+
+Events fire where brightness changes, that is where the image has gradient, so the frame
+patch's gradient magnitude (of log intensity) is matched against an event-count image of the
+rectified event camera by zero-normalised cross-correlation (``cv2.matchTemplate``,
+``TM_CCOEFF_NORMED``) at every integer disparity along the epipolar axis, refined to sub-pixel by
+a parabola through the best score and its neighbours. A match whose score is under
+``classical_min_score`` gives NaN.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+
+from evvo.config import DisparityConfig
+from evvo.sequence.rectify import DisparityAxis, StereoRectification
+
+
+def gradient_image(frame_rect: np.ndarray) -> np.ndarray:
+    """(H, W) float32 gradient magnitude of the log intensity of a rectified uint8 frame."""
+    log_i = np.log(frame_rect.astype(np.float32) + 8.0)
+    gx = cv2.Sobel(log_i, cv2.CV_32F, 1, 0, ksize=3)
+    gy = cv2.Sobel(log_i, cv2.CV_32F, 0, 1, ksize=3)
+    return cv2.GaussianBlur(np.hypot(gx, gy), (0, 0), 1.0)
+
+
+def event_count_image(xy_rect: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """(H, W) float32 count of rectified events (N, 2) per pixel, lightly blurred."""
+    w, h = size
+    img = np.zeros((h, w), np.float32)
+    if len(xy_rect):
+        col = np.round(xy_rect[:, 0]).astype(np.int64)
+        row = np.round(xy_rect[:, 1]).astype(np.int64)
+        ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+        np.add.at(img, (row[ok], col[ok]), 1.0)
+    return cv2.GaussianBlur(img, (0, 0), 1.0)
+
+
+def match_disparity(
+    gradient: np.ndarray,
+    events: np.ndarray,
+    uv_frame_rect: np.ndarray,
+    rect: StereoRectification,
+    config: DisparityConfig,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Disparity (N,) px and ZNCC score (N,) of features at (N, 2) rectified frame positions."""
+    n = len(uv_frame_rect)
+    disparity = np.full(n, np.nan)
+    score = np.full(n, np.nan)
+    p = config.classical_patch_px
+    d_lo = int(np.floor(config.min_disparity_px))
+    d_hi = int(np.ceil(config.max_disparity_px))
+    length = p + d_hi - d_lo
+    along_u = rect.axis == DisparityAxis.u
+    sign = rect.disparity_sign
+    for i, (u, v) in enumerate(np.asarray(uv_frame_rect, np.float64)):
+        template = cv2.getRectSubPix(gradient, (p, p), (float(u), float(v)))
+        if template.std() < 1e-6:
+            continue  # no texture: nothing to match
+        # the strip of event-image positions u + sign * d, d in [d_lo, d_hi], along the axis
+        mid = d_lo + (d_hi - d_lo) / 2.0
+        centre = (u + sign * mid, v) if along_u else (u, v + sign * mid)
+        strip_size = (length, p) if along_u else (p, length)
+        strip = cv2.getRectSubPix(events, strip_size, (float(centre[0]), float(centre[1])))
+        if strip.std() < 1e-6:
+            continue  # no events there
+        scores = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED).ravel()
+        if sign < 0:
+            scores = scores[::-1]  # index k <-> disparity d_lo + k
+        k = int(np.argmax(scores))
+        offset = 0.0
+        if 0 < k < len(scores) - 1:
+            a, b, c = scores[k - 1], scores[k], scores[k + 1]
+            denom = a - 2 * b + c
+            if denom < 0:
+                offset = float(np.clip(0.5 * (a - c) / denom, -0.5, 0.5))
+        disparity[i] = d_lo + k + offset
+        score[i] = float(scores[k])
+    low = ~(score >= config.classical_min_score)
+    disparity[low] = np.nan
+    return disparity, score

@@ -1,0 +1,112 @@
+"""``evvo eval-disparity``: sparse disparity against the simulator's GT tracks.
+
+At every frame, each GT track visible in both cameras gives a rectified frame-camera position
+and its GT disparity; the method predicts the disparity there. Metrics over the points with a
+prediction: MAE and RMSE (px), 1PE and 4PE (fraction of errors above 1 and 4 px), as in the
+paper; ``coverage`` is the fraction of points that got one (the classical matcher rejects weak
+matches).
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+
+from evvo.config import DisparityMethod, EvvoConfig
+from evvo.errors import ConfigError, GroundTruthError
+from evvo.sequence.m3ed import Sequence
+from evvo.sequence.tracks_gt import TracksGroundTruth
+
+
+def disparity_metrics(predicted: np.ndarray, gt: np.ndarray) -> dict:
+    valid = np.isfinite(predicted)
+    err = np.abs(predicted[valid] - gt[valid])
+    if len(err) == 0:
+        return {
+            "mae_px": None,
+            "rmse_px": None,
+            "pe1": None,
+            "pe4": None,
+            "num_points": 0,
+            "coverage": 0.0,
+        }
+    return {
+        "mae_px": float(err.mean()),
+        "rmse_px": float(np.sqrt((err**2).mean())),
+        "pe1": float((err > 1).mean()),
+        "pe4": float((err > 4).mean()),
+        "num_points": len(err),
+        "coverage": float(valid.mean()),
+    }
+
+
+def gt_disparity_samples(
+    gt_tracks: TracksGroundTruth, frame_times_us: np.ndarray
+) -> dict[int, tuple[np.ndarray, np.ndarray]]:
+    """Frame time -> (rectified frame positions (K, 2), GT disparities (K,))."""
+    if gt_tracks._disparity is None:
+        raise GroundTruthError(f"{gt_tracks.path}: no GT disparity (an aligned-rig sequence?)")
+    out: dict[int, tuple[list, list]] = {}
+    frames = set(frame_times_us.tolist())
+    for k in range(len(gt_tracks)):
+        tr = gt_tracks.track(k)
+        both = tr.visible["ovc/left"] & tr.visible["prophesee/left"]
+        for t, uv, d in zip(
+            tr.t_us[both], tr.uv_rect["ovc/left"][both], tr.disparity_px[both], strict=True
+        ):
+            if int(t) in frames:
+                entry = out.setdefault(int(t), ([], []))
+                entry[0].append(uv)
+                entry[1].append(d)
+    return {t: (np.array(uv, np.float64), np.array(d, np.float64)) for t, (uv, d) in out.items()}
+
+
+def evaluate_disparity(
+    sequence: str,
+    data_root=None,
+    method: str = "classical",
+    config: EvvoConfig | None = None,
+    out_dir: Path | None = None,
+) -> dict:
+    from evvo.frontend.depth import ClassicalMatcher
+
+    config = config or EvvoConfig()
+    method = DisparityMethod(method)
+    if method == DisparityMethod.gt:
+        raise ConfigError("--disparity gt is the reference; choose learned or classical")
+    if method == DisparityMethod.learned:
+        raise ConfigError(
+            "--disparity learned is not available yet (the learned disparity module is still "
+            "to land); use --disparity classical"
+        )
+    with Sequence.open(sequence, data_root) as seq:
+        if not seq.paths.tracks_gt.is_file():
+            raise GroundTruthError(f"{seq.paths.tracks_gt}: no GT tracks (simulated only)")
+        ev, fr = config.data.event_camera, config.data.frame_camera
+        if seq.is_aligned_rig(ev, fr):
+            raise ConfigError(f"{seq.name}: an aligned rig has no disparity")
+        rect = seq.rectification(ev, fr, config.data.rectify_alpha)
+        frames = seq.frames(fr)
+        samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
+        matcher = ClassicalMatcher(seq, config, rect)
+        predicted, reference = [], []
+        for t in sorted(samples):
+            uv, d_gt = samples[t]
+            predicted.append(matcher(frames.at(t), uv))
+            reference.append(d_gt)
+    if not predicted:
+        raise GroundTruthError(f"{sequence}: no GT track visible in both cameras at a frame")
+    result = disparity_metrics(np.concatenate(predicted), np.concatenate(reference))
+    result.update(
+        disparity=method.value,
+        gt_disparity_range_px=[
+            float(np.min(np.concatenate(reference))),
+            float(np.max(np.concatenate(reference))),
+        ],
+    )
+    if out_dir is not None:
+        Path(out_dir).mkdir(parents=True, exist_ok=True)
+        (Path(out_dir) / "metrics.json").write_text(json.dumps(result, indent=2))
+    return result
