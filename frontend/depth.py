@@ -187,12 +187,14 @@ def depth_source(seq: Sequence, config: EvvoConfig):
 
 
 def disparity_source(seq: Sequence, config: EvvoConfig, rect):
-    """The callable ``(which, uv_rect, t_us) -> disparity_px`` the side-by-side tracker uses.
-
-    The running tracks' disparity comes from the GT depth until the learned module lands (the
-    classical matcher needs a frame and runs only where features start)."""
-    depth = GTDepth(seq, config)
-    return GTDisparity(depth, rect, config.data.event_camera, config.data.frame_camera).at
+    """The callable ``(frame, uv_frame_rect) -> disparity_px`` the side-by-side tracker uses
+    at every frame, for ``disparity.method``."""
+    method = config.disparity.method
+    if method == DisparityMethod.classical:
+        return ClassicalMatcher(seq, config, rect)
+    _require_available(method)
+    gt = GTDisparity(GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera)
+    return lambda frame, uv: gt.at("frame", uv, frame.t_us)
 
 
 def _require_available(method: DisparityMethod) -> None:

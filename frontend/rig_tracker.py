@@ -21,8 +21,9 @@ from evvo.frontend.tracker import HybridTracker
 from evvo.sequence.events import EventWindow
 from evvo.sequence.m3ed import Sequence
 
-# disparity(which, uv_rect (N, 2), t_us) -> (N,) px, NaN where unknown; which: "event"/"frame"
-DisparityFn = Callable[[str, np.ndarray, int], np.ndarray]
+# disparity(frame, uv_frame_rect (N, 2)) -> (N,) px at those rectified frame positions, NaN
+# where unknown
+DisparityFn = Callable[[object, np.ndarray], np.ndarray]
 
 
 class RigTracker:
@@ -68,33 +69,36 @@ class RigTracker:
 
     # --- feeding ----------------------------------------------------------------------------
 
-    def frame(self, image_plane: np.ndarray, t_us: int) -> None:
-        """A frame (already in the frame plane): refresh disparities, then KLT (hybrid)."""
-        tr = self.tracker.tracks
-        offset = None
-        if not self.aligned and len(tr):
-            d = self.disparity("event", tr.uv, t_us)
-            offset = self.rect.frame_from_event(tr.uv, d) - tr.uv
-        self.tracker.frame(image_plane, t_us, offset)
+    def frame(self, frame, image_plane: np.ndarray) -> None:
+        """A frame (``image_plane``: its frame-plane image): KLT (hybrid), then every track's
+        disparity at its refined frame position."""
+        offset_fn = None
+        if not self.aligned:
+
+            def offset_fn(uv_frame: np.ndarray) -> np.ndarray:
+                d = self.disparity(frame, uv_frame)
+                return uv_frame - self.rect.frame_from_event(uv_frame, -d)  # frame - event
+
+        self.tracker.frame(image_plane, frame.t_us, offset_fn)
 
     def start(
         self,
         ids: np.ndarray,
         uv_frame_plane: np.ndarray,
         image_plane: np.ndarray,
-        t_us: int,
+        frame,
         disparity_px: np.ndarray | None = None,
     ) -> np.ndarray:
         """Start tracks at frame-plane positions; returns the (N,) bool of those started (a
         side-by-side track needs a valid disparity: given, or from the disparity source)."""
         uv_f = np.asarray(uv_frame_plane, np.float64).reshape(-1, 2)
         if self.aligned:
-            self.tracker.add(ids, uv_f, image_plane, t_us)
+            self.tracker.add(ids, uv_f, image_plane, frame.t_us)
             return np.ones(len(uv_f), bool)
-        d = self.disparity("frame", uv_f, t_us) if disparity_px is None else disparity_px
+        d = self.disparity(frame, uv_f) if disparity_px is None else disparity_px
         ok = np.isfinite(d) & (d > 0)
         uv_e = self.rect.frame_from_event(uv_f[ok], -np.asarray(d)[ok])  # event = frame + s d
-        self.tracker.add(np.asarray(ids)[ok], uv_e, image_plane, t_us, uv_f[ok] - uv_e)
+        self.tracker.add(np.asarray(ids)[ok], uv_e, image_plane, frame.t_us, uv_f[ok] - uv_e)
         return ok
 
     def detect(self, image_plane: np.ndarray, config: FeatureConfig) -> np.ndarray:
@@ -148,7 +152,7 @@ def drive(
             frame = frames[i]
             i += 1
             image = tracker.frame_plane(frame.image)
-            tracker.frame(image, frame.t_us)
+            tracker.frame(frame, image)
             on_frame(frame, image)
             yield t, frame
         t_next = min(t + window_us, t1_us)

@@ -142,7 +142,7 @@ def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> 
 
     def start_new(frame, image):
         new = tracker.detect(image, config.features)
-        tracker.start(ids_gen.take(len(new)), new, image, frame.t_us)
+        tracker.start(ids_gen.take(len(new)), new, image, frame)
 
     frames, events = seq.frames(fr_cam), seq.events(ev_cam)
     for t, frame in drive(tracker, frames, events, t0_us, t1_us, config.data.window_us, start_new):

@@ -128,35 +128,38 @@ class HybridTracker:
         self._keep(ok)  # a rejected step (too large, off the image) is not recorded
         self._record(t1_us)
 
-    def frame(self, image: np.ndarray, t_us: int, offset: np.ndarray | None = None) -> None:
+    def frame(self, image: np.ndarray, t_us: int, offset_fn=None) -> None:
         """A new frame (frame plane): in hybrid mode, KLT refines the event predictions.
 
-        ``offset``: new (N, 2) frame-plane offsets of the active tracks at this frame (their
-        disparity changed); a track whose new offset is NaN keeps its previous one.
+        ``offset_fn(frame_positions (N, 2)) -> offsets (N, 2)``: the tracks' new frame-plane
+        offsets at this frame, from their (refined) frame positions (the disparity changed); a
+        track whose new offset is NaN keeps its previous one.
         """
         t = self.tracks
-        if offset is not None and len(t):
-            offset = np.asarray(offset, np.float64).reshape(-1, 2)
-            known = np.isfinite(offset).all(axis=1)
-            t.offset = np.where(known[:, None], offset, t.offset)
-        if self.config.mode == TrackMode.hybrid and self._frame is not None and len(t):
+        if not len(t):
+            self._frame = image
+            return
+        frame_uv = t.uv + t.offset
+        if self.config.mode == TrackMode.hybrid and self._frame is not None:
             previous = np.array([self._position_at_last_frame(k) for k in t.ids])
             # KLT from the event prediction, and plain pyramidal KLT; where both pass the
             # forward-backward check the smaller error wins, where neither does the event
             # prediction stays.
-            predicted = t.uv + t.offset
             guided, ok_g, fb_g = klt.track(
-                self._frame, image, previous, self.config, initial=predicted
+                self._frame, image, previous, self.config, initial=frame_uv
             )
             plain, ok_p, fb_p = klt.track(self._frame, image, previous, self.config)
             use_plain = ok_p & (~ok_g | (fb_p < fb_g))
             refined = np.where(use_plain[:, None], plain, guided).astype(np.float64)
-            t.uv = np.where((ok_g | ok_p)[:, None], refined, predicted) - t.offset
-            self._record(t_us, replace=True)
+            frame_uv = np.where((ok_g | ok_p)[:, None], refined, frame_uv)
+        if offset_fn is not None:
+            offset = np.asarray(offset_fn(frame_uv), np.float64).reshape(-1, 2)
+            known = np.isfinite(offset).all(axis=1)
+            t.offset = np.where(known[:, None], offset, t.offset)
+        t.uv = frame_uv - t.offset
+        self._record(t_us, replace=True)
         self._frame = image
-        self._frame_positions = {
-            int(k): p + o for k, p, o in zip(t.ids, t.uv, t.offset, strict=True)
-        }
+        self._frame_positions = {int(k): p.copy() for k, p in zip(t.ids, frame_uv, strict=True)}
 
     def _position_at_last_frame(self, track_id: int) -> np.ndarray:
         return self._frame_positions[int(track_id)]

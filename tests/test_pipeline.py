@@ -46,10 +46,12 @@ def _run(sim_root, out, *args):
     return result
 
 
-@pytest.mark.parametrize("tracks", ["gt", "klt", "hybrid"])
-def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks):
+@pytest.mark.parametrize(
+    ("tracks", "disparity"), [("gt", "gt"), ("klt", "gt"), ("hybrid", "gt"), ("klt", "classical")]
+)
+def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity):
     out = tmp_path / tracks
-    result = _run(sim_root, out, "--tracks", tracks, "--disparity", "gt", "--json")
+    result = _run(sim_root, out, "--tracks", tracks, "--disparity", disparity, "--json")
     assert result.exit_code == 0, result.output
     info = json.loads(result.stdout)
     assert all(k in info for k in RUN_KEYS)
@@ -79,7 +81,7 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks):
     report = json.loads(ev.stdout)
     # loose bounds: 0.6 s of a tiny 128x96 sequence at slow motion, where the committed
     # network drifts (docs/benchmarks.md); a broken pipeline gives errors of the path's size
-    bound = {"gt": 0.05, "klt": 0.3, "hybrid": 0.5}[tracks]
+    bound = {"gt": 0.05, "klt": 0.3, "hybrid": 0.5}[tracks] * (2 if disparity != "gt" else 1)
     assert report["ate_trans_rmse_m"] < bound * report["path_length_m"], report
 
 

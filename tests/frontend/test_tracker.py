@@ -98,14 +98,15 @@ def test_side_by_side_tracks_start_at_the_gt_event_position(side_by_side):
         config.tracker.mode = TrackMode.events
         rt = rig_tracker(seq, config, TrackerNet.from_preset("cpu"))
         assert not rt.aligned
-        image = rt.frame_plane(seq.frames("ovc/left").at(t0).image)
+        frame = seq.frames("ovc/left").at(t0)
+        image = rt.frame_plane(frame.image)
         uv_frame = rt.frame_plane_points(np.array([tr.uv["ovc/left"][0] for tr in tracks]))
         d_gt = np.array([tr.disparity_px[0] for tr in tracks])
-        ok = rt.start(np.arange(len(ks)), uv_frame, image, t0, d_gt)
+        ok = rt.start(np.arange(len(ks)), uv_frame, image, frame, d_gt)
         assert ok.all()
         expected = np.array([tr.uv_rect["prophesee/left"][0] for tr in tracks])
         np.testing.assert_allclose(rt.tracker.tracks.uv, expected, atol=0.05)
-        d_maps = rt.disparity("frame", uv_frame, t0)
+        d_maps = rt.disparity(frame, uv_frame)
         good = np.isfinite(d_maps)
         assert good.mean() > 0.7  # the rest sit near depth edges
         np.testing.assert_allclose(d_maps[good], d_gt[good], rtol=0.03, atol=0.1)

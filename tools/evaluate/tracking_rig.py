@@ -41,7 +41,7 @@ def run_rig_tracker(
             np.array(new, np.int64),
             tracker.frame_plane_points(uv_raw),
             image,
-            frame.t_us,
+            frame,
             disparity,
         )
 

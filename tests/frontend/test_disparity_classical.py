@@ -1,0 +1,60 @@
+import json
+
+import cv2
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.config import DisparityConfig
+from evvo.frontend.disparity_classical import match_disparity
+from evvo.sequence.rectify import DisparityAxis
+
+
+class _Rect:
+    def __init__(self, axis, sign):
+        self.axis, self.disparity_sign = axis, sign
+
+
+@pytest.mark.parametrize("axis", [DisparityAxis.u, DisparityAxis.v])
+@pytest.mark.parametrize("sign", [1, -1])
+def test_match_recovers_a_known_shift(axis, sign):
+    """Event image = the gradient image moved by d along the axis: d comes back sub-pixel."""
+    rng = np.random.default_rng(0)
+    grad = cv2.GaussianBlur(rng.random((160, 200)).astype(np.float32), (0, 0), 2.0)
+    d_true = 7.3
+    shift = np.float32(
+        [
+            [1, 0, sign * d_true if axis == DisparityAxis.u else 0],
+            [0, 1, sign * d_true if axis == DisparityAxis.v else 0],
+        ]
+    )
+    events = cv2.warpAffine(grad, shift, (200, 160), flags=cv2.INTER_CUBIC)
+    uv = np.array([[100.0, 80.0], [90.5, 70.25], [120.0, 85.0]])
+    config = DisparityConfig(max_disparity_px=20.0)
+    d, score = match_disparity(grad, events, uv, _Rect(axis, sign), config)
+    np.testing.assert_allclose(d, d_true, atol=0.25)
+    assert (score > 0.9).all()
+    flat = np.zeros_like(grad)  # no texture: no match
+    d_flat, _ = match_disparity(flat, events, uv, _Rect(axis, sign), config)
+    assert np.isnan(d_flat).all()
+
+
+def test_eval_disparity_classical_and_errors(tmp_path):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    sbs = simulate(build_config("tiny", name="d", seed=7, duration_s=0.6), tmp_path).data_path
+    runner = CliRunner()
+    out = runner.invoke(app, ["eval-disparity", "-s", str(sbs), "--json", "--out", str(tmp_path)])
+    assert out.exit_code == 0, out.output
+    m = json.loads(out.stdout)
+    assert {"mae_px", "rmse_px", "pe1", "pe4", "num_points"} <= set(m)
+    assert m["num_points"] > 30 and 0.5 < m["coverage"] <= 1
+    assert np.isfinite(m["mae_px"]) and m["rmse_px"] >= m["mae_px"]  # quality: the benchmark
+    assert json.loads((tmp_path / "metrics.json").read_text()) == m
+    bad = runner.invoke(app, ["eval-disparity", "-s", str(sbs), "--disparity", "gt"])
+    assert bad.exit_code == 2 and "choose learned or classical" in bad.stderr
+    al = simulate(build_config("tiny", name="a", seed=7, duration_s=0.1, rig="aligned"), tmp_path)
+    bad = runner.invoke(app, ["eval-disparity", "-s", str(al.data_path)])
+    assert bad.exit_code == 2 and "aligned rig" in bad.stderr
