@@ -42,7 +42,7 @@ disparity:
   gt_relative_sigma: 0.01
   sigma_px: 0.5
   classical_patch_px: 21
-  classical_window_us: 20000
+  event_window_us: 20000
   classical_min_score: 0.3
 backend:
   smoother: incremental

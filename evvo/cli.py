@@ -577,6 +577,34 @@ def train_tracker_cmd(
     )
 
 
+@train_app.command("disparity")
+@handle_errors
+def train_disparity_cmd(
+    config_file: Annotated[Path, typer.Option("--config", "-c", help="training YAML")],
+    out: Annotated[
+        Path, typer.Option("--out", help="checkpoints, metrics.csv, summary.json")
+    ] = Path("runs/train_disparity"),
+    resume: Annotated[
+        Path | None, typer.Option("--resume", help="continue from a checkpoint")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Train the disparity network (supervised by the simulator's GT disparity)."""
+    from evvo.tools.train.disparity import load_train_config, train_disparity
+
+    cfg = load_train_config(config_file)
+    summary = train_disparity(cfg, out, resume, progress=not json_out and sys.stderr.isatty())
+    if json_out:
+        print_json(summary)
+        return
+    v, c = summary["validation"], summary["validation"]["constant_median"]
+    typer.echo(
+        f"trained {summary['iterations']} iterations in {summary['wall_s'] / 60:.1f} min; held-out "
+        f"MAE {v['mae_px']:.3f} px, 4PE {v['pe4']:.3f} (constant median: MAE {c['mae_px']:.3f} "
+        f"px); weights {out / 'disparity.pt'}"
+    )
+
+
 @app.command()
 @handle_errors
 def config(

@@ -129,8 +129,8 @@ class DisparityConfig(_Section):
     )
     sigma_px: float = Field(0.5, gt=0, description="disparity noise of learned/classical, px")
     classical_patch_px: int = Field(21, ge=5, le=127, description="classical ZNCC patch side, px")
-    classical_window_us: int = Field(
-        20_000, gt=0, description="events around the frame for the classical match, us"
+    event_window_us: int = Field(
+        20_000, gt=0, description="events before the frame that disparity is matched in, us"
     )
     classical_min_score: float = Field(
         0.3, ge=-1, le=1, description="ZNCC score below which a match is rejected"

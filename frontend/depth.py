@@ -135,8 +135,7 @@ class ClassicalMatcher:
         )
 
         if self._cache is None or self._cache[0] != frame.t_us:
-            half = self.config.classical_window_us // 2
-            w = self.events.read(max(0, frame.t_us - half), frame.t_us + half)
+            w = self.events.read(max(0, frame.t_us - self.config.event_window_us), frame.t_us)
             xy = self.rect.event.rectify_events(w.x, w.y)
             grad = gradient_image(self.rect.frame.rectify_image(frame.image))
             self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))
@@ -180,26 +179,25 @@ class DisparityDepth:
 def depth_source(seq: Sequence, config: EvvoConfig):
     """The callable ``(step, mask) -> (depth_m, sigma_m)`` for ``disparity.method``."""
     method = config.disparity.method
-    if method == DisparityMethod.classical:
-        return DisparityDepth(seq, config, ClassicalMatcher)
-    _require_available(method)
-    return GTDepth(seq, config)
+    if method == DisparityMethod.gt:
+        return GTDepth(seq, config)
+    return DisparityDepth(seq, config, matcher_class(method))
 
 
 def disparity_source(seq: Sequence, config: EvvoConfig, rect):
     """The callable ``(frame, uv_frame_rect) -> disparity_px`` the side-by-side tracker uses
     at every frame, for ``disparity.method``."""
     method = config.disparity.method
-    if method == DisparityMethod.classical:
-        return ClassicalMatcher(seq, config, rect)
-    _require_available(method)
+    if method != DisparityMethod.gt:
+        return matcher_class(method)(seq, config, rect)
     gt = GTDisparity(GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera)
     return lambda frame, uv: gt.at("frame", uv, frame.t_us)
 
 
-def _require_available(method: DisparityMethod) -> None:
-    if method == DisparityMethod.learned:
-        raise ConfigError(
-            "--disparity learned is not available yet (the learned disparity module is still "
-            "to land); use --disparity classical or gt"
-        )
+def matcher_class(method: DisparityMethod):
+    """The matcher of a non-GT disparity method: ``cls(seq, config, rect)(frame, uv_rect)``."""
+    if method == DisparityMethod.classical:
+        return ClassicalMatcher
+    from evvo.frontend.disparity_learned import LearnedMatcher
+
+    return LearnedMatcher

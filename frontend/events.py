@@ -22,7 +22,7 @@ def sbt_max_patches(
     t0_us: int,
     t1_us: int,
     centers: np.ndarray,
-    patch_size: int = 31,
+    patch_size: int | tuple[int, int] = 31,
     num_bins: int = 5,
 ) -> np.ndarray:
     """SBT-Max patches of one event window around sub-pixel feature centres.
@@ -31,19 +31,21 @@ def sbt_max_patches(
         x, y: (M,) event pixel coordinates (integers or floats, e.g. rectified).
         t_us: (M,) event times in [t0_us, t1_us), us; p: (M,) polarity 0/1.
         centers: (N, 2) float feature positions (u, v) in the same pixel frame.
+        patch_size: P (square) or (rows H, columns W) for a rectangle.
 
     Returns:
-        (N, 2 * num_bins, P, P) float32; cell (i, j) of a patch covers pixels with
-        ``floor(x - (u - P / 2)) == j`` and ``floor(y - (v - P / 2)) == i``.
+        (N, 2 * num_bins, H, W) float32; cell (i, j) of a patch covers pixels with
+        ``floor(x - (u - W / 2)) == j`` and ``floor(y - (v - H / 2)) == i``.
     """
     window = t1_us - t0_us
     if window <= 0:
         raise TrackingError(f"event window [{t0_us}, {t1_us}) us is empty")
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
-    n, size, channels = len(centers), patch_size, 2 * num_bins
-    out = np.zeros(n * channels * size * size, np.float32)
+    rows, size = (patch_size, patch_size) if np.isscalar(patch_size) else patch_size
+    n, channels = len(centers), 2 * num_bins
+    out = np.zeros(n * channels * rows * size, np.float32)
     if n == 0 or len(t_us) == 0:
-        return out.reshape(n, channels, size, size)
+        return out.reshape(n, channels, rows, size)
     t_all = np.asarray(t_us)
     in_window = (t_all >= t0_us) & (t_all < t1_us)
     if not in_window.all():  # events outside the window would land in wrong channels
@@ -56,23 +58,23 @@ def sbt_max_patches(
     hi = np.searchsorted(xs, left + size, side="left")
     counts = hi - lo
     if counts.sum() == 0:
-        return out.reshape(n, channels, size, size)
+        return out.reshape(n, channels, rows, size)
     # every (feature, event) pair of the features' column strips, without a Python loop
     feature = np.repeat(np.arange(n), counts)
     starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
     event = order[np.arange(counts.sum()) + starts]
     col = np.floor(ex[event] - left[feature]).astype(np.int64)
-    row = np.floor(np.asarray(y, dtype=np.float64)[event] - (centers[feature, 1] - size / 2))
+    row = np.floor(np.asarray(y, dtype=np.float64)[event] - (centers[feature, 1] - rows / 2))
     row = row.astype(np.int64)
-    inside = (row >= 0) & (row < size) & (col >= 0) & (col < size)
+    inside = (row >= 0) & (row < rows) & (col >= 0) & (col < size)
     feature, event, row, col = feature[inside], event[inside], row[inside], col[inside]
     tau = (np.asarray(t_us)[event] - t0_us) / window  # in [0, 1)
     bins = np.minimum((tau * num_bins).astype(np.int64), num_bins - 1)
     channel = 2 * bins + np.asarray(p)[event].astype(np.int64)
     value = np.maximum(tau, 1e-6).astype(np.float32)  # (0, 1]: 0 stays "no event"
-    flat = ((feature * channels + channel) * size + row) * size + col
+    flat = ((feature * channels + channel) * rows + row) * size + col
     np.maximum.at(out, flat, value)
-    return out.reshape(n, channels, size, size)
+    return out.reshape(n, channels, rows, size)
 
 
 def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, num_bins=5):
@@ -80,13 +82,14 @@ def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, nu
     them; kept as the benchmark baseline and the test oracle."""
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
     channels = 2 * num_bins
-    out = np.zeros((len(centers), channels, patch_size, patch_size), np.float32)
+    rows, cols = (patch_size, patch_size) if np.isscalar(patch_size) else patch_size
+    out = np.zeros((len(centers), channels, rows, cols), np.float32)
     window = t1_us - t0_us
     for k, (u, v) in enumerate(centers):
-        left, top = u - patch_size / 2, v - patch_size / 2
+        left, top = u - cols / 2, v - rows / 2
         for xi, yi, ti, pi in zip(x, y, t_us, p, strict=True):
             col, row = int(np.floor(xi - left)), int(np.floor(yi - top))
-            if 0 <= col < patch_size and 0 <= row < patch_size:
+            if 0 <= col < cols and 0 <= row < rows:
                 tau = (ti - t0_us) / window
                 b = min(int(tau * num_bins), num_bins - 1)
                 c = 2 * b + int(pi)

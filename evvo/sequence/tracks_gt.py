@@ -88,6 +88,11 @@ class TracksGroundTruth:
         return len(self.track_id)
 
     @property
+    def has_disparity(self) -> bool:
+        """True for side-by-side sequences (rectified positions and disparity stored)."""
+        return self._disparity is not None
+
+    @property
     def disparity_axis(self) -> str:
         return self.attrs.get("disparity_axis", "")
 

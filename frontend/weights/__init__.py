@@ -1,18 +1,20 @@
 """Committed network weights and the one place they are loaded from.
 
-``tracker_cpu.pt`` is produced by ``evvo train tracker --config configs/train_tracker_cpu.yaml``;
-its command, data seeds, wall time and metrics are in ``tracker_cpu.md`` beside it.
+``tracker_cpu.pt`` is produced by ``evvo train tracker --config configs/train_tracker_cpu.yaml``
+and ``disparity_cpu.pt`` by ``evvo train disparity --config configs/train_disparity_cpu.yaml``;
+their commands, data seeds, wall times and metrics are in the ``.md`` files beside them.
 """
 
 from __future__ import annotations
 
 from pathlib import Path
 
-from evvo.config import NetworkPreset, TrackerConfig
+from evvo.config import DisparityConfig, NetworkPreset, TrackerConfig
 from evvo.errors import ConfigError
 
 WEIGHTS_DIR = Path(__file__).resolve().parent
 DEFAULT_TRACKER = {NetworkPreset.cpu: WEIGHTS_DIR / "tracker_cpu.pt"}
+DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
 
 
 def load_tracker_weights(config: TrackerConfig):
@@ -26,3 +28,17 @@ def load_tracker_weights(config: TrackerConfig):
             "them with evvo train tracker and pass --set tracker.checkpoint=FILE"
         )
     return load_tracker(Path(path))
+
+
+def load_disparity_weights(config: DisparityConfig):
+    """The disparity network of ``config.checkpoint``, else the committed weights of its
+    preset."""
+    from evvo.tools.train.disparity import load_disparity
+
+    path = config.checkpoint or DEFAULT_DISPARITY.get(config.preset)
+    if path is None or not Path(path).is_file():
+        raise ConfigError(
+            f"no disparity weights for preset '{config.preset.value}' (looked for {path}); "
+            "train them with evvo train disparity and pass --set disparity.checkpoint=FILE"
+        )
+    return load_disparity(Path(path))

@@ -26,6 +26,11 @@ def test_vectorised_patches_equal_the_per_event_loop(seed):
     slow = sbt_max_patches_loop(x, y, t, p, 1000, 11000, centers, patch_size=15, num_bins=5)
     assert fast.shape == (7, 10, 15, 15) and fast.dtype == np.float32
     np.testing.assert_allclose(fast, slow, atol=1e-7)
+    # rectangles (the disparity module's strip along the epipolar axis)
+    fast = sbt_max_patches(x, y, t, p, 1000, 11000, centers, patch_size=(24, 9), num_bins=3)
+    slow = sbt_max_patches_loop(x, y, t, p, 1000, 11000, centers, patch_size=(24, 9), num_bins=3)
+    assert fast.shape == (7, 6, 24, 9)
+    np.testing.assert_allclose(fast, slow, atol=1e-7)
 
 
 def test_channel_layout_and_values():

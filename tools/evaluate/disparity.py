@@ -46,7 +46,7 @@ def gt_disparity_samples(
     gt_tracks: TracksGroundTruth, frame_times_us: np.ndarray
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Frame time -> (rectified frame positions (K, 2), GT disparities (K,))."""
-    if gt_tracks._disparity is None:
+    if not gt_tracks.has_disparity:
         raise GroundTruthError(f"{gt_tracks.path}: no GT disparity (an aligned-rig sequence?)")
     out: dict[int, tuple[list, list]] = {}
     frames = set(frame_times_us.tolist())
@@ -70,17 +70,12 @@ def evaluate_disparity(
     config: EvvoConfig | None = None,
     out_dir: Path | None = None,
 ) -> dict:
-    from evvo.frontend.depth import ClassicalMatcher
+    from evvo.frontend.depth import matcher_class
 
     config = config or EvvoConfig()
     method = DisparityMethod(method)
     if method == DisparityMethod.gt:
         raise ConfigError("--disparity gt is the reference; choose learned or classical")
-    if method == DisparityMethod.learned:
-        raise ConfigError(
-            "--disparity learned is not available yet (the learned disparity module is still "
-            "to land); use --disparity classical"
-        )
     with Sequence.open(sequence, data_root) as seq:
         if not seq.paths.tracks_gt.is_file():
             raise GroundTruthError(f"{seq.paths.tracks_gt}: no GT tracks (simulated only)")
@@ -90,7 +85,7 @@ def evaluate_disparity(
         rect = seq.rectification(ev, fr, config.data.rectify_alpha)
         frames = seq.frames(fr)
         samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
-        matcher = ClassicalMatcher(seq, config, rect)
+        matcher = matcher_class(method)(seq, config, rect)
         predicted, reference = [], []
         for t in sorted(samples):
             uv, d_gt = samples[t]

@@ -1,0 +1,111 @@
+"""Inputs of the learned disparity network and the matcher the pipeline uses.
+
+Canonical orientation: the disparity axis runs down the rows and disparity grows with the row,
+whatever the rig (``v`` axis with the frame camera above on M3ED, or ``u`` side by side), so one
+network serves every geometry: the patches are transposed for a ``u`` axis and flipped for a
+negative disparity sign.
+"""
+
+from __future__ import annotations
+
+import cv2
+import numpy as np
+import torch
+
+from evvo.frontend.events import sbt_max_patches
+from evvo.frontend.nets.disparity_net import PATCH, STRIP
+from evvo.sequence.rectify import DisparityAxis
+
+
+def _canonical(a: np.ndarray, axis: DisparityAxis, sign: int) -> np.ndarray:
+    """(N, C, H, W) patches in image orientation -> disparity axis down the rows, growing."""
+    if axis == DisparityAxis.u:
+        a = np.swapaxes(a, -1, -2)
+    if sign < 0:
+        a = a[..., ::-1, :]
+    return np.ascontiguousarray(a)
+
+
+def disparity_inputs(
+    frame_rect: np.ndarray,
+    events_xy_rect: np.ndarray,
+    t_us: np.ndarray,
+    p: np.ndarray,
+    t0_us: int,
+    t1_us: int,
+    uv_frame_rect: np.ndarray,
+    axis: DisparityAxis,
+    sign: int,
+    d_min: float,
+    num_bins: int = 5,
+) -> tuple[np.ndarray, np.ndarray]:
+    """Template (N, 3, 31, 31) and event strip (N, 2B, 62, 31), float32, canonical.
+
+    The strip covers event-image positions ``f + sign * (d_min + k)`` for the template's centre
+    ``f``, k in [-15.5, 46.5): every template-size window with disparity in [d_min, d_min + 31).
+    """
+    uv = np.asarray(uv_frame_rect, np.float64).reshape(-1, 2)
+    n = len(uv)
+    h, w = frame_rect.shape
+    patches = (
+        np.stack(
+            [cv2.getRectSubPix(frame_rect, (PATCH, PATCH), (float(u), float(v))) for u, v in uv]
+        )
+        if n
+        else np.zeros((0, PATCH, PATCH), np.uint8)
+    )
+    offsets = np.arange(PATCH) - (PATCH - 1) / 2
+    gx = (uv[:, 0, None, None] + offsets[None, None, :]) / w - 0.5
+    gy = (uv[:, 1, None, None] + offsets[None, :, None]) / h - 0.5
+    template = np.stack(
+        [patches.astype(np.float32) / 255.0, *np.broadcast_arrays(gx, gy)], axis=1
+    ).astype(np.float32)
+    centre = uv.copy()
+    centre[:, int(axis)] += sign * (d_min + PATCH / 2)
+    shape = (STRIP, PATCH) if axis == DisparityAxis.v else (PATCH, STRIP)
+    x = events_xy_rect[:, 0] if len(events_xy_rect) else np.zeros(0)
+    y = events_xy_rect[:, 1] if len(events_xy_rect) else np.zeros(0)
+    strip = sbt_max_patches(x, y, t_us, p, t0_us, t1_us, centre, shape, num_bins)
+    return _canonical(template, axis, sign), _canonical(strip, axis, sign)
+
+
+class LearnedMatcher:
+    """Disparity of features at a frame: events of the window before it, one batched forward."""
+
+    def __init__(self, seq, config, rect):
+        from evvo.frontend.weights import load_disparity_weights
+
+        self.rect = rect
+        self.config = config.disparity
+        self.net = load_disparity_weights(config.disparity)
+        self.window_us = getattr(self.net, "trained_window_us", self.config.event_window_us)
+        self.d_min = getattr(self.net, "trained_d_min", self.config.min_disparity_px)
+        self.events = seq.events(config.data.event_camera)
+        self._cache: tuple[int, np.ndarray, tuple] | None = None
+
+    @torch.no_grad()
+    def __call__(self, frame, uv_frame_rect: np.ndarray) -> np.ndarray:
+        if len(uv_frame_rect) == 0:
+            return np.zeros(0)
+        if self._cache is None or self._cache[0] != frame.t_us:
+            t0 = max(0, frame.t_us - self.window_us)
+            w = self.events.read(t0, frame.t_us)
+            xy = self.rect.event.rectify_events(w.x, w.y)
+            image = self.rect.frame.rectify_image(frame.image)
+            self._cache = (frame.t_us, image, (xy, w.t_us, w.p, t0, frame.t_us))
+        _, image, (xy, t, p, t0, t1) = self._cache
+        template, strip = disparity_inputs(
+            image,
+            xy,
+            t,
+            p,
+            t0,
+            t1,
+            uv_frame_rect,
+            self.rect.axis,
+            self.rect.disparity_sign,
+            self.d_min,
+            self.net.num_bins,
+        )
+        out = self.net(torch.from_numpy(template), torch.from_numpy(strip))
+        return self.d_min + out.numpy().astype(np.float64)

@@ -1,0 +1,101 @@
+"""The sparse disparity network (Messikommer et al.): where a frame patch sits in the event
+stream of the camera beside it, batched over all features of a frame.
+
+Inputs per feature, in a canonical orientation where the disparity axis runs down the rows and
+disparity grows with the row (see :func:`evvo.frontend.disparity_learned.disparity_inputs`):
+
+- template (3, 31, 31): the rectified frame patch / 255 and two channels of normalised image
+  coordinates (x, y in [-0.5, 0.5));
+- event strip (2B, 62, 31): SBT-Max of a fixed rectangle along the epipolar line covering
+  disparities [d_min, d_min + 31), squashed to 31x31 by a stride-2 convolution along the axis.
+
+Both go through FPN encoders (shared block with the tracker), the template's bottleneck is
+correlated with the event map, a joint encoder reduces [template map, event map, correlation]
+to a vector, frame attention mixes the features of the frame, and a linear head gives the
+disparity offset from the strip's start in px. Deviation from the paper (documented): a 31x31
+template instead of 63x63 (the shared encoder's input), no recurrence over a track's frames.
+"""
+
+from __future__ import annotations
+
+import enum
+from dataclasses import dataclass
+
+import torch
+from torch import nn
+
+from evvo.frontend.nets.blocks import FPNEncoder, FrameAttention, conv_bn
+
+PATCH = 31
+STRIP = 2 * PATCH  # event rows along the epipolar axis: disparities [d_min, d_min + PATCH)
+
+
+@dataclass(frozen=True)
+class DisparityWidths:
+    encoder: tuple[int, int, int, int, int]
+    feature_dim: int
+    reduced: int
+    joint: tuple[int, int, int]
+    heads: int = 8
+
+
+class DisparityPreset(str, enum.Enum):
+    paper = "paper"
+    cpu = "cpu"
+
+
+PRESETS = {
+    DisparityPreset.paper: DisparityWidths((32, 64, 128, 256, 384), 384, 128, (64, 128, 256)),
+    DisparityPreset.cpu: DisparityWidths((8, 16, 24, 32, 48), 24, 16, (16, 32, 64), heads=4),
+}
+
+
+class DisparityNet(nn.Module):
+    def __init__(self, widths: DisparityWidths, num_bins: int = 5):
+        super().__init__()
+        self.widths = widths
+        self.num_bins = num_bins
+        d, w0 = widths.feature_dim, widths.encoder[0]
+        self.template_encoder = FPNEncoder(3, widths.encoder, d)
+        # stride 2 along the axis: (2B, 62, 31) -> (w0, 31, 31)
+        self.squash = nn.Sequential(
+            nn.Conv2d(2 * num_bins, w0, (2, 1), stride=(2, 1), bias=False),
+            nn.BatchNorm2d(w0),
+            nn.LeakyReLU(0.1),
+        )
+        self.event_encoder = FPNEncoder(w0, widths.encoder, d)
+        self.key = nn.Linear(widths.encoder[-1], d)
+        r = widths.reduced
+        self.reduce_template = conv_bn(d, r, 1)
+        self.reduce_events = conv_bn(d, r, 1)
+        j0, j1, head = widths.joint
+        self.joint = nn.Sequential(
+            conv_bn(2 * r + 1, j0, 3, stride=2),  # 31 -> 15
+            conv_bn(j0, j1, 3, stride=2),  # 15 -> 7
+            conv_bn(j1, head, 3, stride=2),  # 7 -> 3
+            conv_bn(head, head, 3),  # 3 -> 1
+        )
+        self.attention = FrameAttention(head, widths.heads)
+        self.out = nn.Linear(head, 1)
+        nn.init.zeros_(self.out.weight)
+        nn.init.constant_(self.out.bias, PATCH / 2)  # start in the middle of the range
+
+    @classmethod
+    def from_preset(cls, preset: DisparityPreset | str, num_bins: int = 5) -> DisparityNet:
+        return cls(PRESETS[DisparityPreset(preset)], num_bins)
+
+    def forward(
+        self, template: torch.Tensor, strip: torch.Tensor, groups: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """template (N, 3, 31, 31), strip (N, 2B, 62, 31), groups (N,) frame ids ->
+        disparity offset from the strip's start (N,) px."""
+        t_map, bottleneck = self.template_encoder(template)
+        e_map, _ = self.event_encoder(self.squash(strip))
+        key = self.key(bottleneck)
+        n, d = key.shape
+        logits = torch.einsum("nd,ndhw->nhw", key, e_map) / d**0.5
+        corr = torch.softmax(logits.flatten(1), dim=1).view(n, 1, PATCH, PATCH)
+        x = torch.cat([self.reduce_template(t_map), self.reduce_events(e_map), corr], dim=1)
+        vector = self.joint(x).flatten(1)
+        fused = self.attention(vector, None, groups)
+        return self.out(fused)[:, 0]

@@ -1,0 +1,69 @@
+import json
+
+import numpy as np
+import pytest
+import torch
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.frontend.disparity_learned import disparity_inputs
+from evvo.frontend.nets.disparity_net import STRIP, DisparityNet
+from evvo.sequence.rectify import DisparityAxis
+
+
+def test_network_shapes_and_determinism():
+    torch.manual_seed(0)
+    net = DisparityNet.from_preset("cpu").eval()
+    t, s = torch.rand(6, 3, 31, 31), torch.rand(6, 10, STRIP, 31)
+    groups = torch.tensor([0, 0, 0, 1, 1, 1])
+    a, b = net(t, s, groups), net(t, s, groups)
+    assert a.shape == (6,) and torch.equal(a, b)
+    # attention stays inside a frame: changing frame 1 leaves frame 0 alone
+    s2 = s.clone()
+    s2[3:] = 0
+    np.testing.assert_allclose(net(t, s2, groups)[:3].detach(), a[:3].detach(), atol=1e-6)
+
+
+@pytest.mark.parametrize(
+    ("axis", "sign"),
+    [(DisparityAxis.v, 1), (DisparityAxis.v, -1), (DisparityAxis.u, 1), (DisparityAxis.u, -1)],
+)
+def test_strip_is_canonical(axis, sign):
+    """One event at disparity d lands in the strip row d - d_min + 15.5 (+-0.5) on every rig."""
+    frame = np.zeros((120, 160), np.uint8)
+    f = np.array([[80.0, 60.0]])
+    d, d_min = 9.0, 2.0
+    e = f.copy()
+    e[0, int(axis)] += sign * d
+    xy = e.astype(np.float32)
+    template, strip = disparity_inputs(
+        frame, xy, np.array([5]), np.array([1]), 0, 10, f, axis, sign, d_min, 5
+    )
+    assert template.shape == (1, 3, 31, 31) and strip.shape == (1, 10, STRIP, 31)
+    rows, cols = np.nonzero(strip[0].max(axis=0))
+    assert len(rows) == 1 and abs(rows[0] - (d - d_min + 15.5)) <= 0.5 and cols[0] in (15, 16)
+    assert abs(template[0, 1, 15, 15] - (80.0 / 160 - 0.5)) < 1e-6  # x coordinate channel
+
+
+def test_training_lowers_the_loss_and_the_checkpoint_loads(tmp_path):
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(
+        "data:\n  preset: tiny\n  duration_s: 0.5\n  seeds: [3, 4]\n  speeds: [2.0]\n"
+        f"  cache_dir: {tmp_path / 'cache'}\n"
+        "iterations: 40\nbatch_frames: 2\nlog_every: 1\ncheckpoint_every: 20\n"
+    )
+    out = tmp_path / "run"
+    result = CliRunner().invoke(
+        app, ["train", "disparity", "--config", str(cfg), "--out", str(out), "--json"]
+    )
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    losses = [float(line.split(",")[1]) for line in (out / "metrics.csv").read_text().split()[1:]]
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])
+    assert summary["validation"]["num_points"] > 0
+    from evvo.tools.train.disparity import load_disparity
+
+    net = load_disparity(out / "disparity.pt")
+    assert net.trained_window_us == 20_000
+    bad = CliRunner().invoke(app, ["train", "disparity", "--config", str(tmp_path / "no.yaml")])
+    assert bad.exit_code == 2 and "not found" in bad.stderr

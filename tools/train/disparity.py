@@ -1,0 +1,304 @@
+"""``evvo train disparity``: supervised training of the disparity network on simulated
+side-by-side sequences.
+
+Samples: at every frame of every training sequence, up to ``tracks_per_frame`` GT tracks visible
+in both cameras (rectified frame position, GT disparity ``f * b / Z``), their template and event
+strip built once (float16) from the events of ``window_us`` before the frame. An iteration takes
+the samples of ``batch_frames`` random frames (frame attention within each frame), mirrors them
+across the epipolar axis at random, and minimises the L1 error of the disparity with Adam.
+Checkpoints hold weights, optimiser, config and metrics; ``--resume`` continues.
+"""
+
+from __future__ import annotations
+
+import csv
+import json
+import logging
+import pickle
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+import numpy as np
+import torch
+import yaml
+from pydantic import BaseModel, ConfigDict, Field, ValidationError
+
+from evvo.errors import ConfigError, TrackingError
+from evvo.frontend.disparity_learned import disparity_inputs
+from evvo.frontend.nets.disparity_net import PATCH, DisparityNet, DisparityPreset
+from evvo.frontend.nets.tracker_net import count_parameters
+from evvo.sequence.m3ed import Sequence
+from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.evaluate.disparity import disparity_metrics, gt_disparity_samples
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.run import cached_sequence
+
+log = logging.getLogger(__name__)
+FORMAT = "evvo-disparity-1"
+
+
+class DisparityDataConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    preset: str = "demo"
+    duration_s: float = Field(2.0, gt=0)
+    seeds: list[int] = Field(default_factory=lambda: list(range(150, 160)))
+    speeds: list[float] = Field(default_factory=lambda: [1.0, 2.0, 4.0])
+    tracks_per_frame: int = Field(12, gt=1)
+    cache_dir: Path | None = None
+
+
+class TrainDisparityConfig(BaseModel):
+    model_config = ConfigDict(extra="forbid")
+    preset: DisparityPreset = DisparityPreset.cpu
+    data: DisparityDataConfig = Field(default_factory=DisparityDataConfig)
+    window_us: int = Field(20_000, gt=0, description="events before the frame, us")
+    d_min: float = Field(0.0, ge=0, description="smallest disparity of the strip, px")
+    num_bins: int = Field(5, gt=0)
+    iterations: int = Field(3000, gt=0)
+    batch_frames: int = Field(4, gt=0)
+    lr: float = Field(1e-3, gt=0)
+    seed: int = 0
+    threads: int = Field(2, gt=0)
+    checkpoint_every: int = Field(250, gt=0)
+    log_every: int = Field(25, gt=0)
+
+
+def load_train_config(path: Path) -> TrainDisparityConfig:
+    try:
+        data = yaml.safe_load(Path(path).read_text()) or {}
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: config file not found") from None
+    except yaml.YAMLError:
+        raise ConfigError(f"{path}: invalid YAML") from None
+    try:
+        return TrainDisparityConfig.model_validate(data)
+    except ValidationError as err:
+        first = err.errors()[0]
+        key = ".".join(str(k) for k in first["loc"])
+        raise ConfigError(f"{path}: config key '{key}': {first['msg']}") from None
+
+
+@dataclass
+class DisparitySamples:
+    """``template`` (M, 3, 31, 31) and ``strip`` (M, 2B, 62, 31) float16, ``target`` (M,) px,
+    ``frame`` (M,) int: samples of one frame share an id (frame attention)."""
+
+    template: np.ndarray
+    strip: np.ndarray
+    target: np.ndarray
+    frame: np.ndarray
+
+    @property
+    def frames(self) -> np.ndarray:
+        return np.unique(self.frame)
+
+
+def build_samples(
+    path: Path, cfg: TrainDisparityConfig, rng: np.random.Generator, frame_offset: int = 0
+) -> DisparitySamples:
+    """The samples of one simulated sequence (side-by-side rig)."""
+    templates, strips, targets, frames = [], [], [], []
+    with Sequence.open(path) as seq:
+        rect = seq.rectification()
+        frame_stream = seq.frames("ovc/left")
+        events = seq.events("prophesee/left")
+        by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
+        for k, t in enumerate(sorted(by_time)):
+            uv, d = by_time[t]
+            keep = (d >= cfg.d_min) & (d < cfg.d_min + PATCH)
+            uv, d = uv[keep], d[keep]
+            if t < cfg.window_us or len(d) < 2:
+                continue
+            pick = rng.permutation(len(d))[: cfg.data.tracks_per_frame]
+            w = events.read(t - cfg.window_us, t)
+            xy = rect.event.rectify_events(w.x, w.y)
+            image = rect.frame.rectify_image(frame_stream.at(t).image)
+            template, strip = disparity_inputs(
+                image,
+                xy,
+                w.t_us,
+                w.p,
+                t - cfg.window_us,
+                t,
+                uv[pick],
+                rect.axis,
+                rect.disparity_sign,
+                cfg.d_min,
+                cfg.num_bins,
+            )
+            templates.append(template.astype(np.float16))
+            strips.append(strip.astype(np.float16))
+            targets.append(d[pick].astype(np.float32))
+            frames.append(np.full(len(pick), frame_offset + k))
+    if not targets:
+        raise TrackingError(f"{path}: no GT disparity sample")
+    return DisparitySamples(
+        np.concatenate(templates),
+        np.concatenate(strips),
+        np.concatenate(targets),
+        np.concatenate(frames),
+    )
+
+
+def build_datasets(
+    cfg: TrainDisparityConfig, rng: np.random.Generator, progress: bool = False
+) -> tuple[DisparitySamples, DisparitySamples]:
+    """(training samples, held-out samples of the last seed)."""
+    parts = []
+    for i, seed in enumerate(cfg.data.seeds):
+        speed = cfg.data.speeds[i % len(cfg.data.speeds)]
+        sim = build_config(
+            cfg.data.preset,
+            name=f"disp_s{seed}_v{speed:g}",
+            seed=seed,
+            duration_s=cfg.data.duration_s,
+            speed=speed,
+        )
+        path = cached_sequence(sim, cfg.data.cache_dir, progress)
+        parts.append(build_samples(path, cfg, rng, frame_offset=100_000 * i))
+        log.info("disparity sequence %s: %d samples", path.name, len(parts[-1].target))
+    held_out = parts[-1]
+    train = parts[:-1] or parts
+    merged = DisparitySamples(
+        *(
+            np.concatenate([getattr(p, f) for p in train])
+            for f in ("template", "strip", "target", "frame")
+        )
+    )
+    return merged, held_out
+
+
+def _batch(samples: DisparitySamples, frames: np.ndarray, rng: np.random.Generator | None):
+    sel = np.flatnonzero(np.isin(samples.frame, frames))
+    template = samples.template[sel].astype(np.float32)
+    strip = samples.strip[sel].astype(np.float32)
+    if rng is not None and rng.random() < 0.5:
+        # mirror across the epipolar axis (columns): the x coordinate channel changes sign
+        template = template[..., ::-1].copy()
+        strip = strip[..., ::-1].copy()
+        template[:, 1] = -template[:, 1]
+    groups = torch.from_numpy(np.unique(samples.frame[sel], return_inverse=True)[1])
+    return (
+        torch.from_numpy(template),
+        torch.from_numpy(strip),
+        torch.from_numpy(samples.target[sel]),
+        groups,
+    )
+
+
+def train_disparity(
+    cfg: TrainDisparityConfig, out_dir: Path, resume: Path | None = None, progress: bool = False
+) -> dict:
+    """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir``."""
+    torch.set_num_threads(cfg.threads)
+    torch.manual_seed(cfg.seed)
+    rng = np.random.default_rng(cfg.seed)
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    train, held_out = build_datasets(cfg, rng, progress)
+    frames = train.frames
+    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins)
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    first = 0
+    if resume is not None:
+        ckpt = _read(resume)
+        net.load_state_dict(ckpt["model"])
+        opt.load_state_dict(ckpt["optimizer"])
+        first = int(ckpt["iteration"])
+        if ckpt.get("rng") is not None:
+            rng.bit_generator.state = ckpt["rng"]
+            torch.set_rng_state(ckpt["torch_rng"])
+    metrics_path = out_dir / "metrics.csv"
+    new_file = not metrics_path.exists() or resume is None
+    started = time.perf_counter()
+    with metrics_path.open("w" if new_file else "a", newline="") as fh:
+        writer = csv.writer(fh)
+        if new_file:
+            writer.writerow(["iteration", "loss_px", "wall_s"])
+        for it in range(first, cfg.iterations):
+            net.train()
+            chosen = rng.choice(frames, size=min(cfg.batch_frames, len(frames)), replace=False)
+            template, strip, target, groups = _batch(train, chosen, rng)
+            pred = cfg.d_min + net(template, strip, groups)
+            loss = torch.nn.functional.l1_loss(pred, target)
+            opt.zero_grad()
+            loss.backward()
+            torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
+            opt.step()
+            if it % cfg.log_every == 0 or it == cfg.iterations - 1:
+                writer.writerow([it, f"{loss.item():.4f}", f"{time.perf_counter() - started:.1f}"])
+                fh.flush()
+                log.info("it %d loss %.3f px", it, loss.item())
+            if (it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1:
+                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng)
+    validation = validate(net, held_out, cfg)
+    summary = {
+        "iterations": cfg.iterations,
+        "wall_s": time.perf_counter() - started,
+        "parameters": count_parameters(net),
+        "num_train_samples": len(train.target),
+        "validation": validation,
+        "config": json.loads(cfg.model_dump_json()),
+    }
+    save_checkpoint(out_dir / "disparity.pt", net, None, cfg, cfg.iterations, summary)
+    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+@torch.no_grad()
+def validate(net: DisparityNet, samples: DisparitySamples, cfg: TrainDisparityConfig) -> dict:
+    """Disparity metrics on held-out samples, and for a constant (their median) reference."""
+    net.eval()
+    preds = []
+    for f in samples.frames:
+        template, strip, _, groups = _batch(samples, np.array([f]), None)
+        preds.append(cfg.d_min + net(template, strip, groups).numpy())
+    order = np.concatenate([np.flatnonzero(samples.frame == f) for f in samples.frames])
+    pred = np.concatenate(preds)
+    target = samples.target[order]
+    constant = np.full_like(target, np.median(target))
+    return {
+        **disparity_metrics(pred.astype(np.float64), target.astype(np.float64)),
+        "constant_median": disparity_metrics(constant, target.astype(np.float64)),
+    }
+
+
+def save_checkpoint(path, net, opt, cfg, iteration, metrics, rng=None) -> None:
+    torch.save(
+        {
+            "rng": None if rng is None else rng.bit_generator.state,
+            "torch_rng": torch.get_rng_state(),
+            "model": net.state_dict(),
+            "optimizer": None if opt is None else opt.state_dict(),
+            "preset": cfg.preset.value,
+            "iteration": iteration,
+            "config": json.loads(cfg.model_dump_json()),
+            "metrics": metrics,
+            "format": FORMAT,
+        },
+        path,
+    )
+
+
+def _read(path: Path) -> dict:
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=False)
+    except FileNotFoundError:
+        raise ConfigError(f"{path}: checkpoint not found") from None
+    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as err:
+        raise ConfigError(f"{path}: not a readable checkpoint ({err})") from None
+    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
+        raise ConfigError(f"{path}: not an evvo disparity checkpoint")
+    return ckpt
+
+
+def load_disparity(path: Path) -> DisparityNet:
+    """A trained network from a checkpoint written by :func:`train_disparity`."""
+    ckpt = _read(path)
+    config = ckpt.get("config", {})
+    net = DisparityNet.from_preset(ckpt["preset"], int(config.get("num_bins", 5)))
+    net.load_state_dict(ckpt["model"])
+    net.trained_window_us = int(config.get("window_us", 20_000))
+    net.trained_d_min = float(config.get("d_min", 0.0))
+    return net.eval()
