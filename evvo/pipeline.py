@@ -130,8 +130,11 @@ def run_pipeline(
                     P=calib[step.camera].K,
                 )
 
+                if step.frame is not None and hasattr(depth, "observe"):
+                    timer.timed("depth", depth.observe, step)
+
                 def depth_fn(mask, step=step):
-                    return timer.timed("depth", depth, step, mask)
+                    return timer.timed("depth_in_backend", depth, step, mask)
 
                 start = time.perf_counter()
                 # hybrid positions are best at frames (KLT-refined): keyframes only there
@@ -172,8 +175,10 @@ def run_pipeline(
 
 
 def _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_dir) -> None:
-    # the depth look-ups run inside the backend's process(): count them once
-    timer.seconds["backend"] -= timer.seconds.get("depth", 0.0)
+    # the depth look-ups for new landmarks run inside the backend's process(): count them once
+    inside = timer.seconds.pop("depth_in_backend", 0.0)
+    timer.seconds["backend"] -= inside
+    timer.seconds["depth"] += inside
     total = time.perf_counter() - wall
     processed_s = (t_done - t0) * 1e-6
     failures = [f.to_dict() for f in odometry.failures]

@@ -146,7 +146,15 @@ class ClassicalMatcher:
 
 class DisparityDepth:
     """Depth of features at frames from a disparity matcher (classical or learned):
-    ``Z_rect = f * baseline / d``, turned into the depth along the feature's camera."""
+    ``Z_rect = f * baseline / d``, turned into the depth along the feature's camera.
+
+    :meth:`observe` measures every track's disparity at each frame; a landmark's depth needs
+    its track's disparity to be consistent over its last frames (the current one within
+    ``max_track_std_px`` of the median of the earlier ones, at least two frames), which rejects
+    the matches that jump at depth discontinuities and weak matches.
+    """
+
+    HISTORY = 4  # frames of disparity kept per track
 
     def __init__(self, seq: Sequence, config: EvvoConfig, matcher_cls):
         ev, fr = config.data.event_camera, config.data.frame_camera
@@ -159,21 +167,51 @@ class DisparityDepth:
         self.frame_camera = fr
         self.config = config.disparity
         self.matcher = matcher_cls(seq, config, self.rect)
+        self._history: dict[int, list[tuple[int, float]]] = {}
+
+    def observe(self, step: TrackStep) -> None:
+        """Measure the disparity of every track of a frame step."""
+        if step.frame is None or step.camera != self.frame_camera:
+            return
+        d = self._measure(step, np.ones(len(step), bool))
+        current = set(step.ids.tolist())
+        self._history = {k: v for k, v in self._history.items() if k in current}
+        for k, dk in zip(step.ids.tolist(), d, strict=True):
+            hist = self._history.setdefault(k, [])
+            if not hist or hist[-1][0] != step.t_us:
+                hist.append((step.t_us, float(dk)))
+                del hist[: -self.HISTORY]
 
     def __call__(self, step: TrackStep, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         n = int(mask.sum())
         if step.frame is None or step.camera != self.frame_camera or n == 0:
             return np.full(n, np.nan), np.full(n, np.nan)
+        ids = step.ids[mask]
+        if any(not self._history.get(k) or self._history[k][-1][0] != step.t_us for k in ids):
+            self.observe(step)
+        d = np.array([self._consistent(self._history.get(k, [])) for k in ids.tolist()])
         uv_rect = self.rect.frame.rectify_points(step.uv_px[mask])
-        d = self.matcher(step.frame, uv_rect)
-        c = self.config
-        d = np.where((d >= max(c.min_disparity_px, 0.5)) & (d <= c.max_disparity_px), d, np.nan)
         z_rect = self.rect.disparity_to_depth(d)
         rays = np.linalg.solve(self.rect.K_rect, np.column_stack([uv_rect, np.ones(n)]).T).T
         p_cam = (rays * z_rect[:, None]) @ self.rect.frame.R_rect_cam  # R^T p, row-wise
         z = p_cam[:, 2]
-        sigma = z * c.sigma_px / d  # dZ = Z^2 / (f b) dd = Z dd / d
+        sigma = z * self.config.sigma_px / d  # dZ = Z^2 / (f b) dd = Z dd / d
         return z, sigma
+
+    def _measure(self, step: TrackStep, mask: np.ndarray) -> np.ndarray:
+        uv_rect = self.rect.frame.rectify_points(step.uv_px[mask])
+        d = self.matcher(step.frame, uv_rect)
+        c = self.config
+        return np.where((d >= max(c.min_disparity_px, 0.5)) & (d <= c.max_disparity_px), d, np.nan)
+
+    def _consistent(self, hist: list[tuple[int, float]]) -> float:
+        values = np.array([d for _, d in hist])
+        if len(values) < 2 or not np.isfinite(values[-1]):
+            return np.nan
+        earlier = values[:-1][np.isfinite(values[:-1])]
+        if len(earlier) == 0 or abs(values[-1] - np.median(earlier)) > self.config.max_track_std_px:
+            return np.nan
+        return float(values[-1])
 
 
 def depth_source(seq: Sequence, config: EvvoConfig):

@@ -131,7 +131,7 @@ def test_run_events_mode_on_the_aligned_rig(sim_root, tmp_path):
     ("args", "message"),
     [
         (["--t0", "5", "--t1", "6"], "nothing to process"),
-        (["--disparity", "learned"], "not available yet"),
+        (["--disparity", "learned", "--set", "disparity.checkpoint=no.pt"], "no disparity weights"),
         (["--tracks", "warp"], "config key 'tracker.mode'"),
         (["--rerun", "x.txt"], "must end in .rrd"),
     ],
