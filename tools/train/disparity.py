@@ -11,20 +11,17 @@ Checkpoints hold weights, optimiser, config and metrics; ``--resume`` continues.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
-import pickle
 import time
 from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from evvo.errors import ConfigError, TrackingError
+from evvo.errors import TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs
 from evvo.frontend.nets.disparity_net import PATCH, DisparityNet, DisparityPreset
 from evvo.frontend.nets.tracker_net import count_parameters
@@ -33,6 +30,13 @@ from evvo.sequence.tracks_gt import TracksGroundTruth
 from evvo.tools.evaluate.disparity import disparity_metrics, gt_disparity_samples
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
+from evvo.tools.train.checkpoints import (
+    MetricsLog,
+    load_yaml_model,
+    read_checkpoint,
+    resume_from,
+    save_checkpoint,
+)
 
 log = logging.getLogger(__name__)
 FORMAT = "evvo-disparity-1"
@@ -65,18 +69,7 @@ class TrainDisparityConfig(BaseModel):
 
 
 def load_train_config(path: Path) -> TrainDisparityConfig:
-    try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except yaml.YAMLError:
-        raise ConfigError(f"{path}: invalid YAML") from None
-    try:
-        return TrainDisparityConfig.model_validate(data)
-    except ValidationError as err:
-        first = err.errors()[0]
-        key = ".".join(str(k) for k in first["loc"])
-        raise ConfigError(f"{path}: config key '{key}': {first['msg']}") from None
+    return load_yaml_model(path, TrainDisparityConfig)
 
 
 @dataclass
@@ -202,20 +195,10 @@ def train_disparity(
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:
-        ckpt = _read(resume)
-        net.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        first = int(ckpt["iteration"])
-        if ckpt.get("rng") is not None:
-            rng.bit_generator.state = ckpt["rng"]
-            torch.set_rng_state(ckpt["torch_rng"])
-    metrics_path = out_dir / "metrics.csv"
-    new_file = not metrics_path.exists() or resume is None
+        first = resume_from(resume, net, opt, rng, FORMAT, "disparity")
     started = time.perf_counter()
-    with metrics_path.open("w" if new_file else "a", newline="") as fh:
-        writer = csv.writer(fh)
-        if new_file:
-            writer.writerow(["iteration", "loss_px", "wall_s"])
+    header = ["iteration", "loss_px", "wall_s"]
+    with MetricsLog(out_dir / "metrics.csv", header, resume is not None) as metrics:
         for it in range(first, cfg.iterations):
             net.train()
             chosen = rng.choice(frames, size=min(cfg.batch_frames, len(frames)), replace=False)
@@ -227,11 +210,10 @@ def train_disparity(
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
             if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-                writer.writerow([it, f"{loss.item():.4f}", f"{time.perf_counter() - started:.1f}"])
-                fh.flush()
+                metrics.row([it, f"{loss.item():.4f}", f"{time.perf_counter() - started:.1f}"])
                 log.info("it %d loss %.3f px", it, loss.item())
             if (it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1:
-                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng)
+                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, FORMAT)
     validation = validate(net, held_out, cfg)
     summary = {
         "iterations": cfg.iterations,
@@ -241,7 +223,7 @@ def train_disparity(
         "validation": validation,
         "config": json.loads(cfg.model_dump_json()),
     }
-    save_checkpoint(out_dir / "disparity.pt", net, None, cfg, cfg.iterations, summary)
+    save_checkpoint(out_dir / "disparity.pt", net, None, cfg, cfg.iterations, summary, None, FORMAT)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary
 
@@ -264,38 +246,9 @@ def validate(net: DisparityNet, samples: DisparitySamples, cfg: TrainDisparityCo
     }
 
 
-def save_checkpoint(path, net, opt, cfg, iteration, metrics, rng=None) -> None:
-    torch.save(
-        {
-            "rng": None if rng is None else rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "model": net.state_dict(),
-            "optimizer": None if opt is None else opt.state_dict(),
-            "preset": cfg.preset.value,
-            "iteration": iteration,
-            "config": json.loads(cfg.model_dump_json()),
-            "metrics": metrics,
-            "format": FORMAT,
-        },
-        path,
-    )
-
-
-def _read(path: Path) -> dict:
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: checkpoint not found") from None
-    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as err:
-        raise ConfigError(f"{path}: not a readable checkpoint ({err})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != FORMAT:
-        raise ConfigError(f"{path}: not an evvo disparity checkpoint")
-    return ckpt
-
-
 def load_disparity(path: Path) -> DisparityNet:
     """A trained network from a checkpoint written by :func:`train_disparity`."""
-    ckpt = _read(path)
+    ckpt = read_checkpoint(path, FORMAT, "disparity")
     config = ckpt.get("config", {})
     net = DisparityNet.from_preset(ckpt["preset"], int(config.get("num_bins", 5)))
     net.load_state_dict(ckpt["model"])

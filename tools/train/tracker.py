@@ -11,29 +11,34 @@ the optimiser, the config and metrics; ``--resume`` continues from one.
 
 from __future__ import annotations
 
-import csv
 import json
 import logging
-import pickle
 import time
 from pathlib import Path
 from typing import Literal
 
 import numpy as np
 import torch
-import yaml
-from pydantic import BaseModel, ConfigDict, Field, ValidationError
+from pydantic import BaseModel, ConfigDict, Field
 
-from evvo.errors import ConfigError, TrackingError
+from evvo.errors import TrackingError
 from evvo.frontend.events import sbt_max_patches
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset, count_parameters
 from evvo.sequence.calib import invert_se3
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
+from evvo.tools.train.checkpoints import (
+    MetricsLog,
+    load_yaml_model,
+    read_checkpoint,
+    resume_from,
+)
+from evvo.tools.train.checkpoints import save_checkpoint as _save
 from evvo.tools.train.tracker_data import TrackSequence
 from evvo.tools.train.triangulate import triangulate_dlt
 
 log = logging.getLogger(__name__)
+FORMAT = "evvo-tracker-1"
 
 
 class TrainDataConfig(BaseModel):
@@ -80,18 +85,7 @@ class TrainTrackerConfig(BaseModel):
 
 
 def load_train_config(path: Path) -> TrainTrackerConfig:
-    try:
-        data = yaml.safe_load(Path(path).read_text()) or {}
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: config file not found") from None
-    except yaml.YAMLError:
-        raise ConfigError(f"{path}: invalid YAML") from None
-    try:
-        return TrainTrackerConfig.model_validate(data)
-    except ValidationError as err:
-        first = err.errors()[0]
-        key = ".".join(str(p) for p in first["loc"])
-        raise ConfigError(f"{path}: config key '{key}': {first['msg']}") from None
+    return load_yaml_model(path, TrainTrackerConfig)
 
 
 def build_sequences(cfg: TrainTrackerConfig, progress: bool = False) -> list[TrackSequence]:
@@ -269,20 +263,10 @@ def train_tracker(
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:
-        ckpt = torch.load(resume, map_location="cpu", weights_only=False)
-        net.load_state_dict(ckpt["model"])
-        opt.load_state_dict(ckpt["optimizer"])
-        first = int(ckpt["iteration"])
-        if ckpt.get("rng") is not None:  # continue the same sampling and augmentation stream
-            rng.bit_generator.state = ckpt["rng"]
-            torch.set_rng_state(ckpt["torch_rng"])
-    metrics_path = out_dir / "metrics.csv"
-    new_file = not metrics_path.exists() or resume is None
+        first = resume_from(resume, net, opt, rng, FORMAT, "tracker")
     started = time.perf_counter()
-    with metrics_path.open("w" if new_file else "a", newline="") as fh:
-        writer = csv.writer(fh)
-        if new_file:
-            writer.writerow(["iteration", "unroll", "loss", "endpoint_px", "tracked", "wall_s"])
+    header = ["iteration", "unroll", "loss", "endpoint_px", "tracked", "wall_s"]
+    with MetricsLog(out_dir / "metrics.csv", header, resume is not None) as metrics:
         for it in range(first, cfg.iterations):
             net.train()
             steps = cfg.unroll_at(it)
@@ -305,7 +289,7 @@ def train_tracker(
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
             if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-                writer.writerow(
+                metrics.row(
                     [
                         it,
                         steps,
@@ -315,7 +299,6 @@ def train_tracker(
                         f"{time.perf_counter() - started:.1f}",
                     ]
                 )
-                fh.flush()
                 log.info(
                     "it %d unroll %d loss %.3f endpoint %.2f px",
                     it,
@@ -368,32 +351,12 @@ def save_checkpoint(
     metrics: dict,
     rng: np.random.Generator | None = None,
 ):
-    torch.save(
-        {
-            "rng": None if rng is None else rng.bit_generator.state,
-            "torch_rng": torch.get_rng_state(),
-            "model": net.state_dict(),
-            "optimizer": None if opt is None else opt.state_dict(),
-            "preset": cfg.preset.value,
-            "iteration": iteration,
-            "config": json.loads(cfg.model_dump_json()),
-            "metrics": metrics,
-            "format": "evvo-tracker-1",
-        },
-        path,
-    )
+    _save(path, net, opt, cfg, iteration, metrics, rng, FORMAT)
 
 
 def load_tracker(path: Path) -> TrackerNet:
     """A trained network from a checkpoint written by :func:`train_tracker`."""
-    try:
-        ckpt = torch.load(path, map_location="cpu", weights_only=False)
-    except FileNotFoundError:
-        raise ConfigError(f"{path}: checkpoint not found") from None
-    except (RuntimeError, OSError, EOFError, ValueError, pickle.UnpicklingError) as err:
-        raise ConfigError(f"{path}: not a readable checkpoint ({err})") from None
-    if not isinstance(ckpt, dict) or ckpt.get("format") != "evvo-tracker-1":
-        raise ConfigError(f"{path}: not an evvo tracker checkpoint")
+    ckpt = read_checkpoint(path, FORMAT, "tracker")
     net = TrackerNet.from_preset(ckpt["preset"])
     net.load_state_dict(ckpt["model"])
     net.trained_step_us = int(ckpt.get("config", {}).get("step_us", 10_000))

@@ -106,7 +106,7 @@ def test_committed_config_is_valid():
     cfg = load_train_config(
         Path(__file__).resolve().parents[3] / "configs" / "train_tracker_cpu.yaml"
     )
-    assert cfg.preset.value == "cpu" and len(cfg.data.seeds) == 12
+    assert cfg.preset.value == "cpu" and len(cfg.data.seeds) == 15
 
 
 def test_pose_supervision_is_consistent_and_trains(tiny_config):
