@@ -11,12 +11,14 @@ from evvo.config import BackendConfig
 
 @dataclass
 class KeyframeRef:
-    """What the last keyframe saw: its time, track ids (N,), pixels (N, 2), landmark count."""
+    """What the last keyframe saw: its time, track ids (N,), pixels (N, 2) in ``camera``,
+    landmark count."""
 
     t_us: int
     track_ids: np.ndarray
     uv_px: np.ndarray
     num_landmarks: int
+    camera: str = ""
 
 
 def keyframe_reason(
@@ -26,6 +28,7 @@ def keyframe_reason(
     uv_px: np.ndarray,
     num_landmarks_seen: int,
     config: BackendConfig,
+    camera: str = "",
 ) -> str:
     """Why this step should be a keyframe ('' when it should not)."""
     if ref is None:
@@ -39,7 +42,7 @@ def keyframe_reason(
     ):
         return "tracked fraction"
     _, a, b = np.intersect1d(ref.track_ids, track_ids, return_indices=True)
-    if len(a):
+    if len(a) and camera == ref.camera:  # parallax only within one camera's pixels
         parallax = np.median(np.linalg.norm(uv_px[b] - ref.uv_px[a], axis=1))
         if parallax >= config.keyframe_min_parallax_px:
             return "parallax"

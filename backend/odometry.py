@@ -146,7 +146,9 @@ class Odometry:
                 self.counts.pnp_failed += 1
                 self._pnp_failures += 1
                 self._fail(t_us, "pnp", result.reason)
-        reason = keyframe_reason(self._ref, t_us, track_ids, uv_px, int(seen.sum()), self.config)
+        reason = keyframe_reason(
+            self._ref, t_us, track_ids, uv_px, int(seen.sum()), self.config, camera
+        )
         if not keyframe_allowed and not self.window.is_empty:
             reason = ""
         use = inliers if source == "pnp" else seen
@@ -192,7 +194,7 @@ class Odometry:
         self.keyframes.append((k, t_us))
         self.counts.keyframes += 1
         n_lm = sum(1 for tid in track_ids.tolist() if self._landmark_of(tid) >= 0)
-        self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm)
+        self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm, camera)
         return T
 
     def _new_landmarks(self, camera, track_ids, uv_px, lm, T_world_body, depth_fn):

@@ -1,6 +1,7 @@
 """Track sources for the pipeline: one :class:`TrackStep` per tracker step, in time order.
 
-- ``gt``: the simulator's GT tracks in the event camera, at their sample times (with GT depth);
+- ``gt``: the simulator's GT tracks at their sample times (with GT depth), in the frame camera
+  at frames and in the event camera between;
 - ``klt``: Harris corners followed by pyramidal KLT from frame to frame (frame camera);
 - ``events`` / ``hybrid``: the learned tracker at every event window (KLT refinement at frames
   in ``hybrid``), on an aligned rig, where frames and events share pixels.
@@ -59,18 +60,23 @@ class _Ids:
 
 
 def gt_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:
-    """GT tracks in the event camera at every GT sample time in [t0_us, t1_us)."""
+    """GT tracks at every GT sample time in [t0_us, t1_us): in the frame camera (with the frame)
+    at frame times, so that a disparity module can measure them, in the event camera between."""
     if not seq.paths.tracks_gt.is_file():
         raise GroundTruthError(
             f"{seq.paths.tracks_gt}: --tracks gt needs GT tracks (simulated sequences only)"
         )
     gt = TracksGroundTruth(seq.paths.tracks_gt)
-    camera = config.data.event_camera
+    frames = seq.frames(config.data.frame_camera)
+    frame_index = {int(t): i for i, t in enumerate(frames.ts_us)}
     times = gt.sample_times_us()
     for t in times[(times >= t0_us) & (times < t1_us)].tolist():
+        i = frame_index.get(int(t))
+        camera = config.data.event_camera if i is None else config.data.frame_camera
         idx, uv, visible, depth = gt.samples_at(t, camera)
         keep = visible & (t >= gt.t_start_us[idx]) & (t < gt.t_end_us[idx])
-        yield TrackStep(int(t), camera, idx[keep], uv[keep], None, depth[keep])
+        frame = None if i is None else frames[i]
+        yield TrackStep(int(t), camera, idx[keep], uv[keep], frame, depth[keep])
 
 
 def klt_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:

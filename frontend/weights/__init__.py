@@ -21,13 +21,7 @@ def load_tracker_weights(config: TrackerConfig):
     """The tracker network of ``config.checkpoint``, else the committed weights of its preset."""
     from evvo.tools.train.tracker import load_tracker
 
-    path = config.checkpoint or DEFAULT_TRACKER.get(config.preset)
-    if path is None or not Path(path).is_file():
-        raise ConfigError(
-            f"no tracker weights for preset '{config.preset.value}' (looked for {path}); train "
-            "them with evvo train tracker and pass --set tracker.checkpoint=FILE"
-        )
-    return load_tracker(Path(path))
+    return load_tracker(_weights_path(config, DEFAULT_TRACKER, "tracker"))
 
 
 def load_disparity_weights(config: DisparityConfig):
@@ -35,10 +29,14 @@ def load_disparity_weights(config: DisparityConfig):
     preset."""
     from evvo.tools.train.disparity import load_disparity
 
-    path = config.checkpoint or DEFAULT_DISPARITY.get(config.preset)
+    return load_disparity(_weights_path(config, DEFAULT_DISPARITY, "disparity"))
+
+
+def _weights_path(config, defaults: dict, what: str) -> Path:
+    path = config.checkpoint or defaults.get(config.preset)
     if path is None or not Path(path).is_file():
         raise ConfigError(
-            f"no disparity weights for preset '{config.preset.value}' (looked for {path}); "
-            "train them with evvo train disparity and pass --set disparity.checkpoint=FILE"
+            f"no {what} weights for preset '{config.preset.value}' (looked for {path}); train "
+            f"them with evvo train {what} and pass --set {what}.checkpoint=FILE"
         )
-    return load_disparity(Path(path))
+    return Path(path)
