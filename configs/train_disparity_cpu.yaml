@@ -13,6 +13,7 @@ data:
 window_us: 20000
 d_min: 0.0
 num_bins: 5
+shift_px: 8
 iterations: 3000
 batch_frames: 4
 lr: 0.001

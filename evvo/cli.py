@@ -646,6 +646,12 @@ def bench(
             "--pipeline", help="only the odometry benchmark (evvo run + ATE per mode, held out)"
         ),
     ] = False,
+    disparity: Annotated[
+        bool,
+        typer.Option(
+            "--disparity", help="only the disparity benchmark (learned vs classical, latency)"
+        ),
+    ] = False,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -656,7 +662,24 @@ def bench(
     from evvo.tools.bench.data_io import BenchSettings, format_report, run_data_benchmark
     from evvo.tools.bench.patches import format_patch_report, run_patch_benchmark
 
-    if pipeline:
+    if disparity:
+        from evvo.config import load_config
+        from evvo.tools.bench.disparity import format_disparity_report, run_disparity_benchmark
+
+        cfg = load_config(config_file, overrides or [])
+        if quick:
+            result = run_disparity_benchmark(
+                cfg,
+                seeds=(310,),
+                duration_s=0.3,
+                preset="tiny",
+                latency_tracks=(16,),
+                latency_repeats=1,
+            )
+        else:
+            result = run_disparity_benchmark(cfg)
+        text = format_disparity_report(result)
+    elif pipeline:
         from evvo.tools.bench.pipeline import format_pipeline_report, run_pipeline_benchmark
 
         work = workdir or Path("runs") / "bench-pipeline"

@@ -38,11 +38,14 @@ def disparity_inputs(
     sign: int,
     d_min: float,
     num_bins: int = 5,
+    margin: int = 0,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Template (N, 3, 31, 31) and event strip (N, 2B, 62, 31), float32, canonical.
+    """Template (N, 3, 31, 31) and event strip (N, 2B, 62 + 2 margin, 31), float32, canonical.
 
     The strip covers event-image positions ``f + sign * (d_min + k)`` for the template's centre
-    ``f``, k in [-15.5, 46.5): every template-size window with disparity in [d_min, d_min + 31).
+    ``f``, k in [-15.5 - margin, 46.5 + margin): every template-size window with disparity in
+    [d_min, d_min + 31), and ``margin`` rows more at each end (training crops them to shift the
+    disparity range).
     """
     uv = np.asarray(uv_frame_rect, np.float64).reshape(-1, 2)
     n = len(uv)
@@ -62,7 +65,8 @@ def disparity_inputs(
     ).astype(np.float32)
     centre = uv.copy()
     centre[:, int(axis)] += sign * (d_min + PATCH / 2)
-    shape = (STRIP, PATCH) if axis == DisparityAxis.v else (PATCH, STRIP)
+    rows = STRIP + 2 * margin
+    shape = (rows, PATCH) if axis == DisparityAxis.v else (PATCH, rows)
     x = events_xy_rect[:, 0] if len(events_xy_rect) else np.zeros(0)
     y = events_xy_rect[:, 1] if len(events_xy_rect) else np.zeros(0)
     strip = sbt_max_patches(x, y, t_us, p, t0_us, t1_us, centre, shape, num_bins)

@@ -80,3 +80,33 @@ def test_pipeline_benchmark_reports_every_mode(tmp_path):
         assert {"frontend", "backend", "total"} <= set(r["timings_s"])
     text = format_pipeline_report(result)
     assert "| klt | gt |" in text and "| 300 | gt | gt |" in text
+
+
+def test_disparity_benchmark_reports_every_figure(tmp_path):
+    import torch
+
+    import evvo.tools.bench.disparity as bd
+    from evvo.config import load_config
+    from evvo.frontend.nets.disparity_net import DisparityNet
+    from evvo.tools.train.checkpoints import save_checkpoint
+    from evvo.tools.train.disparity import FORMAT, TrainDisparityConfig
+
+    torch.manual_seed(0)
+    ckpt = tmp_path / "d.pt"
+    net = DisparityNet.from_preset("cpu")
+    save_checkpoint(ckpt, net, None, TrainDisparityConfig(), 0, {}, None, FORMAT)
+    cfg = load_config(None, [f"disparity.checkpoint={ckpt}"])
+    result = bd.run_disparity_benchmark(
+        cfg,
+        tmp_path / "cache",
+        seeds=(310,),
+        duration_s=0.3,
+        preset="tiny",
+        latency_tracks=(4,),
+        latency_repeats=1,
+    )
+    assert [r["method"] for r in result["rows"]] == ["learned", "classical"]
+    assert all(r["num_points"] > 0 for r in result["rows"])
+    assert {(r["preset"], r["tracks"]) for r in result["latency"]} == {("cpu", 4), ("paper", 4)}
+    text = bd.format_disparity_report(result)
+    assert "| learned |" in text and "| classical |" in text and "paper" in text

@@ -19,7 +19,15 @@ from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
 
 SEEDS = (300, 301, 302)
-MODES = (("gt", "gt"), ("klt", "gt"), ("hybrid", "gt"), ("events", "gt"))
+# the paper's Stereo-VO table rows, and KLT with GT depth for reference
+MODES = (
+    ("gt", "gt"),
+    ("gt", "learned"),
+    ("hybrid", "gt"),
+    ("hybrid", "learned"),
+    ("klt", "classical"),
+    ("klt", "gt"),
+)
 
 
 def run_pipeline_benchmark(

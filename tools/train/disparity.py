@@ -23,7 +23,7 @@ from pydantic import BaseModel, ConfigDict, Field
 
 from evvo.errors import TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs
-from evvo.frontend.nets.disparity_net import PATCH, DisparityNet, DisparityPreset
+from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet, DisparityPreset
 from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
@@ -59,6 +59,9 @@ class TrainDisparityConfig(BaseModel):
     window_us: int = Field(20_000, gt=0, description="events before the frame, us")
     d_min: float = Field(0.0, ge=0, description="smallest disparity of the strip, px")
     num_bins: int = Field(5, gt=0)
+    shift_px: int = Field(
+        8, ge=0, lt=PATCH // 2, description="random shift of the strip along the axis, px"
+    )
     iterations: int = Field(3000, gt=0)
     batch_frames: int = Field(4, gt=0)
     lr: float = Field(1e-3, gt=0)
@@ -99,7 +102,7 @@ def build_samples(
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
         for k, t in enumerate(sorted(by_time)):
             uv, d = by_time[t]
-            keep = (d >= cfg.d_min) & (d < cfg.d_min + PATCH)
+            keep = (d >= cfg.d_min) & (d < cfg.d_min + PATCH - 1)
             uv, d = uv[keep], d[keep]
             if t < cfg.window_us or len(d) < 2:
                 continue
@@ -119,6 +122,7 @@ def build_samples(
                 rect.disparity_sign,
                 cfg.d_min,
                 cfg.num_bins,
+                cfg.shift_px,
             )
             templates.append(template.astype(np.float16))
             strips.append(strip.astype(np.float16))
@@ -162,10 +166,27 @@ def build_datasets(
     return merged, held_out
 
 
-def _batch(samples: DisparitySamples, frames: np.ndarray, rng: np.random.Generator | None):
+def _batch(
+    samples: DisparitySamples, frames: np.ndarray, rng: np.random.Generator | None, margin: int
+):
+    """Template, strip cropped to 62 rows, target offset from the crop's d_min, groups.
+
+    Training (``rng``): the crop starts ``k`` rows off centre (k in [-margin, margin], targets
+    kept inside the range), so the disparity is not predictable from the position alone, and the
+    patches are mirrored across the axis at random."""
     sel = np.flatnonzero(np.isin(samples.frame, frames))
     template = samples.template[sel].astype(np.float32)
-    strip = samples.strip[sel].astype(np.float32)
+    target = samples.target[sel].copy()
+    k = np.zeros(len(sel), np.int64)
+    if rng is not None and margin:
+        lo = np.maximum(-margin, np.ceil(target - (PATCH - 1)).astype(np.int64))
+        hi = np.minimum(margin, np.floor(target).astype(np.int64))
+        k = np.where(hi >= lo, lo + (rng.random(len(sel)) * (hi - lo + 1)).astype(np.int64), 0)
+    rows = margin + k[:, None] + np.arange(STRIP)[None, :]
+    strip = np.take_along_axis(samples.strip[sel], rows[:, None, :, None], axis=2).astype(
+        np.float32
+    )
+    target = target - k
     if rng is not None and rng.random() < 0.5:
         # mirror across the epipolar axis (columns): the x coordinate channel changes sign
         template = template[..., ::-1].copy()
@@ -175,7 +196,7 @@ def _batch(samples: DisparitySamples, frames: np.ndarray, rng: np.random.Generat
     return (
         torch.from_numpy(template),
         torch.from_numpy(strip),
-        torch.from_numpy(samples.target[sel]),
+        torch.from_numpy(target.astype(np.float32)),
         groups,
     )
 
@@ -202,7 +223,7 @@ def train_disparity(
         for it in range(first, cfg.iterations):
             net.train()
             chosen = rng.choice(frames, size=min(cfg.batch_frames, len(frames)), replace=False)
-            template, strip, target, groups = _batch(train, chosen, rng)
+            template, strip, target, groups = _batch(train, chosen, rng, cfg.shift_px)
             pred = cfg.d_min + net(template, strip, groups)
             loss = torch.nn.functional.l1_loss(pred, target)
             opt.zero_grad()
@@ -234,7 +255,7 @@ def validate(net: DisparityNet, samples: DisparitySamples, cfg: TrainDisparityCo
     net.eval()
     preds = []
     for f in samples.frames:
-        template, strip, _, groups = _batch(samples, np.array([f]), None)
+        template, strip, _, groups = _batch(samples, np.array([f]), None, cfg.shift_px)
         preds.append(cfg.d_min + net(template, strip, groups).numpy())
     order = np.concatenate([np.flatnonzero(samples.frame == f) for f in samples.frames])
     pred = np.concatenate(preds)

@@ -1,0 +1,121 @@
+"""Disparity benchmark: learned vs classical on held-out simulated sequences, and latency.
+
+Held-out sequences: the ``demo`` preset (M3ED-like side-by-side rig), seeds 310-312 (training
+uses 150-159), 2 s each at motion speeds 1, 2 and 4. Metrics at every frame against the GT
+tracks' disparity (``evvo eval-disparity``). Latency: one batched forward of the network for
+16/64/256 tracks (``cpu`` and ``paper`` presets, torch CPU, 2 threads), median after a warm-up.
+"""
+
+from __future__ import annotations
+
+import statistics
+import time
+from pathlib import Path
+
+import numpy as np
+import torch
+
+from evvo.config import EvvoConfig
+from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet
+from evvo.tools.evaluate.disparity import evaluate_disparity
+from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.run import cached_sequence
+
+SEEDS = (310, 311, 312)
+SPEEDS = (1.0, 2.0, 4.0)
+PAPER_M3ED = {"mae_px": 0.813, "rmse_px": 1.209, "pe1": 0.269, "pe4": 0.011}
+
+
+def run_disparity_benchmark(
+    config: EvvoConfig | None = None,
+    cache_dir: Path | None = None,
+    seeds: tuple[int, ...] = SEEDS,
+    duration_s: float = 2.0,
+    preset: str = "demo",
+    latency_tracks: tuple[int, ...] = (16, 64, 256),
+    latency_repeats: int = 5,
+) -> dict:
+    config = config or EvvoConfig()
+    rows = []
+    for seed, speed in zip(seeds, SPEEDS, strict=False):
+        sim = build_config(
+            preset, name=f"disp_heldout_s{seed}", seed=seed, duration_s=duration_s, speed=speed
+        )
+        data = cached_sequence(sim, cache_dir)
+        for method in ("learned", "classical"):
+            m = evaluate_disparity(str(data), None, method, config)
+            rows.append({"seed": seed, "speed": speed, "method": method, **m})
+    return {
+        "preset": preset,
+        "rows": rows,
+        "paper_m3ed": PAPER_M3ED,
+        "latency": latency(latency_tracks, repeats=latency_repeats),
+    }
+
+
+@torch.no_grad()
+def latency(tracks=(16, 64, 256), presets=("cpu", "paper"), repeats=5) -> list[dict]:
+    torch.set_num_threads(2)
+    out = []
+    for preset in presets:
+        net = DisparityNet.from_preset(preset).eval()
+        for n in tracks:
+            template = torch.rand(n, 3, PATCH, PATCH)
+            strip = torch.rand(n, 10, STRIP, PATCH)
+            net(template, strip)  # warm-up
+            times = []
+            for _ in range(repeats):
+                start = time.perf_counter()
+                net(template, strip)
+                times.append(time.perf_counter() - start)
+            out.append({"preset": preset, "tracks": n, "ms": 1e3 * statistics.median(times)})
+    return out
+
+
+def summarise(result: dict) -> list[dict]:
+    out = []
+    for method in ("learned", "classical"):
+        rows = [r for r in result["rows"] if r["method"] == method and r["num_points"]]
+        weights = np.array([r["num_points"] for r in rows], np.float64)
+        out.append(
+            {
+                "method": method,
+                **{
+                    k: float(np.average([r[k] for r in rows], weights=weights))
+                    for k in ("mae_px", "pe1", "pe4", "coverage")
+                },
+                "rmse_px": float(
+                    np.sqrt(np.average([r["rmse_px"] ** 2 for r in rows], weights=weights))
+                ),
+                "num_points": int(weights.sum()),
+            }
+        )
+    return out
+
+
+def format_disparity_report(result: dict) -> str:
+    lines = [
+        "| method | MAE [px] | RMSE [px] | 1PE | 4PE | coverage | points |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for r in summarise(result):
+        lines.append(
+            f"| {r['method']} | {r['mae_px']:.3f} | {r['rmse_px']:.3f} | {r['pe1']:.3f} | "
+            f"{r['pe4']:.3f} | {r['coverage']:.2f} | {r['num_points']} |"
+        )
+    p = result["paper_m3ed"]
+    lines.append(
+        f"| paper, learned, M3ED (reference) | {p['mae_px']} | {p['rmse_px']} | {p['pe1']} | "
+        f"{p['pe4']} | | |"
+    )
+    lines += ["", "| seed | speed | method | MAE [px] | RMSE [px] | 1PE | 4PE | points |"]
+    lines.append("|---|---|---|---|---|---|---|---|")
+    for r in result["rows"]:
+        if r["num_points"]:
+            lines.append(
+                f"| {r['seed']} | {r['speed']:g} | {r['method']} | {r['mae_px']:.3f} | "
+                f"{r['rmse_px']:.3f} | {r['pe1']:.3f} | {r['pe4']:.3f} | {r['num_points']} |"
+            )
+    lines += ["", "| preset | tracks | forward ms (2 threads) |", "|---|---|---|"]
+    lines += [f"| {r['preset']} | {r['tracks']} | {r['ms']:.1f} |" for r in result["latency"]]
+    return "\n".join(lines)
