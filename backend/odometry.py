@@ -19,10 +19,11 @@ import numpy as np
 
 from evvo.backend.geometry import extrapolate, transform_points
 from evvo.backend.keyframes import KeyframeRef, keyframe_reason
-from evvo.backend.pnp import solve_pnp
+from evvo.backend.pnp import PnPResult, solve_pnp
 from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
 from evvo.config import BackendConfig
 from evvo.errors import BackendError
+from evvo.sequence.calib import invert_se3
 
 log = logging.getLogger(__name__)
 
@@ -84,6 +85,17 @@ class _History:
         return extrapolate(Ta, ta, Tb, tb, t_us)
 
 
+def _jump(T: np.ndarray, T_predicted: np.ndarray, config: BackendConfig) -> str:
+    """Why ``T`` is too far from the motion prediction ('' when it is not): guards against
+    poses that explode on bad correspondences."""
+    delta = invert_se3(T_predicted) @ T
+    metres = float(np.linalg.norm(delta[:3, 3]))
+    degrees = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
+    if metres > config.max_jump_m or degrees > config.max_jump_deg:
+        return f"{metres:.2f} m / {degrees:.1f} deg from the motion prediction"
+    return ""
+
+
 class Odometry:
     """Consumes steps in time order; keeps the landmark map and the sliding window."""
 
@@ -137,6 +149,9 @@ class Odometry:
                 self.config,
                 guess,
             )
+            jump = _jump(result.T_world_body, guess, self.config) if result.ok else ""
+            if result.ok and jump:
+                result = PnPResult(False, None, result.inliers, f"PnP pose {jump}")
             if result.ok:
                 T, source = result.T_world_body, "pnp"
                 inliers[np.flatnonzero(seen)] = result.inliers
@@ -175,6 +190,9 @@ class Odometry:
         )
         try:
             T = self.window.update(k, t_s, T_guess, [obs], new)
+            jump = _jump(T, T_guess, self.config)
+            if jump:
+                raise BackendError(f"smoother pose {jump}")
         except BackendError as err:
             self._restart(t_us, str(err))
             fresh = np.full_like(lm, -1)
@@ -250,6 +268,7 @@ class Odometry:
         log.warning("t=%.3f s: restarting the sliding window (%s)", t_us * 1e-6, why)
         self._fail(t_us, "restart", why)
         self.window.reset()
+        self._history.poses = self._history.poses[-1:]  # no velocity: do not extrapolate a loss
         self._track_landmark.clear()
         self._ref = None
         self._pnp_failures = 0

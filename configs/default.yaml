@@ -32,7 +32,7 @@ tracker:
   device: cpu
   num_threads: 2
 disparity:
-  method: gt
+  method: classical
   preset: cpu
   checkpoint: null
   template_size_px: 63
@@ -57,6 +57,8 @@ backend:
   keyframe_min_tracked_fraction: 0.6
   keyframe_max_interval_s: 0.5
   min_landmarks: 12
+  max_jump_m: 1.0
+  max_jump_deg: 30.0
 output:
   write_landmarks: true
   write_keyframes: true

@@ -92,7 +92,8 @@ class FeatureConfig(_Section):
 class TrackerConfig(_Section):
     """The hybrid event/frame tracker and its network."""
 
-    # klt until the rectified-pair event tracker lands: hybrid/events need an aligned rig so far
+    # klt: on the held-out benchmark (docs/benchmarks.md) the short-trained network does not
+    # yet beat it in the odometry; hybrid/events are selectable
     mode: TrackMode = Field(TrackMode.klt, strict=False)
     preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
     checkpoint: Path | None = Field(
@@ -114,8 +115,9 @@ class TrackerConfig(_Section):
 class DisparityConfig(_Section):
     """The sparse disparity module between frame camera and event camera."""
 
-    # gt (simulator files, M3ED's lidar depth) until the disparity module lands
-    method: DisparityMethod = Field(DisparityMethod.gt, strict=False)
+    # classical: needs no ground truth and gives the best odometry of the two modules so far
+    # (docs/benchmarks.md); learned and gt are selectable
+    method: DisparityMethod = Field(DisparityMethod.classical, strict=False)
     preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
     checkpoint: Path | None = Field(None, strict=False, description="weights file")
     template_size_px: int = Field(63, gt=4, le=255, description="frame template side, px")
@@ -160,6 +162,12 @@ class BackendConfig(_Section):
         0.5, gt=0, description="longest gap between keyframes, s"
     )
     min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
+    max_jump_m: float = Field(
+        1.0, gt=0, description="a pose this far from the motion prediction is rejected, m"
+    )
+    max_jump_deg: float = Field(
+        30.0, gt=0, description="a pose rotated this far from the prediction is rejected, deg"
+    )
 
 
 class OutputConfig(_Section):

@@ -8,12 +8,13 @@ from pathlib import Path
 from evvo.config import load_config
 from evvo.pipeline import run_pipeline
 
-# (tracks, disparity): the paper's Stereo-VO table rows that run on the M3ED-like demo rig so far
-DEMO_MODES = (("gt", "gt"), ("klt", "gt"))
+# (tracks, disparity): GT reference, KLT with GT depth, and the default (KLT + classical)
+DEMO_MODES = (("gt", "gt"), ("klt", "gt"), ("klt", "classical"))
 
 
 def run_demo(out_dir: Path, cache_dir: Path | None = None, progress: bool = False) -> dict:
-    """Returns the evaluation of the default mode (klt + gt) with ``runs``: one row per mode."""
+    """Returns the evaluation of the default mode (klt + classical) with ``runs``: one row per
+    mode."""
     from evvo.tools.evaluate.evaluate import evaluate_files, write_outputs
     from evvo.tools.simulate.config import preset
     from evvo.tools.simulate.run import cached_sequence
@@ -40,7 +41,7 @@ def run_demo(out_dir: Path, cache_dir: Path | None = None, progress: bool = Fals
                 "report": report,
             }
         )
-    default = next(r for r in rows if (r["tracks"], r["disparity"]) == ("klt", "gt"))
+    default = next(r for r in rows if (r["tracks"], r["disparity"]) == ("klt", "classical"))
     return {**default["report"], "sequence": str(data), "runs": [_row(r) for r in rows]}
 
 
@@ -68,7 +69,7 @@ def format_demo(result: dict) -> str:
         "ATE after SE3 alignment; real-time factor = compute time / sequence time.",
         "Outputs (trajectory.tum, run.json, eval/report.md, eval/trajectory.png): "
         + ", ".join(r["run_dir"] for r in result["runs"]),
-        "Not in the table yet: hybrid/events tracks (need the rectified-pair tracker on this "
-        "side-by-side rig) and learned/classical disparity (the disparity module).",
+        "More modes (hybrid/events tracks, learned disparity): evvo run --tracks ... "
+        "--disparity ..., and evvo bench --pipeline for the held-out table.",
     ]
     return "\n".join(lines)

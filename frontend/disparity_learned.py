@@ -91,8 +91,10 @@ class LearnedMatcher:
     def __call__(self, frame, uv_frame_rect: np.ndarray) -> np.ndarray:
         if len(uv_frame_rect) == 0:
             return np.zeros(0)
+        if frame.t_us - self.window_us < 0:  # no full event window before the first frames
+            return np.full(len(uv_frame_rect), np.nan)
         if self._cache is None or self._cache[0] != frame.t_us:
-            t0 = max(0, frame.t_us - self.window_us)
+            t0 = frame.t_us - self.window_us
             w = self.events.read(t0, frame.t_us)
             xy = self.rect.event.rectify_events(w.x, w.y)
             image = self.rect.frame.rectify_image(frame.image)

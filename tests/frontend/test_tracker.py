@@ -6,7 +6,7 @@ import torch
 from typer.testing import CliRunner
 
 from evvo.cli import app
-from evvo.config import TrackerConfig, TrackMode
+from evvo.config import DisparityMethod, TrackerConfig, TrackMode
 from evvo.errors import TrackingError
 from evvo.frontend.nets.tracker_net import TrackerNet
 from evvo.frontend.tracker import HybridTracker
@@ -96,6 +96,7 @@ def test_side_by_side_tracks_start_at_the_gt_event_position(side_by_side):
         tracks = [gt.track(k) for k in ks]
         config = EvvoConfig()
         config.tracker.mode = TrackMode.events
+        config.disparity.method = DisparityMethod.gt  # the GT depth maps
         rt = rig_tracker(seq, config, TrackerNet.from_preset("cpu"))
         assert not rt.aligned
         frame = seq.frames("ovc/left").at(t0)

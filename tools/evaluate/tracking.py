@@ -157,11 +157,12 @@ def network_tracks(
     disparity of running tracks comes from the GT depth maps). Returns (GT, predictions, the
     plane they are compared in).
     """
-    from evvo.config import EvvoConfig
+    from evvo.config import DisparityMethod, EvvoConfig
     from evvo.tools.evaluate.tracking_rig import plane_of, run_rig_tracker
 
     evvo_config = EvvoConfig(tracker=config)
     evvo_config.data.window_us = window_us
+    evvo_config.disparity.method = DisparityMethod.gt  # the tracker alone is measured
     plane = plane_of(seq)
     gt, starts = gt_tracks_on(gt_tracks, "ovc/left")
     if not starts:

@@ -274,13 +274,14 @@ def test_demo_runs_the_pipeline_and_prints_the_ate_table(tmp_path, monkeypatch):
     result = runner.invoke(app, [*args, "--json"])
     assert result.exit_code == 0, result.output
     report = json.loads(result.stdout)
-    assert report["ate_trans_rmse_m"] < 0.2 * report["path_length_m"]
-    assert [(r["tracks"], r["disparity"]) for r in report["runs"]] == [("gt", "gt"), ("klt", "gt")]
+    assert report["ate_trans_rmse_m"] < 0.5 * report["path_length_m"]  # tiny: classical is weak
+    modes = [(r["tracks"], r["disparity"]) for r in report["runs"]]
+    assert modes == [("gt", "gt"), ("klt", "gt"), ("klt", "classical")]
     for row in report["runs"]:
         assert (Path(row["run_dir"]) / "trajectory.tum").is_file()
         assert (Path(row["run_dir"]) / "eval" / "report.md").is_file()
     text = runner.invoke(app, args)
-    assert text.exit_code == 0 and "| klt | gt |" in text.stdout
+    assert text.exit_code == 0 and "| klt | classical |" in text.stdout
 
 
 def test_right_cameras(tmp_path):
