@@ -119,6 +119,8 @@ def test_run_events_mode_on_the_aligned_rig(sim_root, tmp_path):
             str(out),
             "--tracks",
             "hybrid",
+            "--disparity",
+            "gt",
             "--json",
         ],
     )

@@ -300,7 +300,8 @@ def test_eval_batch_runs_the_pipeline(sim_root, tmp_path):
     broken.parent.mkdir()
     broken.write_bytes(b"not hdf5")
     args = ["eval-batch", "-s", "m3ed/s1", "-s", "m3ed/s2", "-s", str(broken)]
-    args += ["--data-root", str(sim_root), "--tracks", "gt", "--out", str(tmp_path / "b")]
+    args += ["--data-root", str(sim_root), "--tracks", "gt", "--disparity", "gt"]
+    args += ["--out", str(tmp_path / "b")]
     result = runner.invoke(app, [*args, "--json"])
     assert result.exit_code == 0, result.output
     summary = json.loads(result.stdout)
