@@ -549,25 +549,35 @@ train_app = typer.Typer(
 app.add_typer(train_app, name="train")
 
 
+TrainConfigOpt = Annotated[Path, typer.Option("--config", "-c", help="training YAML")]
+TrainOutOpt = Annotated[Path, typer.Option("--out", help="checkpoints, metrics.csv, summary.json")]
+ResumeOpt = Annotated[Path | None, typer.Option("--resume", help="continue from a checkpoint")]
+
+
+def _train(module: str, config_file: Path, out: Path, resume: Path | None, json_out: bool):
+    """Run ``evvo.tools.train.<module>``'s trainer; returns its summary (printed with --json)."""
+    import importlib
+
+    trainer = importlib.import_module(f"evvo.tools.train.{module}")
+    cfg = trainer.load_train_config(config_file)
+    train = getattr(trainer, f"train_{module}")
+    summary = train(cfg, out, resume, progress=not json_out and sys.stderr.isatty())
+    if json_out:
+        print_json(summary)
+    return summary
+
+
 @train_app.command("tracker")
 @handle_errors
 def train_tracker_cmd(
-    config_file: Annotated[Path, typer.Option("--config", "-c", help="training YAML")],
-    out: Annotated[
-        Path, typer.Option("--out", help="checkpoints, metrics.csv, summary.json")
-    ] = Path("runs/train_tracker"),
-    resume: Annotated[
-        Path | None, typer.Option("--resume", help="continue from a checkpoint")
-    ] = None,
+    config_file: TrainConfigOpt,
+    out: TrainOutOpt = Path("runs/train_tracker"),
+    resume: ResumeOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Train the tracker network (supervised by the simulator's GT tracks)."""
-    from evvo.tools.train.tracker import load_train_config, train_tracker
-
-    cfg = load_train_config(config_file)
-    summary = train_tracker(cfg, out, resume, progress=not json_out and sys.stderr.isatty())
+    summary = _train("tracker", config_file, out, resume, json_out)
     if json_out:
-        print_json(summary)
         return
     v = summary["validation"]
     typer.echo(
@@ -580,22 +590,14 @@ def train_tracker_cmd(
 @train_app.command("disparity")
 @handle_errors
 def train_disparity_cmd(
-    config_file: Annotated[Path, typer.Option("--config", "-c", help="training YAML")],
-    out: Annotated[
-        Path, typer.Option("--out", help="checkpoints, metrics.csv, summary.json")
-    ] = Path("runs/train_disparity"),
-    resume: Annotated[
-        Path | None, typer.Option("--resume", help="continue from a checkpoint")
-    ] = None,
+    config_file: TrainConfigOpt,
+    out: TrainOutOpt = Path("runs/train_disparity"),
+    resume: ResumeOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Train the disparity network (supervised by the simulator's GT disparity)."""
-    from evvo.tools.train.disparity import load_train_config, train_disparity
-
-    cfg = load_train_config(config_file)
-    summary = train_disparity(cfg, out, resume, progress=not json_out and sys.stderr.isatty())
+    summary = _train("disparity", config_file, out, resume, json_out)
     if json_out:
-        print_json(summary)
         return
     v, c = summary["validation"], summary["validation"]["constant_median"]
     typer.echo(

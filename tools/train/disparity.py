@@ -37,19 +37,18 @@ from evvo.tools.train.checkpoints import (
     resume_from,
     save_checkpoint,
 )
+from evvo.tools.train.tracker import TrainDataConfig
 
 log = logging.getLogger(__name__)
 FORMAT = "evvo-disparity-1"
 
 
-class DisparityDataConfig(BaseModel):
-    model_config = ConfigDict(extra="forbid")
+class DisparityDataConfig(TrainDataConfig):
+    """The tracker's data section, with side-by-side ``demo`` sequences by default."""
+
     preset: str = "demo"
-    duration_s: float = Field(2.0, gt=0)
     seeds: list[int] = Field(default_factory=lambda: list(range(150, 160)))
-    speeds: list[float] = Field(default_factory=lambda: [1.0, 2.0, 4.0])
     tracks_per_frame: int = Field(12, gt=1)
-    cache_dir: Path | None = None
 
 
 class TrainDisparityConfig(BaseModel):

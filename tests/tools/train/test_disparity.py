@@ -67,3 +67,13 @@ def test_training_lowers_the_loss_and_the_checkpoint_loads(tmp_path):
     assert net.trained_window_us == 20_000
     bad = CliRunner().invoke(app, ["train", "disparity", "--config", str(tmp_path / "no.yaml")])
     assert bad.exit_code == 2 and "not found" in bad.stderr
+
+
+def test_committed_config_is_valid():
+    from pathlib import Path
+
+    from evvo.tools.train.disparity import load_train_config
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = load_train_config(root / "configs" / "train_disparity_cpu.yaml")
+    assert cfg.data.preset == "demo" and len(cfg.data.seeds) == 10 and cfg.shift_px == 8
