@@ -28,8 +28,6 @@ from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
 from evvo.tools.evaluate.disparity import disparity_metrics, gt_disparity_samples
-from evvo.tools.simulate.config import build_config
-from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.checkpoints import (
     MetricsLog,
     load_yaml_model,
@@ -142,16 +140,7 @@ def build_datasets(
 ) -> tuple[DisparitySamples, DisparitySamples]:
     """(training samples, held-out samples of the last seed)."""
     parts = []
-    for i, seed in enumerate(cfg.data.seeds):
-        speed = cfg.data.speeds[i % len(cfg.data.speeds)]
-        sim = build_config(
-            cfg.data.preset,
-            name=f"disp_s{seed}_v{speed:g}",
-            seed=seed,
-            duration_s=cfg.data.duration_s,
-            speed=speed,
-        )
-        path = cached_sequence(sim, cfg.data.cache_dir, progress)
+    for i, path in enumerate(cfg.data.simulated("disp", progress=progress)):
         parts.append(build_samples(path, cfg, rng, frame_offset=100_000 * i))
         log.info("disparity sequence %s: %d samples", path.name, len(parts[-1].target))
     held_out = parts[-1]

@@ -49,6 +49,22 @@ class TrainDataConfig(BaseModel):
     speeds: list[float] = Field(default_factory=lambda: [1.0, 2.0, 4.0])
     cache_dir: Path | None = None
 
+    def simulated(self, prefix: str, rig: str | None = None, progress: bool = False) -> list[Path]:
+        """Simulate (once, cached) every seed, the speeds taken in turn; the data files."""
+        paths = []
+        for i, seed in enumerate(self.seeds):
+            speed = self.speeds[i % len(self.speeds)]
+            sim = build_config(
+                self.preset,
+                name=f"{prefix}_s{seed}_v{speed:g}",
+                seed=seed,
+                duration_s=self.duration_s,
+                speed=speed,
+                rig=rig,
+            )
+            paths.append(cached_sequence(sim, self.cache_dir, progress))
+        return paths
+
 
 class TrainTrackerConfig(BaseModel):
     """Everything a training run depends on (saved in every checkpoint)."""
@@ -92,17 +108,7 @@ def build_sequences(cfg: TrainTrackerConfig, progress: bool = False) -> list[Tra
     """Simulate (once, cached) and load the training sequences: every seed at every speed."""
     max_steps = max(steps for _, steps in cfg.unroll_schedule)
     sequences = []
-    for i, seed in enumerate(cfg.data.seeds):
-        speed = cfg.data.speeds[i % len(cfg.data.speeds)]
-        sim = build_config(
-            cfg.data.preset,
-            name=f"train_s{seed}_v{speed:g}",
-            seed=seed,
-            duration_s=cfg.data.duration_s,
-            speed=speed,
-            rig="aligned",
-        )
-        path = cached_sequence(sim, cfg.data.cache_dir, progress)
+    for path in cfg.data.simulated("train", rig="aligned", progress=progress):
         seq = TrackSequence(path, cfg.step_us, max_steps)
         if seq.starts:
             sequences.append(seq)
