@@ -627,11 +627,19 @@ def config(
 def bench(
     json_out: JsonOpt = False,
     quick: Annotated[bool, typer.Option("--quick", help="small sizes, for a smoke run")] = False,
+    only: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--only",
+            help="run only this section (repeatable): data | patches | latency | backend | speed",
+        ),
+    ] = None,
     num_events: Annotated[
         int | None, typer.Option("--events", help="events in the benchmark file (default 50 M)")
     ] = None,
     workdir: Annotated[
-        Path | None, typer.Option("--workdir", help="where the benchmark file is written (cached)")
+        Path | None,
+        typer.Option("--workdir", help="where benchmark files and runs are written (cached)"),
     ] = None,
     out: Annotated[
         Path | None, typer.Option("--out", help="also write the figures as JSON to this file")
@@ -657,13 +665,12 @@ def bench(
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
-    """Measure what makes evvo fast or slow: reading LZF event windows (events/s, peak memory)
-    and building SBT-Max patches (against a per-event loop); --tracking: feature tracking on
-    held-out sequences and step latency; --pipeline: evvo run per mode on held-out sequences
-    (ATE, real-time factor, per-stage time). See docs/benchmarks.md."""
-    from evvo.tools.bench.data_io import BenchSettings, format_report, run_data_benchmark
-    from evvo.tools.bench.patches import format_patch_report, run_patch_benchmark
-
+    """Measure what makes evvo fast or slow. By default every performance section: reading LZF
+    event windows (events/s, peak memory), SBT-Max patches against a per-event loop, network
+    latency (tracker, disparity; GPU too if present), smoother update per keyframe by window
+    size, and evvo run's real-time factor, per-stage time and peak memory per tracking mode.
+    Accuracy benchmarks on held-out sequences: --tracking, --disparity, --pipeline (ATE per
+    mode). See docs/benchmarks.md."""
     if disparity:
         from evvo.config import load_config
         from evvo.tools.bench.disparity import format_disparity_report, run_disparity_benchmark
@@ -705,19 +712,18 @@ def bench(
         result = run_tracking_benchmark(cfg.tracker)
         text = format_tracking_report(result)
     else:
-        settings = BenchSettings.quick() if quick else BenchSettings()
-        if num_events is not None:
-            settings = settings.with_events(num_events)
-        data = run_data_benchmark(settings, workdir, progress=not json_out and sys.stderr.isatty())
-        patches = (
-            run_patch_benchmark(
-                num_features=(16, 64), num_events=30_000, loop_events=3_000, repeats=2
+        from evvo.tools.bench.run import SECTIONS, run_bench
+
+        try:
+            result, text = run_bench(
+                tuple(only) if only else SECTIONS,
+                quick,
+                num_events,
+                workdir,
+                progress=not json_out and sys.stderr.isatty(),
             )
-            if quick
-            else run_patch_benchmark()
-        )
-        result = {"data": data, "patches": patches}
-        text = format_report(data) + "\n\n" + format_patch_report(patches)
+        except ValueError as err:
+            raise typer.BadParameter(str(err), param_hint="--only") from None
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2))

@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import json
 import logging
-import resource
 import time
 from collections import defaultdict
 from dataclasses import asdict
@@ -27,6 +26,7 @@ from evvo.frontend.depth import depth_source
 from evvo.frontend.track_sources import track_steps
 from evvo.outputs import KeyframeSink, LandmarkSink
 from evvo.progress import ProgressBar
+from evvo.resources import peak_rss_mb
 from evvo.sequence.calib import undistort_points
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.evaluate.trajectory import TumWriter
@@ -192,7 +192,7 @@ def _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_
         failures=failures,
         timings_s={**{k: round(v, 4) for k, v in timer.seconds.items()}, "total": round(total, 4)},
         realtime_factor=total / processed_s if processed_s > 0 else None,
-        peak_rss_mb=resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024,
+        peak_rss_mb=peak_rss_mb(),
         outputs={"trajectory": TRAJECTORY, "keyframes": KEYFRAMES, "landmarks": LANDMARKS},
     )
     if info["status"] == "ok" and trajectory.count == 0:

@@ -35,6 +35,37 @@ def test_bench_quick_reports_every_figure(tmp_path):
     patches = full["patches"]["rows"]
     assert [r["features"] for r in patches] == [16, 64]
     assert all(r["speedup"] > 1 and r["vectorised_ms"] > 0 for r in patches)
+    latency = full["latency"]
+    assert {(r["preset"], r["features"]) for r in latency["tracker"]} >= {
+        ("cpu", 16),
+        ("paper", 16),
+    }
+    assert {(r["preset"], r["tracks"]) for r in latency["disparity"]} >= {
+        ("cpu", 16),
+        ("paper", 16),
+    }
+    assert all(r["step_ms"] > 0 for r in latency["tracker"])
+    backend = full["backend"]["rows"]
+    assert {r["smoother"] for r in backend} == {"incremental", "batch"}
+    for r in backend:
+        assert r["update_ms"] > 0 and r["window_keyframes"] >= 5 and r["window_landmarks"] > 0
+        assert r["position_error_m"] < 0.1  # the smoother solved the synthetic window
+    speed = full["speed"]
+    assert [r["tracks"] for r in speed["rows"]] == ["gt", "klt"]
+    for r in speed["rows"]:
+        assert r["realtime_factor"] > 0 and r["peak_rss_mb"] > 0
+        assert {"frontend", "depth", "backend"} <= set(r["stage_s_per_s"])
+    (memory,) = speed["memory"]
+    assert memory["long_s"] > 2 * memory["short_s"] and memory["long_peak_rss_mb"] > 0
+    assert (
+        "## Backend: smoother update per keyframe"
+        in CliRunner().invoke(app, ["bench", "--quick", "--only", "backend"]).stdout
+    )
+
+
+def test_bench_rejects_unknown_section():
+    result = CliRunner().invoke(app, ["bench", "--only", "gpu"])
+    assert result.exit_code != 0 and "unknown bench section" in result.output
 
 
 def test_tracking_benchmark_reports_every_figure(tmp_path, monkeypatch):

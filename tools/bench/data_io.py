@@ -18,7 +18,6 @@ import dataclasses
 import json
 import os
 import platform
-import resource
 import statistics
 import subprocess
 import sys
@@ -29,6 +28,7 @@ import h5py
 import numpy as np
 
 from evvo.progress import ProgressBar
+from evvo.resources import peak_rss_mb
 from evvo.sequence.calib import CameraCalibration
 from evvo.sequence.chunks import fast_path_available
 from evvo.sequence.writer import EVENT_CHUNK, M3EDWriter
@@ -239,10 +239,6 @@ def format_report(result: dict) -> str:
     return "\n".join(lines)
 
 
-def _rss_mb() -> float:
-    return resource.getrusage(resource.RUSAGE_SELF).ru_maxrss / 1024.0
-
-
 def _main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("mode", choices=["read", "read-h5py", "decompress"])
@@ -250,7 +246,7 @@ def _main(argv: list[str] | None = None) -> None:
     parser.add_argument("--window-ms", type=int, default=50)
     parser.add_argument("--repeats", type=int, default=3)
     args = parser.parse_args(argv)
-    base = _rss_mb()
+    base = peak_rss_mb()
     passes = [
         decompress_pass(args.path)
         if args.mode == "decompress"
@@ -262,7 +258,7 @@ def _main(argv: list[str] | None = None) -> None:
         "events": passes[0]["events"],
         "seconds": seconds,
         "events_per_s": passes[0]["events"] / seconds,
-        "peak_rss_mb": _rss_mb(),
+        "peak_rss_mb": peak_rss_mb(),
         "base_rss_mb": base,
     }
     if args.mode != "decompress":

@@ -8,8 +8,7 @@ tracks' disparity (``evvo eval-disparity``). Latency: one batched forward of the
 
 from __future__ import annotations
 
-import statistics
-import time
+import functools
 from pathlib import Path
 
 import numpy as np
@@ -17,6 +16,7 @@ import torch
 
 from evvo.config import EvvoConfig
 from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet
+from evvo.tools.bench.tracking import median_ms
 from evvo.tools.evaluate.disparity import evaluate_disparity
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
@@ -53,23 +53,35 @@ def run_disparity_benchmark(
     }
 
 
+# the paper's GPU figure for the disparity module: 8.7 ms for 16 tracks
+PAPER_GPU_16_TRACKS_MS = 8.7
+
+
 @torch.no_grad()
-def latency(tracks=(16, 64, 256), presets=("cpu", "paper"), repeats=5) -> list[dict]:
+def latency(
+    tracks=(16, 64, 256), presets=("cpu", "paper"), repeats=5, device: str = "cpu"
+) -> list[dict]:
+    """Median time of one batched forward for N tracks, 2 CPU threads or on ``device``."""
     torch.set_num_threads(2)
     out = []
     for preset in presets:
-        net = DisparityNet.from_preset(preset).eval()
+        net = DisparityNet.from_preset(preset).eval().to(device)
         for n in tracks:
-            template = torch.rand(n, 3, PATCH, PATCH)
-            strip = torch.rand(n, 10, STRIP, PATCH)
-            net(template, strip)  # warm-up
-            times = []
-            for _ in range(repeats):
-                start = time.perf_counter()
-                net(template, strip)
-                times.append(time.perf_counter() - start)
-            out.append({"preset": preset, "tracks": n, "ms": 1e3 * statistics.median(times)})
+            template = torch.rand(n, 3, PATCH, PATCH, device=device)
+            strip = torch.rand(n, 10, STRIP, PATCH, device=device)
+            ms = median_ms(functools.partial(net, template, strip), repeats, device)
+            out.append({"preset": preset, "tracks": n, "device": device, "ms": ms})
     return out
+
+
+def format_latency(rows: list[dict]) -> str:
+    lines = ["| preset | tracks | device | forward ms |", "|---|---|---|---|"]
+    lines += [
+        f"| {r['preset']} | {r['tracks']} | {r.get('device', 'cpu')} | {r['ms']:.1f} |"
+        for r in rows
+    ]
+    lines.append(f"| paper (GPU, reference) | 16 | cuda | {PAPER_GPU_16_TRACKS_MS:g} |")
+    return "\n".join(lines)
 
 
 def summarise(result: dict) -> list[dict]:
@@ -116,6 +128,4 @@ def format_disparity_report(result: dict) -> str:
                 f"| {r['seed']} | {r['speed']:g} | {r['method']} | {r['mae_px']:.3f} | "
                 f"{r['rmse_px']:.3f} | {r['pe1']:.3f} | {r['pe4']:.3f} | {r['num_points']} |"
             )
-    lines += ["", "| preset | tracks | forward ms (2 threads) |", "|---|---|---|"]
-    lines += [f"| {r['preset']} | {r['tracks']} | {r['ms']:.1f} |" for r in result["latency"]]
-    return "\n".join(lines)
+    return "\n".join([*lines, "", format_latency(result["latency"])])

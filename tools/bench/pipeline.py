@@ -122,3 +122,114 @@ def format_pipeline_report(result: dict) -> str:
             f"{r['ate_pct_of_path']:.2f} | {r['path_length_m']:.2f} |"
         )
     return "\n".join(lines)
+
+
+# tracking modes of the speed benchmark, each with the default disparity (classical)
+SPEED_MODES = ("gt", "klt", "events", "hybrid")
+
+
+def run_in_subprocess(data: Path, run_dir: Path, args: tuple[str, ...] = ()) -> dict:
+    """``evvo run`` in a fresh process (so its peak memory is its own); returns run.json.
+
+    Raises:
+        EvvoError: the run failed (its stderr's last line is the message).
+    """
+    import json
+    import subprocess
+    import sys
+
+    from evvo.errors import EvvoError
+
+    cmd = [sys.executable, "-m", "evvo.cli", "run", "-s", str(data), "-o", str(run_dir), *args]
+    done = subprocess.run(cmd, capture_output=True, text=True)
+    info_path = Path(run_dir) / "run.json"
+    if done.returncode != 0 or not info_path.is_file():
+        tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        raise EvvoError(f"evvo run {' '.join(args)} failed ({done.returncode}): {tail}")
+    return json.loads(info_path.read_text())
+
+
+def run_speed_benchmark(
+    work_dir: Path,
+    modes: tuple[str, ...] = SPEED_MODES,
+    preset: str = "demo",
+    seed: int = 320,
+    duration_s: float = 12.0,
+    short_s: float = 3.0,
+    memory_modes: tuple[str, ...] = ("klt", "hybrid"),
+    cache_dir: Path | None = None,
+) -> dict:
+    """Real-time factor, per-stage time and peak memory of ``evvo run`` per tracking mode on the
+    first ``short_s`` of one held-out sequence, each run in its own process; then the peak
+    memory of the whole ``duration_s`` against the short run (memory must not grow with the
+    sequence length)."""
+    sim = build_config(preset, name=f"mem_s{seed}", seed=seed, duration_s=duration_s)
+    data = cached_sequence(sim, cache_dir)
+    rows = []
+    for mode in modes:
+        info = run_in_subprocess(
+            data, Path(work_dir) / f"{mode}-{short_s:g}s", ("--tracks", mode, "--t1", f"{short_s}")
+        )
+        rows.append(_speed_row(mode, info))
+    memory = []
+    for mode in memory_modes:
+        short = next((r for r in rows if r["tracks"] == mode), None)
+        if short is None:
+            continue
+        info = run_in_subprocess(data, Path(work_dir) / f"{mode}-full", ("--tracks", mode))
+        memory.append(
+            {
+                "tracks": mode,
+                "short_s": short["processed_s"],
+                "short_peak_rss_mb": short["peak_rss_mb"],
+                "long_s": info["processed_s"],
+                "long_peak_rss_mb": info["peak_rss_mb"],
+                "long_realtime_factor": info["realtime_factor"],
+            }
+        )
+    return {"preset": preset, "seed": seed, "rows": rows, "memory": memory}
+
+
+def _speed_row(mode: str, info: dict) -> dict:
+    timings = info["timings_s"]
+    return {
+        "tracks": mode,
+        "disparity": info["disparity"],
+        "processed_s": info["processed_s"],
+        "realtime_factor": info["realtime_factor"],
+        "stage_s_per_s": {
+            k: v / info["processed_s"] for k, v in sorted(timings.items()) if k != "total"
+        },
+        "peak_rss_mb": info["peak_rss_mb"],
+        "num_failures": info["num_failures"],
+    }
+
+
+def format_speed_report(result: dict) -> str:
+    lines = [
+        f"`evvo run` per tracking mode, first {result['rows'][0]['processed_s']:.1f} s of "
+        f"held-out `{result['preset']}` seed {result['seed']}, one process per run:",
+        "",
+        "| tracks | disparity | real-time factor | per-stage s/s | peak RSS [MB] | failures |",
+        "|---|---|---|---|---|---|",
+    ]
+    for r in result["rows"]:
+        stages = ", ".join(f"{k} {v:.2f}" for k, v in r["stage_s_per_s"].items())
+        lines.append(
+            f"| {r['tracks']} | {r['disparity']} | {r['realtime_factor']:.2f} | {stages} | "
+            f"{r['peak_rss_mb']:.0f} | {r['num_failures']} |"
+        )
+    if result["memory"]:
+        lines += [
+            "",
+            "| tracks | short run [s] | peak RSS [MB] | long run [s] | peak RSS [MB] "
+            "| long-run real-time factor |",
+            "|---|---|---|---|---|---|",
+        ]
+        for m in result["memory"]:
+            lines.append(
+                f"| {m['tracks']} | {m['short_s']:.1f} | {m['short_peak_rss_mb']:.0f} | "
+                f"{m['long_s']:.1f} | {m['long_peak_rss_mb']:.0f} | "
+                f"{m['long_realtime_factor']:.2f} |"
+            )
+    return "\n".join(lines)

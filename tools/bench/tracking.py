@@ -9,6 +9,7 @@ GT disparity). The median per-frame image motion of the GT tracks is reported be
 
 from __future__ import annotations
 
+import functools
 import statistics
 import time
 from pathlib import Path
@@ -86,24 +87,41 @@ def _rig_rows(config: TrackerConfig, rig: str, cache_dir: Path | None) -> list[d
     return rows
 
 
+# the paper's GPU figure for the tracker: 17 ms per step for 19.7 patches on average
+PAPER_GPU_STEP_MS = 17.0
+
+
 @torch.no_grad()
-def step_latency(features=(16, 64, 256), presets=("cpu", "paper"), repeats=5) -> list[dict]:
-    """Median time of one batched tracker step (template encoded once), 2 CPU threads."""
+def step_latency(
+    features=(16, 64, 256), presets=("cpu", "paper"), repeats=5, device: str = "cpu"
+) -> list[dict]:
+    """Median time of one batched tracker step (template encoded once), 2 CPU threads or on
+    ``device`` (e.g. ``cuda``, synchronised)."""
     torch.set_num_threads(2)
     out = []
     for preset in presets:
-        net = TrackerNet.from_preset(preset).eval()
+        net = TrackerNet.from_preset(preset).eval().to(device)
         for n in features:
-            template = net.encode_template(torch.rand(n, 1, 31, 31))
-            events = torch.rand(n, 10, 31, 31)
+            template = net.encode_template(torch.rand(n, 1, 31, 31, device=device))
+            events = torch.rand(n, 10, 31, 31, device=device)
             _, state = net(template, events)  # warm-up, state allocated
-            times = []
-            for _ in range(repeats):
-                start = time.perf_counter()
-                _, state = net(template, events, state)
-                times.append(time.perf_counter() - start)
-            out.append({"preset": preset, "features": n, "step_ms": 1e3 * statistics.median(times)})
+            ms = median_ms(functools.partial(net, template, events, state), repeats, device)
+            out.append({"preset": preset, "features": n, "device": device, "step_ms": ms})
     return out
+
+
+def median_ms(fn, repeats: int, device: str = "cpu") -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls, ms (CUDA work synchronised)."""
+    sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
+    fn()
+    sync()
+    times = []
+    for _ in range(repeats):
+        start = time.perf_counter()
+        fn()
+        sync()
+        times.append(time.perf_counter() - start)
+    return 1e3 * statistics.median(times)
 
 
 def format_tracking_report(result: dict) -> str:
@@ -118,8 +136,14 @@ def format_tracking_report(result: dict) -> str:
             f"{r['expected_feature_age']:.3f} | {r['feature_age']:.3f} | {r['inlier_ratio']:.3f} | "
             f"{r['num_tracks']} | {r['zero_motion_expected_feature_age']:.3f} |"
         )
-    lines += ["", "| preset | features | step ms (2 threads) |", "|---|---|---|"]
+    return "\n".join([*lines, "", format_step_latency(result["latency"])])
+
+
+def format_step_latency(rows: list[dict]) -> str:
+    lines = ["| preset | features | device | step ms |", "|---|---|---|---|"]
     lines += [
-        f"| {r['preset']} | {r['features']} | {r['step_ms']:.1f} |" for r in result["latency"]
+        f"| {r['preset']} | {r['features']} | {r.get('device', 'cpu')} | {r['step_ms']:.1f} |"
+        for r in rows
     ]
+    lines.append(f"| paper (GPU, reference) | 19.7 | cuda | {PAPER_GPU_STEP_MS:g} |")
     return "\n".join(lines)
