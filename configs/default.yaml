@@ -64,4 +64,6 @@ output:
   write_keyframes: true
   rerun_path: null
   progress: true
-
+batch:
+  cpus_per_task: 1.0
+  gpus_per_task: 0.0

@@ -234,6 +234,48 @@ def run_config(
     return load_config(config_file, extra)
 
 
+@app.command(name="simulate-batch")
+@handle_errors
+def simulate_batch_cmd(
+    out: Annotated[Path, typer.Option("--out", help="data root: writes OUT/NAME_s<seed>/...")],
+    count: Annotated[int, typer.Option("--count", help="number of sequences")] = 4,
+    first_seed: Annotated[int, typer.Option("--seed", help="seed of the first sequence")] = 0,
+    name: Annotated[
+        str | None, typer.Option("--name", help="name prefix (default: preset)")
+    ] = None,
+    preset: Annotated[str, typer.Option("--preset", help="tiny | demo | m3ed")] = "tiny",
+    duration: Annotated[float | None, typer.Option("--duration", help="seconds")] = None,
+    speed: Annotated[float | None, typer.Option("--speed", help="motion speed factor")] = None,
+    rig: Annotated[str | None, typer.Option("--rig", help="m3ed (beside) | aligned")] = None,
+    backend: Annotated[str, typer.Option("--backend", help="local (processes) | ray")] = "local",
+    address: Annotated[
+        str | None, typer.Option("--address", help="existing Ray cluster (with --backend ray)")
+    ] = None,
+    workers: Annotated[
+        int, typer.Option("--workers", help="parallel processes (CPUs of a local Ray instance)")
+    ] = 2,
+    json_out: JsonOpt = False,
+) -> None:
+    """Simulate COUNT sequences with seeds SEED, SEED+1, ... in parallel (training or evaluation
+    sets). Finished sequences (same config) are skipped; a failing one is reported and the
+    others go on; exit code 1 if any failed."""
+    from evvo.tools.distributed.executors import ExecutorConfig, import_ray
+    from evvo.tools.simulate.batch import batch_configs, format_batch, simulate_batch
+
+    executor = ExecutorConfig(backend, workers, address)
+    build = {"preset_name": preset, "duration_s": duration, "speed": speed, "rig": rig}
+    configs = batch_configs(count, first_seed, name or preset, build)
+    if backend == "ray":
+        import_ray()
+    summary = simulate_batch(configs, out, executor)
+    if json_out:
+        print_json(summary)
+    else:
+        typer.echo(format_batch(summary))
+    if summary["num_failed"]:
+        raise typer.Exit(1)
+
+
 @app.command()
 @handle_errors
 def run(
@@ -413,15 +455,27 @@ def eval_batch(
     overrides: SetOpt = None,
     tracks: TracksOpt = None,
     disparity: DisparityOpt = None,
-    backend: Annotated[str, typer.Option("--backend", help="local (process pool) | ray")] = "local",
+    backend: Annotated[
+        str,
+        typer.Option(
+            "--backend",
+            help="local (process pool) | ray (one Ray task per run; pip install 'evvo[ray]')",
+        ),
+    ] = "local",
     address: Annotated[
-        str | None, typer.Option("--address", help="Ray cluster address (with --backend ray)")
+        str | None,
+        typer.Option(
+            "--address",
+            help="existing Ray cluster (ray://HOST:10001 or auto); default a local instance",
+        ),
     ] = None,
     out: Annotated[
         Path, typer.Option("--out", help="summary.json, summary.md and per-run reports")
     ] = Path("eval-batch"),
     data_root: DataRootOpt = None,
-    workers: Annotated[int, typer.Option("--workers", help="parallel processes")] = 2,
+    workers: Annotated[
+        int, typer.Option("--workers", help="parallel processes (CPUs of a local Ray instance)")
+    ] = 2,
     resume: Annotated[bool, typer.Option("--resume", help="skip runs evaluated before")] = False,
     align: AlignOpt = "se3",
     max_diff: MaxDiffOpt = 0.01,
@@ -434,24 +488,24 @@ def eval_batch(
     --run DIR takes a run folder (trajectory.tum and run.json with the key "sequence");
     --sequence SEQ runs the pipeline on SEQ first (config from --config, --set, --tracks,
     --disparity), into OUT/<name>-<hash>/run. A failing run is reported with its error and the
-    others go on; exit code 0 when at least one succeeded.
+    others go on; exit code 0 when at least one succeeded. --backend ray runs each as a Ray task
+    (resources per task: batch.cpus_per_task / batch.gpus_per_task); paths are resolved on
+    the workers, so on a cluster OUT and the data must be on shared storage.
     """
     from evvo.config import config_to_dict
     from evvo.errors import ConfigError
+    from evvo.tools.distributed.executors import ExecutorConfig, import_ray
     from evvo.tools.evaluate.evaluate import evaluate_batch, format_summary
 
     # validated now, so a bad file or key fails before any work
     cfg = run_config(config_file, overrides or [], tracks, disparity)
-    if backend != "local":
-        if backend == "ray":
-            raise ConfigError("--backend ray is not available yet; use --backend local")
-        raise ConfigError(f"--backend '{backend}': choose local or ray")
-    if address is not None:
-        raise ConfigError("--address is only used with --backend ray")
+    executor = ExecutorConfig(
+        backend, workers, address, cfg.batch.cpus_per_task, cfg.batch.gpus_per_task
+    )
     if not runs and not sequences:
         raise ConfigError("give at least one --run DIR or --sequence SEQ")
-    if workers < 1:
-        raise ConfigError(f"--workers {workers}: must be at least 1")
+    if backend == "ray":
+        import_ray()  # a clear error now if Ray is missing
     options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
     cfg.output.progress = False
     summary = evaluate_batch(
@@ -463,6 +517,7 @@ def eval_batch(
         options,
         sequences or [],
         config_to_dict(cfg),
+        executor,
     )
     if json_out:
         print_json(summary)
@@ -554,15 +609,32 @@ TrainOutOpt = Annotated[Path, typer.Option("--out", help="checkpoints, metrics.c
 ResumeOpt = Annotated[Path | None, typer.Option("--resume", help="continue from a checkpoint")]
 
 
-def _train(module: str, config_file: Path, out: Path, resume: Path | None, json_out: bool):
-    """Run ``evvo.tools.train.<module>``'s trainer; returns its summary (printed with --json)."""
-    import importlib
+DdpOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--ddp",
+        help="data-parallel processes on this machine (torch.distributed, gloo); "
+        "or start the command under torchrun",
+    ),
+]
 
-    trainer = importlib.import_module(f"evvo.tools.train.{module}")
-    cfg = trainer.load_train_config(config_file)
-    train = getattr(trainer, f"train_{module}")
-    summary = train(cfg, out, resume, progress=not json_out and sys.stderr.isatty())
-    if json_out:
+
+def _train(
+    module: str,
+    config_file: Path,
+    out: Path,
+    resume: Path | None,
+    json_out: bool,
+    ddp: int | None = None,
+):
+    """Run ``evvo.tools.train.<module>``'s trainer; returns its summary (printed with --json),
+    or None on a torchrun rank other than 0."""
+    from evvo.tools.train.launch import run_training, trainer
+
+    cfg = trainer(module)[0](config_file)
+    progress = not json_out and sys.stderr.isatty()
+    summary = run_training(module, cfg, out, resume, progress, ddp)
+    if json_out and summary is not None:
         print_json(summary)
     return summary
 
@@ -573,11 +645,12 @@ def train_tracker_cmd(
     config_file: TrainConfigOpt,
     out: TrainOutOpt = Path("runs/train_tracker"),
     resume: ResumeOpt = None,
+    ddp: DdpOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Train the tracker network (supervised by the simulator's GT tracks)."""
-    summary = _train("tracker", config_file, out, resume, json_out)
-    if json_out:
+    summary = _train("tracker", config_file, out, resume, json_out, ddp)
+    if json_out or summary is None:
         return
     v = summary["validation"]
     typer.echo(
@@ -593,11 +666,12 @@ def train_disparity_cmd(
     config_file: TrainConfigOpt,
     out: TrainOutOpt = Path("runs/train_disparity"),
     resume: ResumeOpt = None,
+    ddp: DdpOpt = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Train the disparity network (supervised by the simulator's GT disparity)."""
-    summary = _train("disparity", config_file, out, resume, json_out)
-    if json_out:
+    summary = _train("disparity", config_file, out, resume, json_out, ddp)
+    if json_out or summary is None:
         return
     v, c = summary["validation"], summary["validation"]["constant_median"]
     typer.echo(
@@ -662,6 +736,10 @@ def bench(
             "--disparity", help="only the disparity benchmark (learned vs classical, latency)"
         ),
     ] = False,
+    batch: Annotated[
+        bool,
+        typer.Option("--batch", help="only eval-batch local-serial vs Ray with 2 workers"),
+    ] = False,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -670,8 +748,19 @@ def bench(
     latency (tracker, disparity; GPU too if present), smoother update per keyframe by window
     size, and evvo run's real-time factor, per-stage time and peak memory per tracking mode.
     Accuracy benchmarks on held-out sequences: --tracking, --disparity, --pipeline (ATE per
-    mode). See docs/benchmarks.md."""
-    if disparity:
+    mode); --batch: eval-batch on Ray against a serial run. See docs/benchmarks.md."""
+    if batch:
+        from evvo.tools.bench.batch import format_batch_report, run_batch_benchmark
+        from evvo.tools.distributed.executors import import_ray
+
+        import_ray()
+        work = workdir or Path("runs") / "bench-batch"
+        if quick:
+            result = run_batch_benchmark(work, seeds=(340, 341), duration_s=0.3)
+        else:
+            result = run_batch_benchmark(work)
+        text = format_batch_report(result)
+    elif disparity:
         from evvo.config import load_config
         from evvo.tools.bench.disparity import format_disparity_report, run_disparity_benchmark
 

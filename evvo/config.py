@@ -181,6 +181,14 @@ class OutputConfig(_Section):
     progress: bool = Field(True, description="progress bar on a terminal")
 
 
+class BatchConfig(_Section):
+    """Resources of each task of a batch (``evvo eval-batch --backend ray``); not part of a
+    run's result, so not of its resume key."""
+
+    cpus_per_task: float = Field(1.0, gt=0, description="CPUs a Ray task asks for")
+    gpus_per_task: float = Field(0.0, ge=0, description="GPUs a Ray task asks for")
+
+
 class EvvoConfig(_Section):
     """The root configuration: one section per stage."""
 
@@ -190,6 +198,7 @@ class EvvoConfig(_Section):
     disparity: DisparityConfig = Field(default_factory=DisparityConfig)
     backend: BackendConfig = Field(default_factory=BackendConfig)
     output: OutputConfig = Field(default_factory=OutputConfig)
+    batch: BatchConfig = Field(default_factory=BatchConfig)
 
 
 def _format_validation_error(err: ValidationError, source: str) -> str:

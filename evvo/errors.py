@@ -42,3 +42,9 @@ class BackendError(EvvoError):
     """The backend could not estimate a pose (runtime failure)."""
 
     exit_code = 1
+
+
+class DistributedError(EvvoError):
+    """A rank of a distributed training run, or a cluster task runner, failed (runtime)."""
+
+    exit_code = 1

@@ -5,13 +5,13 @@ from __future__ import annotations
 import hashlib
 import json
 import logging
-from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 import numpy as np
 
 from evvo.errors import EvvoError
 from evvo.sequence.m3ed import Sequence
+from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
 from evvo.tools.evaluate.align import AlignMode
 from evvo.tools.evaluate.metrics import DeltaUnit, Evaluation, evaluate
 from evvo.tools.evaluate.report import write_report
@@ -228,15 +228,17 @@ def evaluate_batch(
     options: dict | None = None,
     sequences: list[str] | None = None,
     config: dict | None = None,
+    executor: ExecutorConfig | None = None,
 ) -> dict:
     """Evaluate run folders, and run then evaluate ``sequences`` (with ``config``, a dict of
-    :class:`~evvo.config.EvvoConfig`), in parallel processes; writes summary.json and
-    summary.md.
+    :class:`~evvo.config.EvvoConfig`), in ``workers`` parallel processes or as the tasks of
+    ``executor`` (e.g. Ray); writes summary.json and summary.md.
 
     A run that fails, or whose worker process dies, is reported as failed and the others go on.
     With ``resume``, results saved by an earlier batch for the same run files, options (and, for
-    sequences, config) are reused.
+    sequences, config) are reused. Sequence names and ``data_root`` are resolved by the worker.
     """
+    executor = executor or ExecutorConfig(workers=workers)
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
@@ -256,8 +258,9 @@ def evaluate_batch(
             run_out,
         )
     for sequence in sequences or []:
+        result_config = {k: v for k, v in (config or {}).items() if k != "batch"}
         digest = hashlib.sha1(
-            json.dumps([sequence, config], sort_keys=True, default=str).encode()
+            json.dumps([sequence, result_config], sort_keys=True, default=str).encode()
         ).hexdigest()[:8]
         run_out = out_dir / f"{Path(sequence).name.removesuffix('_data.h5')}-{digest}"
         targets[f"sequence:{sequence}"] = (
@@ -275,16 +278,11 @@ def evaluate_batch(
         else:
             run_out.mkdir(parents=True, exist_ok=True)
             todo.append(key)
-    if todo:
-        with ProcessPoolExecutor(max_workers=max(1, min(workers, len(todo)))) as pool:
-            futures = {key: pool.submit(targets[key][0], *targets[key][1]) for key in todo}
-            for key, future in futures.items():
-                try:
-                    results[key] = future.result()
-                except Exception as err:
-                    results[key] = _failed_entry(
-                        key, None, f"worker failed: {type(err).__name__}: {err}"
-                    )
+    done = run_jobs({key: Job(targets[key][0], targets[key][1]) for key in todo}, executor)
+    for key, result in done.items():
+        if isinstance(result, JobFailure):
+            result = _failed_entry(key, None, result.error)
+        results[key] = result
     ordered = [results[key] for key in targets]
     ok = [r for r in ordered if r["status"] == "ok"]
     summary = {

@@ -341,6 +341,11 @@ def cached_sequence(
     try:
         simulate(cfg, tmp, progress)
         tmp.rename(folder)  # atomic: a half-written sequence never looks finished
+    except OSError:
+        shutil.rmtree(tmp, ignore_errors=True)
+        if not data.is_file():
+            raise
+        # another process (a training rank, a batch worker) finished the same one first
     except BaseException:
         shutil.rmtree(tmp, ignore_errors=True)
         raise

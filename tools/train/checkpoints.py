@@ -87,9 +87,13 @@ def resume_from(path: Path, net, opt, rng: np.random.Generator, fmt: str, what: 
 
 
 class MetricsLog:
-    """``metrics.csv``: a new file, or appended to when resuming."""
+    """``metrics.csv``: a new file, or appended to when resuming; ``enabled=False`` (ranks
+    other than 0 of a distributed run) writes nothing."""
 
-    def __init__(self, path: Path, header: list[str], resume: bool):
+    def __init__(self, path: Path, header: list[str], resume: bool, enabled: bool = True):
+        self._file = None
+        if not enabled:
+            return
         append = resume and path.exists()
         self._file = path.open("a" if append else "w", newline="")
         self._writer = csv.writer(self._file)
@@ -97,11 +101,13 @@ class MetricsLog:
             self._writer.writerow(header)
 
     def row(self, values: list) -> None:
-        self._writer.writerow(values)
-        self._file.flush()
+        if self._file is not None:
+            self._writer.writerow(values)
+            self._file.flush()
 
     def __enter__(self) -> MetricsLog:
         return self
 
     def __exit__(self, *exc: object) -> None:
-        self._file.close()
+        if self._file is not None:
+            self._file.close()

@@ -27,6 +27,7 @@ from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet, Dispari
 from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.distributed.ddp import DistContext, ddp_summary, weights_digest
 from evvo.tools.evaluate.disparity import disparity_metrics, gt_disparity_samples
 from evvo.tools.train.checkpoints import (
     MetricsLog,
@@ -136,22 +137,31 @@ def build_samples(
 
 
 def build_datasets(
-    cfg: TrainDisparityConfig, rng: np.random.Generator, progress: bool = False
-) -> tuple[DisparitySamples, DisparitySamples]:
-    """(training samples, held-out samples of the last seed)."""
-    parts = []
-    for i, path in enumerate(cfg.data.simulated("disp", progress=progress)):
-        parts.append(build_samples(path, cfg, rng, frame_offset=100_000 * i))
-        log.info("disparity sequence %s: %d samples", path.name, len(parts[-1].target))
-    held_out = parts[-1]
-    train = parts[:-1] or parts
+    cfg: TrainDisparityConfig,
+    rng: np.random.Generator,
+    progress: bool = False,
+    ctx: DistContext | None = None,
+) -> tuple[DisparitySamples, DisparitySamples | None]:
+    """(training samples, held-out samples of the last seed); in a distributed run the
+    training seeds are shared over the ranks and only rank 0 holds the held-out samples."""
+    ctx = ctx or DistContext()
+    n = len(cfg.data.seeds)
+    mine = ctx.shard(list(range(n - 1)) or [0])
+    indices = sorted(set(mine) | ({n - 1} if ctx.is_main else set()))
+    parts = {}
+    for i, path in zip(
+        indices, cfg.data.simulated("disp", progress=progress, indices=indices), strict=True
+    ):
+        parts[i] = build_samples(path, cfg, rng, frame_offset=100_000 * i)
+        log.info("disparity sequence %s: %d samples", path.name, len(parts[i].target))
+    train = [parts[i] for i in mine]
     merged = DisparitySamples(
         *(
             np.concatenate([getattr(p, f) for p in train])
             for f in ("template", "strip", "target", "frame")
         )
     )
-    return merged, held_out
+    return merged, parts.get(n - 1) if ctx.is_main else None
 
 
 def _batch(
@@ -189,49 +199,75 @@ def _batch(
     )
 
 
+class _L1Loss(torch.nn.Module):
+    """The training loss as a module (one ``DistributedDataParallel`` forward per iteration)."""
+
+    def __init__(self, net: DisparityNet, d_min: float):
+        super().__init__()
+        self.net = net
+        self.d_min = d_min
+
+    def forward(self, template, strip, target, groups):
+        pred = self.d_min + self.net(template, strip, groups)
+        return torch.nn.functional.l1_loss(pred, target)
+
+
 def train_disparity(
-    cfg: TrainDisparityConfig, out_dir: Path, resume: Path | None = None, progress: bool = False
+    cfg: TrainDisparityConfig,
+    out_dir: Path,
+    resume: Path | None = None,
+    progress: bool = False,
+    ctx: DistContext | None = None,
 ) -> dict:
-    """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir``."""
+    """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir`` (rank 0 of a
+    distributed run; every rank trains on its shard and the gradients are averaged)."""
+    ctx = ctx or DistContext()
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    train, held_out = build_datasets(cfg, rng, progress)
+    train, held_out = build_datasets(cfg, rng, progress, ctx)
     frames = train.frames
     net = DisparityNet.from_preset(cfg.preset, cfg.num_bins)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:
         first = resume_from(resume, net, opt, rng, FORMAT, "disparity")
+        if ctx.rank:  # the checkpoint holds rank 0's stream: the others draw afresh
+            rng = np.random.default_rng([cfg.seed, ctx.rank, first])
+    model = ctx.wrap(_L1Loss(net, cfg.d_min))
     started = time.perf_counter()
     header = ["iteration", "loss_px", "wall_s"]
-    with MetricsLog(out_dir / "metrics.csv", header, resume is not None) as metrics:
+    with MetricsLog(out_dir / "metrics.csv", header, resume is not None, ctx.is_main) as metrics:
         for it in range(first, cfg.iterations):
             net.train()
             chosen = rng.choice(frames, size=min(cfg.batch_frames, len(frames)), replace=False)
-            template, strip, target, groups = _batch(train, chosen, rng, cfg.shift_px)
-            pred = cfg.d_min + net(template, strip, groups)
-            loss = torch.nn.functional.l1_loss(pred, target)
+            loss = model(*_batch(train, chosen, rng, cfg.shift_px))
             opt.zero_grad()
-            loss.backward()
+            loss.backward()  # distributed: gradients averaged over the ranks here
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
             if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-                metrics.row([it, f"{loss.item():.4f}", f"{time.perf_counter() - started:.1f}"])
-                log.info("it %d loss %.3f px", it, loss.item())
-            if (it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1:
+                loss_value = ctx.mean(loss.item())
+                metrics.row([it, f"{loss_value:.4f}", f"{time.perf_counter() - started:.1f}"])
+                log.info("it %d loss %.3f px", it, loss_value)
+            if ctx.is_main and ((it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1):
                 save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, FORMAT)
-    validation = validate(net, held_out, cfg)
+    num_samples = sum(ctx.gather(len(train.target)))
+    digests = ctx.gather(weights_digest(net))
     summary = {
         "iterations": cfg.iterations,
         "wall_s": time.perf_counter() - started,
         "parameters": count_parameters(net),
-        "num_train_samples": len(train.target),
-        "validation": validation,
+        "num_train_samples": num_samples,
         "config": json.loads(cfg.model_dump_json()),
     }
+    if ctx.active:
+        summary["ddp"] = ddp_summary(ctx, digests)
+    if not ctx.is_main:
+        return summary
+    summary["validation"] = validate(net, held_out, cfg)
     save_checkpoint(out_dir / "disparity.pt", net, None, cfg, cfg.iterations, summary, None, FORMAT)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -25,6 +25,7 @@ from evvo.errors import TrackingError
 from evvo.frontend.events import sbt_max_patches
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset, count_parameters
 from evvo.sequence.calib import invert_se3
+from evvo.tools.distributed.ddp import DistContext, ddp_summary, weights_digest
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.checkpoints import (
@@ -49,10 +50,19 @@ class TrainDataConfig(BaseModel):
     speeds: list[float] = Field(default_factory=lambda: [1.0, 2.0, 4.0])
     cache_dir: Path | None = None
 
-    def simulated(self, prefix: str, rig: str | None = None, progress: bool = False) -> list[Path]:
-        """Simulate (once, cached) every seed, the speeds taken in turn; the data files."""
+    def simulated(
+        self,
+        prefix: str,
+        rig: str | None = None,
+        progress: bool = False,
+        indices: list[int] | None = None,
+    ) -> list[Path]:
+        """Simulate (once, cached) every seed (or those at ``indices``), the speeds taken in
+        turn; the data files."""
         paths = []
         for i, seed in enumerate(self.seeds):
+            if indices is not None and i not in indices:
+                continue
             speed = self.speeds[i % len(self.speeds)]
             sim = build_config(
                 self.preset,
@@ -104,11 +114,14 @@ def load_train_config(path: Path) -> TrainTrackerConfig:
     return load_yaml_model(path, TrainTrackerConfig)
 
 
-def build_sequences(cfg: TrainTrackerConfig, progress: bool = False) -> list[TrackSequence]:
-    """Simulate (once, cached) and load the training sequences: every seed at every speed."""
+def build_sequences(
+    cfg: TrainTrackerConfig, progress: bool = False, indices: list[int] | None = None
+) -> list[TrackSequence]:
+    """Simulate (once, cached) and load the training sequences: every seed (or those at
+    ``indices``), the speeds in turn."""
     max_steps = max(steps for _, steps in cfg.unroll_schedule)
     sequences = []
-    for path in cfg.data.simulated("train", rig="aligned", progress=progress):
+    for path in cfg.data.simulated("train", rig="aligned", progress=progress, indices=indices):
         seq = TrackSequence(path, cfg.step_us, max_steps)
         if seq.starts:
             sequences.append(seq)
@@ -251,18 +264,50 @@ def pose_supervised_loss(
     return torch.stack(losses).mean(), _endpoint_stats(reproj[:, -1])
 
 
+class _UnrollLoss(torch.nn.Module):
+    """The training loss as a module, so ``DistributedDataParallel`` sees one forward per
+    iteration (the unroll calls the network several times)."""
+
+    def __init__(self, net: TrackerNet, cfg: TrainTrackerConfig):
+        super().__init__()
+        self.net = net
+        self.cfg = cfg
+        self.loss_fn = pose_supervised_loss if cfg.supervision == "pose" else unroll_loss
+
+    def forward(self, seq, start_index, track_ids, steps, rng):
+        return self.loss_fn(self.net, seq, start_index, track_ids, steps, self.cfg, rng)
+
+
+def _datasets(
+    cfg: TrainTrackerConfig, ctx: DistContext, progress: bool
+) -> tuple[list[TrackSequence], TrackSequence | None]:
+    """(this rank's training sequences, the held-out one on rank 0): the last seed is held
+    out, the others shared over the ranks."""
+    if not ctx.active:
+        sequences = build_sequences(cfg, progress)
+        return sequences[:-1] or sequences, sequences[-1]
+    n = len(cfg.data.seeds)
+    train = build_sequences(cfg, progress, ctx.shard(list(range(n - 1)) or [0]))
+    held_out = build_sequences(cfg, progress, [n - 1])[0] if ctx.is_main else None
+    return train, held_out
+
+
 def train_tracker(
-    cfg: TrainTrackerConfig, out_dir: Path, resume: Path | None = None, progress: bool = False
+    cfg: TrainTrackerConfig,
+    out_dir: Path,
+    resume: Path | None = None,
+    progress: bool = False,
+    ctx: DistContext | None = None,
 ) -> dict:
-    """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir``."""
+    """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir`` (rank 0 of a
+    distributed run; every rank trains on its shard and the gradients are averaged)."""
+    ctx = ctx or DistContext()
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
-    rng = np.random.default_rng(cfg.seed)
+    rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    sequences = build_sequences(cfg, progress)
-    held_out = sequences[-1]
-    train_set = sequences[:-1] or sequences
+    train_set, held_out = _datasets(cfg, ctx, progress)
     net = TrackerNet.from_preset(cfg.preset)
     if cfg.init_checkpoint is not None:
         net.load_state_dict(load_tracker(cfg.init_checkpoint).state_dict())
@@ -270,9 +315,13 @@ def train_tracker(
     first = 0
     if resume is not None:
         first = resume_from(resume, net, opt, rng, FORMAT, "tracker")
+        if ctx.rank:  # the checkpoint holds rank 0's stream: the others draw afresh
+            rng = np.random.default_rng([cfg.seed, ctx.rank, first])
+    model = ctx.wrap(_UnrollLoss(net, cfg))
     started = time.perf_counter()
     header = ["iteration", "unroll", "loss", "endpoint_px", "tracked", "wall_s"]
-    with MetricsLog(out_dir / "metrics.csv", header, resume is not None) as metrics:
+    resumed = resume is not None
+    with MetricsLog(out_dir / "metrics.csv", header, resumed, ctx.is_main) as metrics:
         for it in range(first, cfg.iterations):
             net.train()
             steps = cfg.unroll_at(it)
@@ -288,41 +337,43 @@ def train_tracker(
             seq, si = choices[int(rng.integers(len(choices)))]
             n = len(seq.starts[si].gt_uv)
             ids = rng.choice(n, size=min(n, cfg.batch_tracks), replace=False)
-            loss_fn = pose_supervised_loss if cfg.supervision == "pose" else unroll_loss
-            loss, info = loss_fn(net, seq, si, ids, steps, cfg, rng)
+            loss, info = model(seq, si, ids, steps, rng)
             opt.zero_grad()
-            loss.backward()
+            loss.backward()  # distributed: gradients averaged over the ranks here
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
             if it % cfg.log_every == 0 or it == cfg.iterations - 1:
+                loss_value = ctx.mean(loss.item())
+                endpoint, tracked = ctx.mean(info["endpoint_px"]), ctx.mean(info["tracked"])
                 metrics.row(
                     [
                         it,
                         steps,
-                        f"{loss.item():.4f}",
-                        f"{info['endpoint_px']:.3f}",
-                        f"{info['tracked']:.3f}",
+                        f"{loss_value:.4f}",
+                        f"{endpoint:.3f}",
+                        f"{tracked:.3f}",
                         f"{time.perf_counter() - started:.1f}",
                     ]
                 )
                 log.info(
-                    "it %d unroll %d loss %.3f endpoint %.2f px",
-                    it,
-                    steps,
-                    loss.item(),
-                    info["endpoint_px"],
+                    "it %d unroll %d loss %.3f endpoint %.2f px", it, steps, loss_value, endpoint
                 )
-            if (it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1:
+            if ctx.is_main and ((it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1):
                 save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng)
-    validation = validate(net, held_out, cfg)
+    num_tracks = sum(ctx.gather(sum(s.num_tracks for s in train_set)))
+    digests = ctx.gather(weights_digest(net))
     summary = {
         "iterations": cfg.iterations,
         "wall_s": time.perf_counter() - started,
         "parameters": count_parameters(net),
-        "num_train_tracks": sum(s.num_tracks for s in train_set),
-        "validation": validation,
+        "num_train_tracks": num_tracks,
         "config": json.loads(cfg.model_dump_json()),
     }
+    if ctx.active:
+        summary["ddp"] = ddp_summary(ctx, digests)
+    if not ctx.is_main:
+        return summary
+    summary["validation"] = validate(net, held_out, cfg)
     save_checkpoint(out_dir / "tracker.pt", net, None, cfg, cfg.iterations, summary)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

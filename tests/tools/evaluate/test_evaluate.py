@@ -242,7 +242,7 @@ def test_relative_paths_in_run_json_resolve_against_the_run_folder(sim_root, tmp
 
 def test_eval_batch_option_errors(tmp_path):
     cases = [
-        (["--run", str(tmp_path), "--backend", "ray"], "--backend ray is not available"),
+        (["--run", str(tmp_path), "--address", "auto"], "only used with --backend ray"),
         (["--run", str(tmp_path), "--backend", "spark"], "choose local or ray"),
         ([], "at least one --run DIR or --sequence"),
         (["--sequence", "m3ed/x", "--tracks", "fast"], "config key 'tracker.mode'"),

@@ -1,0 +1,73 @@
+"""Data-parallel training: 2 CPU processes (gloo) on tiny configs."""
+
+import json
+
+import numpy as np
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.tools.distributed.ddp import DistContext
+
+runner = CliRunner()
+
+
+def test_shards_cover_every_sequence_once_per_round():
+    shards = [DistContext(rank=r, world_size=2).shard([0, 1, 2]) for r in (0, 1)]
+    assert shards == [[0, 2], [1, 0]]  # padded to equal length, as DistributedSampler does
+    assert DistContext().shard([0, 1, 2]) == [0, 1, 2]
+
+
+def test_disparity_ddp_lowers_the_loss_and_keeps_ranks_in_sync(tmp_path):
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(
+        "data:\n  preset: tiny\n  duration_s: 0.5\n  seeds: [3, 4, 6]\n  speeds: [2.0]\n"
+        f"  cache_dir: {tmp_path / 'cache'}\n"
+        "iterations: 40\nbatch_frames: 2\nlog_every: 1\ncheckpoint_every: 20\n"
+    )
+    out = tmp_path / "run"
+    args = ["train", "disparity", "--config", str(cfg), "--out", str(out), "--ddp", "2", "--json"]
+    result = runner.invoke(app, args)
+    assert result.exit_code == 0, result.output
+    summary = json.loads(result.stdout)
+    ddp = summary["ddp"]
+    assert ddp["world_size"] == 2 and ddp["backend"] == "gloo"
+    assert len(ddp["weights_sha1"]) == 2 and ddp["ranks_in_sync"]
+    losses = [float(line.split(",")[1]) for line in (out / "metrics.csv").read_text().split()[1:]]
+    assert len(losses) == 40  # rank 0 alone writes the log
+    assert np.mean(losses[-5:]) < 0.5 * np.mean(losses[:5])
+    assert summary["validation"]["num_points"] > 0
+    assert (out / "disparity.pt").is_file() and (out / "last.pt").is_file()
+
+
+def test_tracker_ddp_steps_in_sync_and_resumes(tmp_path):
+    cfg = {
+        "data": {"seeds": [2, 0], "speeds": [2.0], "duration_s": 0.6, "cache_dir": str(tmp_path)},
+        "iterations": 2,
+        "unroll_schedule": [[0, 2]],
+        "checkpoint_every": 1,
+        "log_every": 1,
+        "batch_tracks": 8,
+    }
+    path = tmp_path / "train.yaml"
+    path.write_text(json.dumps(cfg))
+    out = tmp_path / "run"
+    base = ["train", "tracker", "--config", str(path), "--out", str(out), "--ddp", "2", "--json"]
+    first = runner.invoke(app, base)
+    assert first.exit_code == 0, first.output
+    summary = json.loads(first.stdout)
+    assert summary["ddp"]["ranks_in_sync"], summary["ddp"]
+    # the same resume logic: continue from rank 0's checkpoint for one more iteration
+    path.write_text(json.dumps({**cfg, "iterations": 3}))
+    again = runner.invoke(app, [*base, "--resume", str(out / "last.pt")])
+    assert again.exit_code == 0, again.output
+    resumed = json.loads(again.stdout)
+    assert resumed["iterations"] == 3 and resumed["ddp"]["ranks_in_sync"]
+    rows = (out / "metrics.csv").read_text().strip().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2"]
+
+
+def test_bad_ddp_values(tmp_path):
+    path = tmp_path / "train.yaml"
+    path.write_text("iterations: 1\n")
+    result = runner.invoke(app, ["train", "tracker", "-c", str(path), "--ddp", "0"])
+    assert result.exit_code == 2 and "--ddp 0" in result.stderr

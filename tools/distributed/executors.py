@@ -1,0 +1,128 @@
+"""Run independent jobs (one per sequence) on a local process pool or as Ray tasks.
+
+A job is a picklable function and its arguments; its result is gathered under its key. A job
+that raises, or whose worker dies, gives a :class:`JobFailure` in its place and the others go
+on. Ray is optional (``pip install evvo[ray]``): a local Ray instance by default, an existing
+cluster with ``address`` (``ray://host:10001`` or ``auto``); ``cpus``/``gpus`` are the
+resources each task asks for. Paths in a job's arguments are opened by the worker, so on a
+cluster they must be on storage every node sees.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Any
+
+from evvo.errors import ConfigError
+
+log = logging.getLogger(__name__)
+
+BACKENDS = ("local", "ray")
+
+
+@dataclass(frozen=True)
+class Job:
+    fn: Callable[..., Any]
+    args: tuple
+
+
+@dataclass(frozen=True)
+class JobFailure:
+    """A job that raised or whose worker died: ``error`` is one line."""
+
+    error: str
+
+
+@dataclass(frozen=True)
+class ExecutorConfig:
+    """Where jobs run: ``backend`` local | ray, ``workers`` (local processes, or the CPUs of a
+    local Ray instance), Ray ``address``, resources per task."""
+
+    backend: str = "local"
+    workers: int = 2
+    address: str | None = None
+    cpus_per_task: float = 1.0
+    gpus_per_task: float = 0.0
+
+    def __post_init__(self):
+        if self.backend not in BACKENDS:
+            raise ConfigError(f"--backend '{self.backend}': choose local or ray")
+        if self.address is not None and self.backend != "ray":
+            raise ConfigError("--address is only used with --backend ray")
+        if self.workers < 1:
+            raise ConfigError(f"--workers {self.workers}: must be at least 1")
+
+
+def run_jobs(jobs: dict[str, Job], config: ExecutorConfig) -> dict[str, Any]:
+    """Run every job; returns ``{key: result or JobFailure}`` in the order of ``jobs``."""
+    if not jobs:
+        return {}
+    if config.backend == "ray":
+        return _run_ray(jobs, config)
+    return _run_local(jobs, config.workers)
+
+
+def _one_line(err: BaseException) -> str:
+    text = str(err).strip().splitlines()
+    return f"{type(err).__name__}: {text[-1] if text else ''}".rstrip(": ")
+
+
+def _run_local(jobs: dict[str, Job], workers: int) -> dict[str, Any]:
+    results: dict[str, Any] = {}
+    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs)))) as pool:
+        futures = {key: pool.submit(job.fn, *job.args) for key, job in jobs.items()}
+        for key, future in futures.items():
+            try:
+                results[key] = future.result()
+            except Exception as err:  # the job raised, or its process died
+                results[key] = JobFailure(f"worker failed: {_one_line(err)}")
+    return results
+
+
+def import_ray():
+    """The ``ray`` module, or a one-line error telling how to install it."""
+    try:
+        import ray
+    except ImportError:
+        raise ConfigError(
+            "--backend ray needs Ray: pip install 'evvo[ray]' (or pip install ray)"
+        ) from None
+    return ray
+
+
+def init_ray(config: ExecutorConfig):
+    """Connect to ``config.address`` or start a local instance with ``config.workers`` CPUs."""
+    ray = import_ray()
+    if ray.is_initialized():
+        return ray
+    kwargs: dict[str, Any] = {"include_dashboard": False, "log_to_driver": False}
+    if config.address is None:
+        kwargs.update(num_cpus=config.workers, num_gpus=0 if config.gpus_per_task == 0 else None)
+    try:
+        ray.init(address=config.address, **kwargs)
+    except (ConnectionError, RuntimeError, ValueError) as err:
+        where = config.address or "a local instance"
+        raise ConfigError(f"cannot start Ray on {where}: {_one_line(err)}") from None
+    return ray
+
+
+def _run_ray(jobs: dict[str, Job], config: ExecutorConfig) -> dict[str, Any]:
+    ray = init_ray(config)
+    options = {"num_cpus": config.cpus_per_task, "num_gpus": config.gpus_per_task}
+    remote = {}
+    refs = {}
+    for key, job in jobs.items():
+        if job.fn not in remote:
+            remote[job.fn] = ray.remote(max_retries=0, **options)(job.fn)
+        refs[key] = remote[job.fn].remote(*job.args)
+    results: dict[str, Any] = {}
+    for key, ref in refs.items():
+        try:
+            results[key] = ray.get(ref)
+        except Exception as err:  # RayTaskError (the job raised), WorkerCrashedError, ...
+            cause = getattr(err, "cause", None)
+            results[key] = JobFailure(f"ray task failed: {_one_line(cause or err)}")
+    return results

@@ -1,0 +1,98 @@
+"""``evvo simulate-batch``: many sequences with distinct seeds, simulated in parallel (local
+processes or Ray tasks). A sequence whose ``<name>_simulation.json`` records the same config is
+finished and not simulated again; one that fails is reported and the others go on."""
+
+from __future__ import annotations
+
+import json
+import time
+from pathlib import Path
+
+from evvo.errors import ConfigError
+from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
+from evvo.tools.simulate.config import SimulationConfig
+
+
+def batch_configs(count: int, first_seed: int, prefix: str, build: dict) -> list[SimulationConfig]:
+    """``count`` configs named ``<prefix>_s<seed>``, seeds ``first_seed`` onwards; ``build``
+    holds the other arguments of :func:`~evvo.tools.simulate.config.build_config`."""
+    from evvo.tools.simulate.config import build_config
+
+    if count < 1:
+        raise ConfigError(f"--count {count}: must be at least 1")
+    return [
+        build_config(name=f"{prefix}_s{seed}", seed=seed, **build)
+        for seed in range(first_seed, first_seed + count)
+    ]
+
+
+def simulate_one(config_json: str, out_root: str) -> dict:
+    """One sequence (runs on a worker; paths resolved there)."""
+    from evvo.tools.simulate.run import simulate
+
+    cfg = SimulationConfig.model_validate_json(config_json)
+    result = simulate(cfg, Path(out_root))
+    return {"name": cfg.name, "seed": cfg.seed, "status": "ok", **result.to_dict(cfg.duration_s)}
+
+
+def _finished(cfg: SimulationConfig, out_root: Path) -> dict | None:
+    path = out_root / cfg.name / f"{cfg.name}_simulation.json"
+    try:
+        saved = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    if saved.get("config") != json.loads(cfg.model_dump_json()):
+        return None
+    entry = {k: v for k, v in saved.items() if k != "config"}
+    return {"name": cfg.name, "seed": cfg.seed, "status": "ok", "reused": True, **entry}
+
+
+def simulate_batch(
+    configs: list[SimulationConfig], out_root: Path, executor: ExecutorConfig
+) -> dict:
+    """Simulate ``configs`` into ``out_root``; writes and returns ``simulate_batch.json``."""
+    out_root = Path(out_root)
+    try:
+        out_root.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise ConfigError(f"{out_root}: cannot create the output folder ({err.strerror})") from None
+    start = time.perf_counter()
+    results: dict[str, dict] = {}
+    jobs = {}
+    for cfg in configs:
+        saved = _finished(cfg, out_root)
+        if saved is not None:
+            results[cfg.name] = saved
+        else:
+            jobs[cfg.name] = Job(simulate_one, (cfg.model_dump_json(), str(out_root)))
+    for name, result in run_jobs(jobs, executor).items():
+        if isinstance(result, JobFailure):
+            seed = next(c.seed for c in configs if c.name == name)
+            result = {"name": name, "seed": seed, "status": "failed", "error": result.error}
+        results[name] = result
+    ordered = [results[c.name] for c in configs]
+    summary = {
+        "out": str(out_root),
+        "backend": executor.backend,
+        "results": ordered,
+        "num_ok": sum(r["status"] == "ok" for r in ordered),
+        "num_failed": sum(r["status"] != "ok" for r in ordered),
+        "num_reused": sum(bool(r.get("reused")) for r in ordered),
+        "wall_s": round(time.perf_counter() - start, 3),
+    }
+    (out_root / "simulate_batch.json").write_text(json.dumps(summary, indent=2))
+    return summary
+
+
+def format_batch(summary: dict) -> str:
+    lines = ["| sequence | seed | status | events | wall s | note |", "|---|---|---|---|---|---|"]
+    for r in summary["results"]:
+        note = "reused" if r.get("reused") else r.get("error", "")
+        events = f"{r['num_events']:,}" if "num_events" in r else ""
+        wall = f"{r['wall_s']:.1f}" if "wall_s" in r else ""
+        lines.append(f"| {r['name']} | {r['seed']} | {r['status']} | {events} | {wall} | {note} |")
+    lines.append(
+        f"\n{summary['num_ok']} ok ({summary['num_reused']} reused), {summary['num_failed']} "
+        f"failed in {summary['wall_s']:.1f} s ({summary['backend']}); data root {summary['out']}"
+    )
+    return "\n".join(lines)
