@@ -46,6 +46,9 @@ class ExecutorConfig:
     address: str | None = None
     cpus_per_task: float = 1.0
     gpus_per_task: float = 0.0
+    # local workers start from a fresh server process: forking a process whose OpenMP (torch)
+    # or gRPC (Ray) threads are running can deadlock the child; "fork" only for closures
+    start_method: str = "forkserver"
 
     def __post_init__(self):
         if self.backend not in BACKENDS:
@@ -62,7 +65,7 @@ def run_jobs(jobs: dict[str, Job], config: ExecutorConfig) -> dict[str, Any]:
         return {}
     if config.backend == "ray":
         return _run_ray(jobs, config)
-    return _run_local(jobs, config.workers)
+    return _run_local(jobs, config.workers, config.start_method)
 
 
 def _one_line(err: BaseException) -> str:
@@ -70,9 +73,36 @@ def _one_line(err: BaseException) -> str:
     return f"{type(err).__name__}: {text[-1] if text else ''}".rstrip(": ")
 
 
-def _run_local(jobs: dict[str, Job], workers: int) -> dict[str, Any]:
+def _limit_threads(threads: int) -> None:
+    """Worker initialiser: share the machine's cores among the workers (torch and OpenMP would
+    each start one thread per core, and N workers x N threads on N cores thrash: 6x slower
+    in ``evvo bench --batch``). Ray does the same for its tasks (``OMP_NUM_THREADS``)."""
+    import os
+
+    os.environ["OMP_NUM_THREADS"] = str(threads)
+    try:
+        import torch
+
+        torch.set_num_threads(threads)
+    except ImportError:
+        pass
+    import cv2
+
+    cv2.setNumThreads(threads)
+
+
+def _run_local(jobs: dict[str, Job], workers: int, start_method: str) -> dict[str, Any]:
+    import multiprocessing
+    import os
+
     results: dict[str, Any] = {}
-    with ProcessPoolExecutor(max_workers=max(1, min(workers, len(jobs)))) as pool:
+    workers = max(1, min(workers, len(jobs)))
+    threads = max(1, (os.cpu_count() or 1) // workers)
+    # a forked child inherits the parent's thread pools: touching them may hang, so only fresh
+    # workers get their share of the cores
+    init = (None, ()) if start_method == "fork" else (_limit_threads, (threads,))
+    context = multiprocessing.get_context(start_method)
+    with ProcessPoolExecutor(workers, context, initializer=init[0], initargs=init[1]) as pool:
         futures = {key: pool.submit(job.fn, *job.args) for key, job in jobs.items()}
         for key, future in futures.items():
             try:

@@ -19,6 +19,19 @@ def _square(x):
     return x * x
 
 
+def _torch_threads(_):
+    import torch
+
+    return torch.get_num_threads()
+
+
+def test_local_workers_share_the_cores():
+    import os
+
+    out = run_jobs({k: Job(_torch_threads, (k,)) for k in "ab"}, ExecutorConfig(workers=2))
+    assert set(out.values()) == {max(1, (os.cpu_count() or 1) // 2)}
+
+
 @pytest.fixture(scope="module")
 def tiny_root(tmp_path_factory):
     from evvo.tools.simulate.config import build_config

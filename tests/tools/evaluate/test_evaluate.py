@@ -220,7 +220,11 @@ def test_a_dying_worker_fails_only_its_run(sim_root, tmp_path, monkeypatch):
     monkeypatch.setattr(ev, "evaluate_run", crash_on_b)
     est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "e.tum")
     runs = [_run_folder(tmp_path, "a", "m3ed/s1", est), _run_folder(tmp_path, "b", "m3ed/s1", est)]
-    summary = ev.evaluate_batch(runs, tmp_path / "out", sim_root, workers=2)
+    from evvo.tools.distributed.executors import ExecutorConfig
+
+    # "fork": the monkeypatched closure reaches the workers only by forking
+    executor = ExecutorConfig(workers=2, start_method="fork")
+    summary = ev.evaluate_batch(runs, tmp_path / "out", sim_root, executor=executor)
     statuses = {Path(r["run"]).name: r["status"] for r in summary["results"]}
     assert statuses["b"] == "failed"
     assert (tmp_path / "out" / "summary.json").exists()
