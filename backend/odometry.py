@@ -70,18 +70,25 @@ class OdometryCounts:
 
 @dataclass
 class _History:
+    """Recent poses; the velocity is taken over ``baseline_us`` (about 100 ms), not over the
+    last 10 ms step: 1 cm of pose noise is 1 m/s of velocity noise over 10 ms, and a run of PnP
+    failures extrapolated with it ran away by metres (tests/test_pipeline.py, hybrid)."""
+
+    baseline_us: int = 100_000
     poses: list[tuple[int, np.ndarray]] = field(default_factory=list)
 
     def add(self, t_us: int, T: np.ndarray) -> None:
         self.poses.append((t_us, T))
-        del self.poses[:-2]
+        # keep the newest pose at least baseline_us older than t_us, and every newer one
+        while len(self.poses) > 2 and self.poses[1][0] <= t_us - self.baseline_us:
+            del self.poses[0]
 
     def predict(self, t_us: int) -> np.ndarray:
         if not self.poses:
             return np.eye(4)
         if len(self.poses) == 1:
             return self.poses[-1][1].copy()
-        (ta, Ta), (tb, Tb) = self.poses
+        (ta, Ta), (tb, Tb) = self.poses[0], self.poses[-1]
         return extrapolate(Ta, ta, Tb, tb, t_us)
 
 

@@ -19,17 +19,19 @@ DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
 
 def load_tracker_weights(config: TrackerConfig):
     """The tracker network of ``config.checkpoint``, else the committed weights of its preset."""
+    from evvo.frontend.nets.blocks import for_inference
     from evvo.tools.train.tracker import load_tracker
 
-    return load_tracker(_weights_path(config, DEFAULT_TRACKER, "tracker"))
+    return for_inference(load_tracker(_weights_path(config, DEFAULT_TRACKER, "tracker")))
 
 
 def load_disparity_weights(config: DisparityConfig):
     """The disparity network of ``config.checkpoint``, else the committed weights of its
     preset."""
+    from evvo.frontend.nets.blocks import for_inference
     from evvo.tools.train.disparity import load_disparity
 
-    return load_disparity(_weights_path(config, DEFAULT_DISPARITY, "disparity"))
+    return for_inference(load_disparity(_weights_path(config, DEFAULT_DISPARITY, "disparity")))
 
 
 def _weights_path(config, defaults: dict, what: str) -> Path:

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from evvo.config import EvvoConfig
+from evvo.frontend.nets.blocks import for_inference
 from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet
 from evvo.tools.bench.tracking import median_ms
 from evvo.tools.evaluate.disparity import evaluate_disparity
@@ -65,7 +66,7 @@ def latency(
     torch.set_num_threads(2)
     out = []
     for preset in presets:
-        net = DisparityNet.from_preset(preset).eval().to(device)
+        net = for_inference(DisparityNet.from_preset(preset)).to(device)
         for n in tracks:
             template = torch.rand(n, 3, PATCH, PATCH, device=device)
             strip = torch.rand(n, 10, STRIP, PATCH, device=device)

@@ -18,6 +18,7 @@ import numpy as np
 import torch
 
 from evvo.config import TrackerConfig
+from evvo.frontend.nets.blocks import for_inference
 from evvo.frontend.nets.tracker_net import TrackerNet
 from evvo.sequence.tracks_gt import TracksGroundTruth
 from evvo.tools.evaluate.tracking import evaluate_tracks
@@ -96,11 +97,11 @@ def step_latency(
     features=(16, 64, 256), presets=("cpu", "paper"), repeats=5, device: str = "cpu"
 ) -> list[dict]:
     """Median time of one batched tracker step (template encoded once), 2 CPU threads or on
-    ``device`` (e.g. ``cuda``, synchronised)."""
+    ``device`` (e.g. ``cuda``, synchronised); the network as the pipeline runs it."""
     torch.set_num_threads(2)
     out = []
     for preset in presets:
-        net = TrackerNet.from_preset(preset).eval().to(device)
+        net = for_inference(TrackerNet.from_preset(preset)).to(device)
         for n in features:
             template = net.encode_template(torch.rand(n, 1, 31, 31, device=device))
             events = torch.rand(n, 10, 31, 31, device=device)
