@@ -12,6 +12,7 @@ The trainers use :class:`DistContext` to shard the simulated training sequences 
 
 from __future__ import annotations
 
+import datetime
 import hashlib
 import logging
 import os
@@ -110,13 +111,23 @@ def context_from_env() -> DistContext:
         return DistContext()
     rank = int(os.environ["RANK"])
     if not dist.is_initialized():
-        dist.init_process_group("gloo", init_method="env://", rank=rank, world_size=world)
+        dist.init_process_group(
+            "gloo", init_method="env://", rank=rank, world_size=world, timeout=COLLECTIVE_TIMEOUT
+        )
     return DistContext(rank=rank, world_size=world, backend=dist.get_backend())
 
 
-def finish(ctx: DistContext) -> None:
+# ranks simulate their shards (rank 0 the held-out seed too) before the first collective
+COLLECTIVE_TIMEOUT = datetime.timedelta(hours=2)
+
+
+def finish(ctx: DistContext, ok: bool = True) -> None:
+    """Leave the group: after a barrier when this rank succeeded; at once when it failed, so
+    that it exits and the launcher (``mp.spawn``, torchrun) stops the other ranks instead of
+    leaving them waiting in a collective."""
     if ctx.active and dist.is_initialized():
-        dist.barrier()
+        if ok:
+            dist.barrier()
         dist.destroy_process_group()
 
 

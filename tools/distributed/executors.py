@@ -1,11 +1,12 @@
 """Run independent jobs (one per sequence) on a local process pool or as Ray tasks.
 
 A job is a picklable function and its arguments; its result is gathered under its key. A job
-that raises, or whose worker dies, gives a :class:`JobFailure` in its place and the others go
-on. Ray is optional (``pip install evvo[ray]``): a local Ray instance by default, an existing
-cluster with ``address`` (``ray://host:10001`` or ``auto``); ``cpus``/``gpus`` are the
-resources each task asks for. Paths in a job's arguments are opened by the worker, so on a
-cluster they must be on storage every node sees.
+that raises, or whose worker process dies, gives a :class:`JobFailure` in its place and the
+others go on (locally, the jobs a dead worker cut off are run again one by one). Ray is
+optional (``pip install evvo[ray]``): a local Ray instance by default, an existing cluster
+with ``address`` (``ray://host:10001`` or ``auto``); ``cpus``/``gpus`` are the resources each
+task asks for. Paths in a job's arguments are opened by the worker, so on a cluster they must
+be absolute and on storage every node sees (the callers resolve them on the driver).
 """
 
 from __future__ import annotations
@@ -92,10 +93,28 @@ def _limit_threads(threads: int) -> None:
 
 
 def _run_local(jobs: dict[str, Job], workers: int, start_method: str) -> dict[str, Any]:
+    """A pool of ``workers``; a job whose process dies breaks the pool for every job still
+    running, so those are run again one per fresh pool: only the one that kills its worker
+    fails."""
+    results, unfinished = _pool_round(jobs, workers, start_method)
+    for key in unfinished:
+        alone, died = _pool_round({key: jobs[key]}, 1, start_method)
+        results.update(alone)
+        if died:
+            results[key] = JobFailure("worker failed: its process died (killed or crashed)")
+    return {key: results[key] for key in jobs}
+
+
+def _pool_round(
+    jobs: dict[str, Job], workers: int, start_method: str
+) -> tuple[dict[str, Any], list[str]]:
+    """Results of the jobs that finished or raised, and the keys cut off by a dead worker."""
     import multiprocessing
     import os
+    from concurrent.futures.process import BrokenProcessPool
 
     results: dict[str, Any] = {}
+    unfinished: list[str] = []
     workers = max(1, min(workers, len(jobs)))
     threads = max(1, (os.cpu_count() or 1) // workers)
     # a forked child inherits the parent's thread pools: touching them may hang, so only fresh
@@ -107,9 +126,11 @@ def _run_local(jobs: dict[str, Job], workers: int, start_method: str) -> dict[st
         for key, future in futures.items():
             try:
                 results[key] = future.result()
-            except Exception as err:  # the job raised, or its process died
+            except BrokenProcessPool:
+                unfinished.append(key)
+            except Exception as err:  # the job raised
                 results[key] = JobFailure(f"worker failed: {_one_line(err)}")
-    return results
+    return results, unfinished
 
 
 def import_ray():

@@ -236,10 +236,14 @@ def evaluate_batch(
 
     A run that fails, or whose worker process dies, is reported as failed and the others go on.
     With ``resume``, results saved by an earlier batch for the same run files, options (and, for
-    sequences, config) are reused. Sequence names and ``data_root`` are resolved by the worker.
+    sequences, config) are reused. Paths (folders, sequence files, data root, checkpoints) are
+    made absolute here, on the driver; ``m3ed/<name>`` and the default data root are resolved
+    by the worker.
     """
     executor = executor or ExecutorConfig(workers=workers)
-    out_dir = Path(out_dir)
+    out_dir = Path(out_dir).resolve()
+    data_root = Path(data_root).resolve() if data_root is not None else None
+    config = _absolute_checkpoints(config or {})
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
@@ -250,22 +254,25 @@ def evaluate_batch(
     # key -> (job, job arguments, run folder, output folder)
     targets: dict[str, tuple] = {}
     for r in run_dirs:
-        run_out = out_dir / _output_name(r)
-        targets[str(Path(r).resolve())] = (
+        run_dir = Path(r).resolve()
+        run_out = out_dir / _output_name(run_dir)
+        targets[str(run_dir)] = (
             evaluate_run,
-            (Path(r), run_out, data_root, options),
-            Path(r),
+            (run_dir, run_out, data_root, options),
+            run_dir,
             run_out,
         )
     for sequence in sequences or []:
-        result_config = {k: v for k, v in (config or {}).items() if k != "batch"}
+        if not sequence.startswith("m3ed/") and Path(sequence).exists():
+            sequence = str(Path(sequence).resolve())
+        result_config = {k: v for k, v in config.items() if k != "batch"}
         digest = hashlib.sha1(
             json.dumps([sequence, result_config], sort_keys=True, default=str).encode()
         ).hexdigest()[:8]
         run_out = out_dir / f"{Path(sequence).name.removesuffix('_data.h5')}-{digest}"
         targets[f"sequence:{sequence}"] = (
             run_and_evaluate,
-            (sequence, run_out, data_root, config or {}, options),
+            (sequence, run_out, data_root, config, options),
             run_out / "run",
             run_out,
         )
@@ -298,6 +305,16 @@ def evaluate_batch(
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     (out_dir / "summary.md").write_text(format_summary(summary))
     return summary
+
+
+def _absolute_checkpoints(config: dict) -> dict:
+    """``config`` with its network checkpoint paths absolute (workers may run elsewhere)."""
+    out = dict(config)
+    for section in ("tracker", "disparity"):
+        path = (out.get(section) or {}).get("checkpoint")
+        if path is not None:
+            out[section] = {**out[section], "checkpoint": str(Path(path).resolve())}
+    return out
 
 
 def format_summary(summary: dict) -> str:

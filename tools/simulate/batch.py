@@ -11,6 +11,7 @@ from pathlib import Path
 from evvo.errors import ConfigError
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
 from evvo.tools.simulate.config import SimulationConfig
+from evvo.tools.simulate.run import SIMULATOR_VERSION
 
 
 def batch_configs(count: int, first_seed: int, prefix: str, build: dict) -> list[SimulationConfig]:
@@ -43,7 +44,9 @@ def _finished(cfg: SimulationConfig, out_root: Path) -> dict | None:
         return None
     if saved.get("config") != json.loads(cfg.model_dump_json()):
         return None
-    entry = {k: v for k, v in saved.items() if k != "config"}
+    if saved.get("simulator_version") != SIMULATOR_VERSION:
+        return None  # written by another simulator version: simulate again
+    entry = {k: v for k, v in saved.items() if k not in ("config", "simulator_version")}
     return {"name": cfg.name, "seed": cfg.seed, "status": "ok", "reused": True, **entry}
 
 
@@ -51,7 +54,7 @@ def simulate_batch(
     configs: list[SimulationConfig], out_root: Path, executor: ExecutorConfig
 ) -> dict:
     """Simulate ``configs`` into ``out_root``; writes and returns ``simulate_batch.json``."""
-    out_root = Path(out_root)
+    out_root = Path(out_root).resolve()  # workers may run elsewhere: an absolute path
     try:
         out_root.mkdir(parents=True, exist_ok=True)
     except OSError as err:

@@ -297,7 +297,11 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
     )
     (folder / f"{cfg.name}_simulation.json").write_text(
         json.dumps(
-            {"config": json.loads(cfg.model_dump_json()), **result.to_dict(cfg.duration_s)},
+            {
+                "config": json.loads(cfg.model_dump_json()),
+                "simulator_version": SIMULATOR_VERSION,
+                **result.to_dict(cfg.duration_s),
+            },
             indent=2,
         )
     )

@@ -256,18 +256,19 @@ def train_disparity(
                 save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, FORMAT)
     num_samples = sum(ctx.gather(len(train.target)))
     digests = ctx.gather(weights_digest(net))
+    validation = validate(net, held_out, cfg) if ctx.is_main else None
     summary = {
         "iterations": cfg.iterations,
         "wall_s": time.perf_counter() - started,
         "parameters": count_parameters(net),
         "num_train_samples": num_samples,
+        "validation": validation,
         "config": json.loads(cfg.model_dump_json()),
     }
     if ctx.active:
         summary["ddp"] = ddp_summary(ctx, digests)
     if not ctx.is_main:
         return summary
-    summary["validation"] = validate(net, held_out, cfg)
     save_checkpoint(out_dir / "disparity.pt", net, None, cfg, cfg.iterations, summary, None, FORMAT)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

@@ -12,6 +12,7 @@ from pydantic import BaseModel
 
 from evvo.errors import ConfigError
 from evvo.tools.distributed.ddp import context_from_env, finish, launch
+from evvo.tools.train.checkpoints import read_checkpoint
 
 
 def trainer(module: str):
@@ -20,12 +21,18 @@ def trainer(module: str):
     return mod.load_train_config, getattr(mod, f"train_{module}")
 
 
+def trainer_format(module: str) -> str:
+    return importlib.import_module(f"evvo.tools.train.{module}").FORMAT
+
+
 def _rank_main(module: str, cfg: BaseModel, out: Path, resume: Path | None) -> None:
     ctx = context_from_env()
     try:
         trainer(module)[1](cfg, out, resume, False, ctx)
-    finally:
-        finish(ctx)
+    except BaseException:
+        finish(ctx, ok=False)
+        raise
+    finish(ctx)
 
 
 def run_training(
@@ -45,6 +52,8 @@ def run_training(
     if ddp is not None and ddp > 1:
         if in_torchrun:
             raise ConfigError("--ddp N starts its own processes: do not combine it with torchrun")
+        if resume is not None:  # a bad file: the single-process error and exit code, now
+            read_checkpoint(resume, trainer_format(module), module)
         per_rank = cfg.model_copy(update={"threads": max(1, cfg.threads // ddp)})
         launch(_rank_main, ddp, module, per_rank, Path(out), resume)
         return json.loads((Path(out) / "summary.json").read_text())
@@ -53,7 +62,9 @@ def run_training(
         ctx = context_from_env()
         try:
             summary = train(cfg, Path(out), resume, False, ctx)
-        finally:
-            finish(ctx)
+        except BaseException:
+            finish(ctx, ok=False)
+            raise
+        finish(ctx)
         return summary if ctx.is_main else None
     return train(cfg, Path(out), resume, progress)

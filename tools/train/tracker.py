@@ -362,18 +362,19 @@ def train_tracker(
                 save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng)
     num_tracks = sum(ctx.gather(sum(s.num_tracks for s in train_set)))
     digests = ctx.gather(weights_digest(net))
+    validation = validate(net, held_out, cfg) if ctx.is_main else None
     summary = {
         "iterations": cfg.iterations,
         "wall_s": time.perf_counter() - started,
         "parameters": count_parameters(net),
         "num_train_tracks": num_tracks,
+        "validation": validation,
         "config": json.loads(cfg.model_dump_json()),
     }
     if ctx.active:
         summary["ddp"] = ddp_summary(ctx, digests)
     if not ctx.is_main:
         return summary
-    summary["validation"] = validate(net, held_out, cfg)
     save_checkpoint(out_dir / "tracker.pt", net, None, cfg, cfg.iterations, summary)
     (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
     return summary

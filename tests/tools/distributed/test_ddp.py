@@ -66,8 +66,41 @@ def test_tracker_ddp_steps_in_sync_and_resumes(tmp_path):
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2"]
 
 
+def _rank1_fails():
+    from evvo.tools.distributed.ddp import context_from_env, finish
+
+    ctx = context_from_env()
+    try:
+        if ctx.rank == 1:
+            raise ValueError("rank 1 has no data")
+        ctx.mean(1.0)  # rank 0 waits here for rank 1, which never comes
+    except BaseException:
+        finish(ctx, ok=False)
+        raise
+    finish(ctx)
+
+
+def test_a_failing_rank_stops_the_group_with_its_error():
+    import time
+
+    import pytest
+
+    from evvo.errors import DistributedError
+    from evvo.tools.distributed.ddp import launch
+
+    start = time.perf_counter()
+    with pytest.raises(DistributedError, match="rank 1 has no data"):
+        launch(_rank1_fails, 2)
+    assert time.perf_counter() - start < 120  # no hang until the collective timeout
+
+
 def test_bad_ddp_values(tmp_path):
     path = tmp_path / "train.yaml"
     path.write_text("iterations: 1\n")
     result = runner.invoke(app, ["train", "tracker", "-c", str(path), "--ddp", "0"])
     assert result.exit_code == 2 and "--ddp 0" in result.stderr
+    bad = tmp_path / "bad.pt"
+    bad.write_text("not a checkpoint")
+    args = ["train", "tracker", "-c", str(path), "--ddp", "2", "--resume", str(bad)]
+    result = runner.invoke(app, [*args, "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2 and "not a readable checkpoint" in result.stderr

@@ -19,6 +19,21 @@ def _square(x):
     return x * x
 
 
+def _square_or_die(x):
+    if x == 0:
+        import os
+
+        os._exit(3)  # the worker process dies: the pool breaks for every running job
+    return x * x
+
+
+def test_a_dying_local_worker_fails_only_its_job():
+    jobs = {k: Job(_square_or_die, (x,)) for k, x in (("a", 2), ("b", 0), ("c", 3), ("d", 4))}
+    out = run_jobs(jobs, ExecutorConfig(workers=2))
+    assert [out[k] for k in "acd"] == [4, 9, 16]
+    assert isinstance(out["b"], JobFailure) and "process died" in out["b"].error
+
+
 def _torch_threads(_):
     import torch
 
