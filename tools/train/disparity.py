@@ -16,6 +16,7 @@ import logging
 import time
 from dataclasses import dataclass
 from pathlib import Path
+from typing import Literal
 
 import numpy as np
 import torch
@@ -27,7 +28,12 @@ from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet, Dispari
 from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
-from evvo.tools.distributed.ddp import DistContext, ddp_summary, weights_digest
+from evvo.tools.distributed.ddp import (
+    DistContext,
+    ddp_summary,
+    training_device,
+    weights_digest,
+)
 from evvo.tools.evaluate.disparity import disparity_metrics, gt_disparity_samples
 from evvo.tools.train.checkpoints import (
     MetricsLog,
@@ -65,6 +71,7 @@ class TrainDisparityConfig(BaseModel):
     lr: float = Field(1e-3, gt=0)
     seed: int = 0
     threads: int = Field(2, gt=0)
+    device: Literal["cpu", "cuda"] = Field("cpu", description="where the network trains")
     checkpoint_every: int = Field(250, gt=0)
     log_every: int = Field(25, gt=0)
 
@@ -208,7 +215,9 @@ class _L1Loss(torch.nn.Module):
         self.d_min = d_min
 
     def forward(self, template, strip, target, groups):
-        pred = self.d_min + self.net(template, strip, groups)
+        device = next(self.net.parameters()).device
+        template, strip, target = template.to(device), strip.to(device), target.to(device)
+        pred = self.d_min + self.net(template, strip, groups.to(device))
         return torch.nn.functional.l1_loss(pred, target)
 
 
@@ -222,6 +231,7 @@ def train_disparity(
     """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir`` (rank 0 of a
     distributed run; every rank trains on its shard and the gradients are averaged)."""
     ctx = ctx or DistContext()
+    device = training_device(cfg.device, ctx)  # before any work: a clear error
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)
@@ -229,7 +239,7 @@ def train_disparity(
     out_dir.mkdir(parents=True, exist_ok=True)
     train, held_out = build_datasets(cfg, rng, progress, ctx)
     frames = train.frames
-    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins)
+    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:
@@ -281,7 +291,9 @@ def validate(net: DisparityNet, samples: DisparitySamples, cfg: TrainDisparityCo
     preds = []
     for f in samples.frames:
         template, strip, _, groups = _batch(samples, np.array([f]), None, cfg.shift_px)
-        preds.append(cfg.d_min + net(template, strip, groups).numpy())
+        device = next(net.parameters()).device
+        pred = net(template.to(device), strip.to(device), groups.to(device))
+        preds.append(cfg.d_min + pred.cpu().numpy())
     order = np.concatenate([np.flatnonzero(samples.frame == f) for f in samples.frames])
     pred = np.concatenate(preds)
     target = samples.target[order]

@@ -8,10 +8,11 @@ import json
 import os
 from pathlib import Path
 
+import torch
 from pydantic import BaseModel
 
 from evvo.errors import ConfigError
-from evvo.tools.distributed.ddp import context_from_env, finish, launch
+from evvo.tools.distributed.ddp import joined, launch
 from evvo.tools.train.checkpoints import read_checkpoint
 
 
@@ -26,13 +27,8 @@ def trainer_format(module: str) -> str:
 
 
 def _rank_main(module: str, cfg: BaseModel, out: Path, resume: Path | None) -> None:
-    ctx = context_from_env()
-    try:
+    with joined(cfg.device) as ctx:
         trainer(module)[1](cfg, out, resume, False, ctx)
-    except BaseException:
-        finish(ctx, ok=False)
-        raise
-    finish(ctx)
 
 
 def run_training(
@@ -54,17 +50,17 @@ def run_training(
             raise ConfigError("--ddp N starts its own processes: do not combine it with torchrun")
         if resume is not None:  # a bad file: the single-process error and exit code, now
             read_checkpoint(resume, trainer_format(module), module)
+        if cfg.device == "cuda" and ddp > torch.cuda.device_count():
+            raise ConfigError(
+                f"--ddp {ddp} with device cuda needs {ddp} GPUs; torch sees "
+                f"{torch.cuda.device_count()}"
+            )
         per_rank = cfg.model_copy(update={"threads": max(1, cfg.threads // ddp)})
         launch(_rank_main, ddp, module, per_rank, Path(out), resume)
         return json.loads((Path(out) / "summary.json").read_text())
     train = trainer(module)[1]
     if in_torchrun:
-        ctx = context_from_env()
-        try:
+        with joined(cfg.device) as ctx:
             summary = train(cfg, Path(out), resume, False, ctx)
-        except BaseException:
-            finish(ctx, ok=False)
-            raise
-        finish(ctx)
         return summary if ctx.is_main else None
     return train(cfg, Path(out), resume, progress)

@@ -25,7 +25,12 @@ from evvo.errors import TrackingError
 from evvo.frontend.events import sbt_max_patches
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset, count_parameters
 from evvo.sequence.calib import invert_se3
-from evvo.tools.distributed.ddp import DistContext, ddp_summary, weights_digest
+from evvo.tools.distributed.ddp import (
+    DistContext,
+    ddp_summary,
+    training_device,
+    weights_digest,
+)
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.checkpoints import (
@@ -99,6 +104,9 @@ class TrainTrackerConfig(BaseModel):
     init_checkpoint: Path | None = Field(None, description="start from these weights")
     seed: int = 0
     threads: int = Field(2, gt=0)
+    device: Literal["cpu", "cuda"] = Field(
+        "cpu", description="where the network trains (patches are built on the CPU)"
+    )
     checkpoint_every: int = Field(250, gt=0)
     log_every: int = Field(25, gt=0)
 
@@ -161,7 +169,8 @@ def _unroll(
     """Run the network on its own predictions; yields (step j, patch centres (K, 2), predicted
     displacement (K, 2) tensor in the image frame) and advances the estimate after each."""
     start = seq.starts[start_index]
-    templates = torch.from_numpy(start.templates[track_ids][:, None])
+    device = next(net.parameters()).device
+    templates = torch.from_numpy(start.templates[track_ids][:, None]).to(device)
     template = net.encode_template(templates)
     estimate = start.gt_uv[track_ids][:, 0].astype(np.float64).copy()
     state = None
@@ -189,16 +198,16 @@ def _unroll(
                 t0 + seq.step_us,
                 centre[k : k + 1],
             )[0]
-        pred_aug, state = net(template, torch.from_numpy(patches), state)
-        A_inv = torch.from_numpy(np.linalg.inv(A)).float()
+        pred_aug, state = net(template, torch.from_numpy(patches).to(device), state)
+        A_inv = torch.from_numpy(np.linalg.inv(A)).float().to(device)
         pred = torch.einsum("nij,nj->ni", A_inv, pred_aug)  # back to the image frame
         yield j, centre, pred
-        estimate = centre + pred.detach().numpy()
+        estimate = centre + pred.detach().cpu().numpy()
 
 
 def _truncated_l1(pred: torch.Tensor, target: np.ndarray) -> torch.Tensor:
     """Mean L1 over the tracks whose error is under the patch radius (lost steps do not teach)."""
-    err = (pred - torch.from_numpy(target.astype(np.float32))).abs().sum(dim=1)
+    err = (pred - torch.from_numpy(target.astype(np.float32)).to(pred.device)).abs().sum(dim=1)
     keep = (err.detach() < PATCH // 2).float()
     return (err * keep).sum() / keep.sum().clamp(min=1)
 
@@ -222,7 +231,7 @@ def unroll_loss(
     losses, errors = [], []
     for j, centre, pred in _unroll(net, seq, start_index, track_ids, steps, cfg, rng):
         losses.append(_truncated_l1(pred, gt[:, j] - centre))
-        errors.append(np.linalg.norm(centre + pred.detach().numpy() - gt[:, j], axis=1))
+        errors.append(np.linalg.norm(centre + pred.detach().cpu().numpy() - gt[:, j], axis=1))
     return torch.stack(losses).mean(), _endpoint_stats(errors[-1])
 
 
@@ -248,7 +257,7 @@ def pose_supervised_loss(
         centres.append(centre)
         preds.append(pred)
     positions = [start.gt_uv[track_ids][:, 0]] + [
-        c + p.detach().numpy() for c, p in zip(centres, preds, strict=True)
+        c + p.detach().cpu().numpy() for c, p in zip(centres, preds, strict=True)
     ]
     track_uv = np.stack(positions, axis=1)  # (K, S + 1, 2) predicted, start included
     targets = np.empty_like(track_uv)
@@ -302,6 +311,7 @@ def train_tracker(
     """Train; writes checkpoints, metrics.csv and summary.json into ``out_dir`` (rank 0 of a
     distributed run; every rank trains on its shard and the gradients are averaged)."""
     ctx = ctx or DistContext()
+    device = training_device(cfg.device, ctx)  # before any work: a clear error
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)
@@ -311,6 +321,7 @@ def train_tracker(
     net = TrackerNet.from_preset(cfg.preset)
     if cfg.init_checkpoint is not None:
         net.load_state_dict(load_tracker(cfg.init_checkpoint).state_dict())
+    net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:

@@ -66,18 +66,45 @@ def test_tracker_ddp_steps_in_sync_and_resumes(tmp_path):
     assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2"]
 
 
-def _rank1_fails():
-    from evvo.tools.distributed.ddp import context_from_env, finish
+def test_under_torchrun(tmp_path):
+    """torchrun starts the ranks; the command joins its group from the environment."""
+    import subprocess
+    import sys
 
-    ctx = context_from_env()
-    try:
+    cfg = tmp_path / "train.yaml"
+    cfg.write_text(
+        "data:\n  preset: tiny\n  duration_s: 0.4\n  seeds: [3, 4, 6]\n  speeds: [2.0]\n"
+        f"  cache_dir: {tmp_path / 'cache'}\n"
+        "iterations: 3\nbatch_frames: 2\nlog_every: 1\nthreads: 1\n"
+    )
+    out = tmp_path / "run"
+    cmd = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc-per-node", "2"]
+    cmd += ["-m", "evvo.cli", "train", "disparity", "-c", str(cfg), "--out", str(out), "--json"]
+    done = subprocess.run(cmd, capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr[-2000:]
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["ddp"]["world_size"] == 2 and summary["ddp"]["ranks_in_sync"]
+    assert json.loads(done.stdout) == summary  # printed once, by rank 0
+
+
+def test_cuda_without_a_gpu_is_a_clear_error(tmp_path):
+    import torch
+
+    if torch.cuda.is_available():
+        return  # the error only exists without a GPU
+    path = tmp_path / "train.yaml"
+    path.write_text("iterations: 1\ndevice: cuda\n")
+    result = runner.invoke(app, ["train", "disparity", "-c", str(path), "--out", str(tmp_path)])
+    assert result.exit_code == 2 and "no CUDA GPU" in result.stderr
+
+
+def _rank1_fails():
+    from evvo.tools.distributed.ddp import joined
+
+    with joined() as ctx:
         if ctx.rank == 1:
             raise ValueError("rank 1 has no data")
         ctx.mean(1.0)  # rank 0 waits here for rank 1, which never comes
-    except BaseException:
-        finish(ctx, ok=False)
-        raise
-    finish(ctx)
 
 
 def test_a_failing_rank_stops_the_group_with_its_error():
