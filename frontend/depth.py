@@ -173,7 +173,10 @@ class DisparityDepth:
         """Measure the disparity of every track of a frame step."""
         if step.frame is None or step.camera != self.frame_camera:
             return
-        d = self._measure(step, np.ones(len(step), bool))
+        if step.disparity_px is not None:  # the tracker measured them at these positions
+            d = self._valid(np.asarray(step.disparity_px, np.float64))
+        else:
+            d = self._measure(step, np.ones(len(step), bool))
         current = set(step.ids.tolist())
         self._history = {k: v for k, v in self._history.items() if k in current}
         for k, dk in zip(step.ids.tolist(), d, strict=True):
@@ -200,7 +203,9 @@ class DisparityDepth:
 
     def _measure(self, step: TrackStep, mask: np.ndarray) -> np.ndarray:
         uv_rect = self.rect.frame.rectify_points(step.uv_px[mask])
-        d = self.matcher(step.frame, uv_rect)
+        return self._valid(self.matcher(step.frame, uv_rect))
+
+    def _valid(self, d: np.ndarray) -> np.ndarray:
         c = self.config
         return np.where((d >= max(c.min_disparity_px, 0.5)) & (d <= c.max_disparity_px), d, np.nan)
 

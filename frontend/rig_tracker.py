@@ -52,6 +52,8 @@ class RigTracker:
         self.disparity = disparity
         self.tracker = HybridTracker(net, config, size, record_history)
         self.event_calib = seq.calibration(event_camera)
+        # the disparity each track was given at the last frame: (frame time, {id: px})
+        self._measured: tuple[int, dict[int, float]] = (-1, {})
 
     # --- image planes ---------------------------------------------------------------------
 
@@ -77,6 +79,7 @@ class RigTracker:
 
             def offset_fn(uv_frame: np.ndarray) -> np.ndarray:
                 d = self.disparity(frame, uv_frame)
+                self._remember(frame.t_us, self.tracker.tracks.ids, d)
                 return uv_frame - self.rect.frame_from_event(uv_frame, -d)  # frame - event
 
         self.tracker.frame(image_plane, frame.t_us, offset_fn)
@@ -96,6 +99,7 @@ class RigTracker:
             self.tracker.add(ids, uv_f, image_plane, frame.t_us)
             return np.ones(len(uv_f), bool)
         d = self.disparity(frame, uv_f) if disparity_px is None else disparity_px
+        self._remember(frame.t_us, ids, d)
         ok = np.isfinite(d) & (d > 0)
         uv_e = self.rect.frame_from_event(uv_f[ok], -np.asarray(d)[ok])  # event = frame + s d
         self.tracker.add(np.asarray(ids)[ok], uv_e, image_plane, frame.t_us, uv_f[ok] - uv_e)
@@ -118,6 +122,23 @@ class RigTracker:
         """(ids (N,), raw event-camera pixels (N, 2)) of the active tracks."""
         tr = self.tracker.tracks
         return tr.ids.copy(), self.event_raw(tr.uv)
+
+    def _remember(self, t_us: int, ids: np.ndarray, d: np.ndarray) -> None:
+        t, known = self._measured
+        if t != t_us:
+            known = {}
+        ids_list, d_list = np.asarray(ids).tolist(), np.asarray(d, np.float64).ravel().tolist()
+        known.update(zip(ids_list, d_list, strict=True))
+        self._measured = (t_us, known)
+
+    def frame_disparities(self, t_us: int, ids: np.ndarray) -> np.ndarray | None:
+        """(N,) px the tracks ``ids`` were given at the frame of ``t_us`` (at their frame
+        positions, by the disparity source), so that depth need not measure them again; None
+        on the aligned rig or when a track has none."""
+        t, known = self._measured
+        if self.aligned or t != t_us or any(k not in known for k in ids.tolist()):
+            return None
+        return np.array([known[k] for k in ids.tolist()], np.float64)
 
     def frame_positions(self) -> tuple[np.ndarray, np.ndarray]:
         """(ids (N,), raw frame-camera pixels (N, 2)): where the tracks are in the frame."""

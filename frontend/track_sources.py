@@ -36,6 +36,8 @@ class TrackStep:
         uv_px: (N, 2) float64 raw pixel positions.
         frame: the frame that arrived at this step, if any.
         depth_m: (N,) GT depth along the camera's z (``gt`` tracks only), else None.
+        disparity_px: (N,) disparity the side-by-side tracker measured at this frame for each
+            track (network modes), else None: the depth module reuses it.
     """
 
     t_us: int
@@ -44,6 +46,7 @@ class TrackStep:
     uv_px: np.ndarray
     frame: Frame | None = None
     depth_m: np.ndarray | None = None
+    disparity_px: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -154,7 +157,9 @@ def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> 
     for t, frame in drive(tracker, frames, events, t0_us, t1_us, config.data.window_us, start_new):
         if frame is not None:  # at a frame the tracks are measured in the frame (KLT)
             ids, uv = tracker.frame_positions()
-            yield TrackStep(t, fr_cam, ids, uv, frame)
+            yield TrackStep(
+                t, fr_cam, ids, uv, frame, disparity_px=tracker.frame_disparities(t, ids)
+            )
         else:
             ids, uv = tracker.positions()
             yield TrackStep(t, ev_cam, ids, uv, None)

@@ -157,3 +157,31 @@ def test_run_on_untrackable_frames_finishes_and_reports(make_sequence, tmp_path)
     assert np.isfinite(traj.T_world_cam).all() and len(traj) == info["num_poses"] > 5
     assert info["num_failures"] > 0 or info["counts"]["pnp_failed"] > 0
     assert json.loads((out / "run.json").read_text())["status"] == "ok"
+
+
+def test_network_frame_steps_carry_the_trackers_disparity(sim_root):
+    """Side-by-side network tracking measures each track's disparity at every frame; the depth
+    module reuses it instead of matching again, and it is what matching again would give."""
+    from evvo.config import load_config
+    from evvo.frontend.depth import depth_source
+    from evvo.frontend.track_sources import track_steps
+    from evvo.pipeline import time_span_us
+    from evvo.sequence.m3ed import Sequence
+
+    cfg = load_config(None, ["tracker.mode=hybrid", "disparity.method=classical"])
+    frames = 0
+    with Sequence.open("m3ed/side", sim_root) as seq:
+        depth = depth_source(seq, cfg)
+        for step in track_steps(seq, cfg, *time_span_us(seq, cfg)):
+            if step.frame is None:
+                assert step.disparity_px is None
+                continue
+            if not len(step.ids):
+                continue
+            assert step.disparity_px is not None and step.disparity_px.shape == step.ids.shape
+            again = depth._measure(step, np.ones(len(step.ids), bool))
+            reused = depth._valid(step.disparity_px)
+            assert np.array_equal(np.isfinite(again), np.isfinite(reused))
+            assert np.allclose(again[np.isfinite(again)], reused[np.isfinite(reused)], atol=0.05)
+            frames += 1
+    assert frames >= 3
