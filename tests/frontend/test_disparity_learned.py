@@ -19,9 +19,9 @@ def test_committed_checkpoint_beats_the_classical_baseline(held_out):
     learned = evaluate_disparity(str(held_out), None, "learned")
     classical = evaluate_disparity(str(held_out), None, "classical")
     assert learned["num_points"] >= 0.9 * classical["num_points"]  # no silent rejection
-    # MAE and RMSE only: on 4PE the short-trained network does not beat it yet
-    # (docs/benchmarks.md, "Disparity")
+    # the acceptance metrics (docs/benchmarks.md, "Disparity")
     assert learned["mae_px"] < classical["mae_px"]
+    assert learned["pe4"] < classical["pe4"]
     assert learned["rmse_px"] < classical["rmse_px"]
 
 
