@@ -17,7 +17,7 @@ import torch
 from evvo.config import EvvoConfig
 from evvo.frontend.nets.blocks import for_inference
 from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet
-from evvo.tools.bench.tracking import median_ms
+from evvo.tools.bench.tracking import latency_table, median_ms
 from evvo.tools.evaluate.disparity import evaluate_disparity
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
@@ -76,13 +76,7 @@ def latency(
 
 
 def format_latency(rows: list[dict]) -> str:
-    lines = ["| preset | tracks | device | forward ms |", "|---|---|---|---|"]
-    lines += [
-        f"| {r['preset']} | {r['tracks']} | {r.get('device', 'cpu')} | {r['ms']:.1f} |"
-        for r in rows
-    ]
-    lines.append(f"| paper (GPU, reference) | 16 | cuda | {PAPER_GPU_16_TRACKS_MS:g} |")
-    return "\n".join(lines)
+    return latency_table(rows, ("tracks", "ms", "forward ms"), ("16", PAPER_GPU_16_TRACKS_MS))
 
 
 def summarise(result: dict) -> list[dict]:

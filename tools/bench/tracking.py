@@ -141,10 +141,16 @@ def format_tracking_report(result: dict) -> str:
 
 
 def format_step_latency(rows: list[dict]) -> str:
-    lines = ["| preset | features | device | step ms |", "|---|---|---|---|"]
+    return latency_table(rows, ("features", "step_ms", "step ms"), ("19.7", PAPER_GPU_STEP_MS))
+
+
+def latency_table(rows: list[dict], keys: tuple[str, str, str], paper: tuple[str, float]) -> str:
+    """Markdown table of latency rows: ``keys`` = (count key, ms key, ms column title);
+    ``paper`` = (the paper's count, its GPU ms) as the reference row."""
+    count, ms, title = keys
+    lines = [f"| preset | {count} | device | {title} |", "|---|---|---|---|"]
     lines += [
-        f"| {r['preset']} | {r['features']} | {r.get('device', 'cpu')} | {r['step_ms']:.1f} |"
-        for r in rows
+        f"| {r['preset']} | {r[count]} | {r.get('device', 'cpu')} | {r[ms]:.1f} |" for r in rows
     ]
-    lines.append(f"| paper (GPU, reference) | 19.7 | cuda | {PAPER_GPU_STEP_MS:g} |")
+    lines.append(f"| paper (GPU, reference) | {paper[0]} | cuda | {paper[1]:g} |")
     return "\n".join(lines)

@@ -262,10 +262,10 @@ def evaluate_batch(
             run_dir,
             run_out,
         )
+    result_config = {k: v for k, v in config.items() if k != "batch"}  # the resume key's part
     for sequence in sequences or []:
         if not sequence.startswith("m3ed/") and Path(sequence).exists():
             sequence = str(Path(sequence).resolve())
-        result_config = {k: v for k, v in config.items() if k != "batch"}
         digest = hashlib.sha1(
             json.dumps([sequence, result_config], sort_keys=True, default=str).encode()
         ).hexdigest()[:8]
