@@ -47,6 +47,7 @@ class Sequence:
         self._depth: DepthGroundTruth | None = None
         self._event_streams: dict[str, EventStream] = {}
         self._frame_streams: dict[str, FrameStream] = {}
+        self._rectifications: dict[tuple[str, str, float], StereoRectification] = {}
         self.event_cameras = [c for c in EVENT_CAMERAS if c in self._file]
         self.frame_cameras = [c for c in FRAME_CAMERAS if c in self._file]
         if "prophesee/left" not in self.event_cameras or not isinstance(
@@ -163,7 +164,14 @@ class Sequence:
     def rectification(
         self, event_camera: str = "prophesee/left", frame_camera: str = "ovc/left", alpha: float = 0
     ) -> StereoRectification:
-        return rectify_pair(self.calibration(event_camera), self.calibration(frame_camera), alpha)
+        """The rectified pair, computed once per (cameras, alpha): the stages of a run share it
+        and its lazily built remap tables."""
+        key = (event_camera, frame_camera, float(alpha))
+        if key not in self._rectifications:
+            self._rectifications[key] = rectify_pair(
+                self.calibration(event_camera), self.calibration(frame_camera), alpha
+            )
+        return self._rectifications[key]
 
     # --- ground truth -------------------------------------------------------------------------
 

@@ -3,6 +3,7 @@
 - :class:`FPNEncoder`: bottom-up convolutions to a 1x1 bottleneck vector, then a top-down path
   with lateral 1x1 convolutions and bilinear upsampling back to a per-pixel map.
 - :class:`ConvLSTM`: a convolutional LSTM cell (state carried by the caller).
+- :class:`RecurrentState`: the per-track state of a network with both (tracker and disparity).
 - :class:`FrameAttention`: per-feature MLP of [feature, state], self-attention over the features
   of one frame (masked to the same sequence), LayerScale skip, gated state update.
 
@@ -10,6 +11,8 @@ Conv + BatchNorm + LeakyReLU(0.1) everywhere, as in the paper.
 """
 
 from __future__ import annotations
+
+from dataclasses import dataclass
 
 import torch
 import torch.nn.functional as F
@@ -25,10 +28,12 @@ def conv_bn(c_in: int, c_out: int, k: int, stride: int = 1, padding: int = 0) ->
 
 
 class FPNEncoder(nn.Module):
-    """(B, C, 31, 31) -> per-pixel map (B, D, 31, 31) and bottleneck vector (B, W4).
+    """(B, C, H, W) -> per-pixel map (B, D, H, W) and bottleneck vector (B, W4).
 
-    Bottom-up: 1x1 (31) -> two 5x5 (23) -> two 5x5 (15) -> 3x3 stride 2 + 3x3 (5) -> 5x5 (1).
-    Top-down: lateral 1x1 to ``out_channels``, bilinear upsampling, 3x3 smoothing per level.
+    Bottom-up for a 31x31 patch: 1x1 (31) -> two 5x5 (23) -> two 5x5 (15) -> 3x3 stride 2 +
+    3x3 (5) -> 5x5 (1). Larger inputs (the disparity module's 63x63 template, its event
+    rectangle) leave a larger top level, max-pooled to the bottleneck vector (the identity at
+    31x31). Top-down: lateral 1x1 to ``out_channels``, bilinear upsampling, 3x3 smoothing.
     """
 
     def __init__(self, in_channels: int, widths: tuple[int, ...], out_channels: int):
@@ -54,7 +59,7 @@ class FPNEncoder(nn.Module):
         for level, lower in zip((3, 2, 1, 0), (c3, c2, c1, c0), strict=True):
             top = F.interpolate(top, size=lower.shape[-2:], mode="bilinear", align_corners=False)
             top = self.smooth[level](top + self.lateral[level](lower))
-        return top, c4.flatten(1)
+        return top, c4.amax(dim=(-2, -1))
 
 
 class ConvLSTM(nn.Module):
@@ -76,6 +81,20 @@ class ConvLSTM(nn.Module):
         c = torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
         h = torch.sigmoid(o) * torch.tanh(c)
         return h, c
+
+
+@dataclass
+class RecurrentState:
+    """Recurrent state of N tracks: ConvLSTM (h, c) and frame-attention state S."""
+
+    lstm: tuple[torch.Tensor, torch.Tensor] | None = None
+    attention: torch.Tensor | None = None
+
+    def select(self, keep: torch.Tensor) -> RecurrentState:
+        """The state of the tracks at ``keep`` ((N,) bool, or indices)."""
+        lstm = None if self.lstm is None else (self.lstm[0][keep], self.lstm[1][keep])
+        attention = None if self.attention is None else self.attention[keep]
+        return RecurrentState(lstm, attention)
 
 
 class FrameAttention(nn.Module):

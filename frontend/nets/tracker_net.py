@@ -15,7 +15,13 @@ from dataclasses import dataclass
 import torch
 from torch import nn
 
-from evvo.frontend.nets.blocks import ConvLSTM, FPNEncoder, FrameAttention, conv_bn
+from evvo.frontend.nets.blocks import (
+    ConvLSTM,
+    FPNEncoder,
+    FrameAttention,
+    RecurrentState,
+    conv_bn,
+)
 
 PATCH = 31
 
@@ -40,18 +46,7 @@ PRESETS = {
 }
 
 
-@dataclass
-class TrackerState:
-    """Recurrent state of N tracks: ConvLSTM (h, c) and frame-attention state S."""
-
-    lstm: tuple[torch.Tensor, torch.Tensor] | None = None
-    attention: torch.Tensor | None = None
-
-    def select(self, keep: torch.Tensor) -> TrackerState:
-        """The state of the tracks where ``keep`` (N,) bool is True."""
-        lstm = None if self.lstm is None else (self.lstm[0][keep], self.lstm[1][keep])
-        attention = None if self.attention is None else self.attention[keep]
-        return TrackerState(lstm, attention)
+TrackerState = RecurrentState  # the tracker's name for the shared state
 
 
 class TrackerNet(nn.Module):

@@ -111,3 +111,12 @@ class MetricsLog:
     def __exit__(self, *exc: object) -> None:
         if self._file is not None:
             self._file.close()
+
+
+def schedule_at(schedule: list[tuple[int, int]], iteration: int) -> int:
+    """The value of a ``[(from iteration, value), ...]`` schedule at ``iteration``."""
+    value = schedule[0][1]
+    for start, v in schedule:
+        if iteration >= start:
+            value = v
+    return value

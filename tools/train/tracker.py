@@ -38,6 +38,7 @@ from evvo.tools.train.checkpoints import (
     load_yaml_model,
     read_checkpoint,
     resume_from,
+    schedule_at,
 )
 from evvo.tools.train.checkpoints import save_checkpoint as _save
 from evvo.tools.train.tracker_data import TrackSequence
@@ -111,11 +112,7 @@ class TrainTrackerConfig(BaseModel):
     log_every: int = Field(25, gt=0)
 
     def unroll_at(self, iteration: int) -> int:
-        steps = self.unroll_schedule[0][1]
-        for start, value in self.unroll_schedule:
-            if iteration >= start:
-                steps = value
-        return steps
+        return schedule_at(self.unroll_schedule, iteration)
 
 
 def load_train_config(path: Path) -> TrainTrackerConfig:

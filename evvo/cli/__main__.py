@@ -1,0 +1,5 @@
+"""``python -m evvo.cli``."""
+
+from evvo.cli import main
+
+main()

@@ -1,0 +1,248 @@
+"""``evvo eval``, ``eval-batch``, ``eval-tracks`` and ``eval-disparity``."""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from evvo.cli.base import (
+    ConfigOpt,
+    DataRootOpt,
+    DisparityOpt,
+    JsonOpt,
+    SequenceOpt,
+    SetOpt,
+    TracksOpt,
+    app,
+    handle_errors,
+    print_json,
+    run_config,
+)
+
+AlignOpt = Annotated[
+    str, typer.Option("--align", help="se3 | sim3 | none | origin (first pose onto first GT pose)")
+]
+MaxDiffOpt = Annotated[
+    float, typer.Option("--max-diff", help="largest stamp difference for association, s")
+]
+RpeDeltaOpt = Annotated[float, typer.Option("--rpe-delta", help="RPE pair distance")]
+RpeUnitOpt = Annotated[str, typer.Option("--rpe-unit", help="RPE delta unit: frames | m | s")]
+
+
+def _eval_options(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) -> dict:
+    from evvo.errors import ConfigError
+    from evvo.tools.evaluate.align import AlignMode
+    from evvo.tools.evaluate.metrics import DeltaUnit
+
+    try:
+        mode = AlignMode(align)
+    except ValueError:
+        raise ConfigError(f"--align '{align}': choose se3, sim3, none or origin") from None
+    try:
+        unit = DeltaUnit(rpe_unit)
+    except ValueError:
+        raise ConfigError(f"--rpe-unit '{rpe_unit}': choose frames, m or s") from None
+    if not (math.isfinite(max_diff) and max_diff >= 0):
+        raise ConfigError(f"--max-diff {max_diff}: must be a finite number >= 0 (seconds)")
+    if not (math.isfinite(rpe_delta) and rpe_delta > 0):
+        raise ConfigError(f"--rpe-delta {rpe_delta}: must be a finite number > 0")
+    return {"align_mode": mode, "max_diff_s": max_diff, "rpe_delta": rpe_delta, "rpe_unit": unit}
+
+
+@app.command(name="eval")
+@handle_errors
+def eval_(
+    est: Annotated[Path, typer.Option("--est", help="estimated trajectory, TUM format")],
+    sequence: Annotated[
+        str | None, typer.Option("--sequence", "-s", help="GT from this sequence's _pose_gt.h5")
+    ] = None,
+    gt: Annotated[Path | None, typer.Option("--gt", help="GT trajectory, TUM format")] = None,
+    data_root: DataRootOpt = None,
+    align: AlignOpt = "se3",
+    max_diff: MaxDiffOpt = 0.01,
+    rpe_delta: RpeDeltaOpt = 1.0,
+    rpe_unit: RpeUnitOpt = "s",
+    out: Annotated[
+        Path | None, typer.Option("--out", help="write report.json, report.md, trajectory.png")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """ATE / RPE of a trajectory against ground truth, as evo computes them."""
+    from evvo.tools.evaluate.evaluate import evaluate_files, write_outputs
+    from evvo.tools.evaluate.report import format_table
+
+    options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
+    evaluation = evaluate_files(est, gt, sequence, data_root, **options)
+    if out is not None:
+        result = write_outputs(evaluation, out, title=sequence or est.stem)
+    else:
+        result = evaluation.to_dict()
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(format_table(result))
+    if out is not None:
+        typer.echo(f"\nreport: {out / 'report.md'}  plot: {out / 'trajectory.png'}")
+
+
+@app.command(name="eval-batch")
+@handle_errors
+def eval_batch(
+    runs: Annotated[
+        list[Path] | None,
+        typer.Option("--run", help="run folder with trajectory.tum and run.json (repeatable)"),
+    ] = None,
+    sequences: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--sequence", "-s", help="run the pipeline on SEQ, then evaluate (repeatable)"
+        ),
+    ] = None,
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    tracks: TracksOpt = None,
+    disparity: DisparityOpt = None,
+    backend: Annotated[
+        str,
+        typer.Option(
+            "--backend",
+            help="local (process pool) | ray (one Ray task per run; pip install 'evvo[ray]')",
+        ),
+    ] = "local",
+    address: Annotated[
+        str | None,
+        typer.Option(
+            "--address",
+            help="existing Ray cluster (ray://HOST:10001 or auto); default a local instance",
+        ),
+    ] = None,
+    out: Annotated[
+        Path, typer.Option("--out", help="summary.json, summary.md and per-run reports")
+    ] = Path("eval-batch"),
+    data_root: DataRootOpt = None,
+    workers: Annotated[
+        int, typer.Option("--workers", help="parallel processes (CPUs of a local Ray instance)")
+    ] = 2,
+    resume: Annotated[bool, typer.Option("--resume", help="skip runs evaluated before")] = False,
+    align: AlignOpt = "se3",
+    max_diff: MaxDiffOpt = 0.01,
+    rpe_delta: RpeDeltaOpt = 1.0,
+    rpe_unit: RpeUnitOpt = "s",
+    json_out: JsonOpt = False,
+) -> None:
+    """Evaluate several runs in parallel processes and summarise them.
+
+    --run DIR takes a run folder (trajectory.tum and run.json with the key "sequence");
+    --sequence SEQ runs the pipeline on SEQ first (config from --config, --set, --tracks,
+    --disparity), into OUT/<name>-<hash>/run. A failing run is reported with its error and the
+    others go on; exit code 0 when at least one succeeded. --backend ray runs each as a Ray task
+    (resources per task: batch.cpus_per_task / batch.gpus_per_task); paths are resolved on
+    the workers, so on a cluster OUT and the data must be on shared storage.
+    """
+    from evvo.config import config_to_dict
+    from evvo.errors import ConfigError
+    from evvo.tools.distributed.executors import ExecutorConfig, import_ray
+    from evvo.tools.evaluate.evaluate import evaluate_batch, format_summary
+
+    # validated now, so a bad file or key fails before any work
+    cfg = run_config(config_file, overrides or [], tracks, disparity)
+    executor = ExecutorConfig(
+        backend, workers, address, cfg.batch.cpus_per_task, cfg.batch.gpus_per_task
+    )
+    if not runs and not sequences:
+        raise ConfigError("give at least one --run DIR or --sequence SEQ")
+    if backend == "ray":
+        import_ray()  # a clear error now if Ray is missing
+    options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
+    cfg.output.progress = False
+    summary = evaluate_batch(
+        runs or [],
+        out,
+        data_root,
+        workers,
+        resume,
+        options,
+        sequences or [],
+        config_to_dict(cfg),
+        executor,
+    )
+    if json_out:
+        print_json(summary)
+    else:
+        typer.echo(format_summary(summary))
+    if summary["summary"]["num_ok"] == 0:
+        raise typer.Exit(1)
+
+
+@app.command(name="eval-tracks")
+@handle_errors
+def eval_tracks(
+    sequence: SequenceOpt,
+    tracks: Annotated[str, typer.Option("--tracks", help="hybrid | klt | events")] = "klt",
+    data_root: DataRootOpt = None,
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    out: Annotated[
+        Path | None, typer.Option("--out", help="write tracks.txt (id t x y) and metrics.json")
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Feature-tracking metrics of the paper (feature age, inlier ratio, expected FA) against
+    the simulator's GT tracks, for KLT, the learned event tracker or both (hybrid). The network
+    modes run on the aligned rig (simulate with --rig aligned) so far."""
+    from evvo.config import load_config
+    from evvo.errors import ConfigError
+    from evvo.tools.evaluate.tracking import evaluate_tracks
+
+    if tracks not in ("hybrid", "klt", "events"):
+        raise ConfigError(f"--tracks '{tracks}': choose hybrid, klt or events")
+    cfg = load_config(config_file, overrides or [])
+    result = evaluate_tracks(sequence, data_root, tracks, cfg.tracker, cfg.data.window_us, out)
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(
+        f"{result['num_tracks']} GT tracks, {tracks} on {result['camera']}: expected feature age "
+        f"{result['expected_feature_age']:.3f}, feature age {result['feature_age']:.3f}, "
+        f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px); zero "
+        f"motion: expected feature age {result['zero_motion_expected_feature_age']:.3f}"
+    )
+
+
+@app.command(name="eval-disparity")
+@handle_errors
+def eval_disparity(
+    sequence: SequenceOpt,
+    disparity: Annotated[
+        str, typer.Option("--disparity", help="learned | classical")
+    ] = "classical",
+    data_root: DataRootOpt = None,
+    config_file: ConfigOpt = None,
+    overrides: SetOpt = None,
+    out: Annotated[Path | None, typer.Option("--out", help="write metrics.json here")] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Sparse disparity between the frame camera and the event camera against the simulator's
+    GT tracks: MAE, RMSE, 1PE and 4PE (px), at every frame (side-by-side rig only)."""
+    from evvo.config import load_config
+    from evvo.errors import ConfigError
+    from evvo.tools.evaluate.disparity import evaluate_disparity
+
+    if disparity not in ("learned", "classical"):
+        raise ConfigError(f"--disparity '{disparity}': choose learned or classical")
+    cfg = load_config(config_file, overrides or [])
+    result = evaluate_disparity(sequence, data_root, disparity, cfg, out)
+    if json_out:
+        print_json(result)
+        return
+    if not result["num_points"]:
+        typer.echo(f"{disparity}: no point got a disparity")
+        return
+    typer.echo(
+        f"{disparity} disparity on {result['num_points']} points (coverage "
+        f"{result['coverage']:.2f}): MAE {result['mae_px']:.3f} px, RMSE {result['rmse_px']:.3f} "
+        f"px, 1PE {result['pe1']:.3f}, 4PE {result['pe4']:.3f}"
+    )

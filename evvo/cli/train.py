@@ -1,0 +1,98 @@
+"""``evvo train tracker|disparity``."""
+
+from __future__ import annotations
+
+import sys
+from pathlib import Path
+from typing import Annotated
+
+import typer
+
+from evvo.cli.base import (
+    JsonOpt,
+    app,
+    handle_errors,
+    print_json,
+)
+
+train_app = typer.Typer(
+    help="Train the frontend networks on simulated sequences.", no_args_is_help=True
+)
+app.add_typer(train_app, name="train")
+
+
+TrainConfigOpt = Annotated[Path, typer.Option("--config", "-c", help="training YAML")]
+TrainOutOpt = Annotated[Path, typer.Option("--out", help="checkpoints, metrics.csv, summary.json")]
+ResumeOpt = Annotated[Path | None, typer.Option("--resume", help="continue from a checkpoint")]
+
+
+DdpOpt = Annotated[
+    int | None,
+    typer.Option(
+        "--ddp",
+        help="data-parallel processes on this machine (torch.distributed, gloo); "
+        "or start the command under torchrun",
+    ),
+]
+
+
+def _train(
+    module: str,
+    config_file: Path,
+    out: Path,
+    resume: Path | None,
+    json_out: bool,
+    ddp: int | None = None,
+):
+    """Run ``evvo.tools.train.<module>``'s trainer; returns its summary (printed with --json),
+    or None on a torchrun rank other than 0."""
+    from evvo.tools.train.launch import run_training, trainer
+
+    cfg = trainer(module)[0](config_file)
+    progress = not json_out and sys.stderr.isatty()
+    summary = run_training(module, cfg, out, resume, progress, ddp)
+    if json_out and summary is not None:
+        print_json(summary)
+    return summary
+
+
+@train_app.command("tracker")
+@handle_errors
+def train_tracker_cmd(
+    config_file: TrainConfigOpt,
+    out: TrainOutOpt = Path("runs/train_tracker"),
+    resume: ResumeOpt = None,
+    ddp: DdpOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Train the tracker network (supervised by the simulator's GT tracks)."""
+    summary = _train("tracker", config_file, out, resume, json_out, ddp)
+    if json_out or summary is None:
+        return
+    v = summary["validation"]
+    typer.echo(
+        f"trained {summary['iterations']} iterations in {summary['wall_s'] / 60:.1f} min; held-out "
+        f"median endpoint error after {v['steps']} steps {v['median_endpoint_px']:.2f} px "
+        f"(zero motion {v['zero_motion_median_endpoint_px']:.2f} px); weights {out / 'tracker.pt'}"
+    )
+
+
+@train_app.command("disparity")
+@handle_errors
+def train_disparity_cmd(
+    config_file: TrainConfigOpt,
+    out: TrainOutOpt = Path("runs/train_disparity"),
+    resume: ResumeOpt = None,
+    ddp: DdpOpt = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """Train the disparity network (supervised by the simulator's GT disparity)."""
+    summary = _train("disparity", config_file, out, resume, json_out, ddp)
+    if json_out or summary is None:
+        return
+    v, c = summary["validation"], summary["validation"]["constant_median"]
+    typer.echo(
+        f"trained {summary['iterations']} iterations in {summary['wall_s'] / 60:.1f} min; held-out "
+        f"MAE {v['mae_px']:.3f} px, 4PE {v['pe4']:.3f} (constant median: MAE {c['mae_px']:.3f} "
+        f"px); weights {out / 'disparity.pt'}"
+    )
