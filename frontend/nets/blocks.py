@@ -3,7 +3,7 @@
 - :class:`FPNEncoder`: bottom-up convolutions to a 1x1 bottleneck vector, then a top-down path
   with lateral 1x1 convolutions and bilinear upsampling back to a per-pixel map.
 - :class:`ConvLSTM`: a convolutional LSTM cell (state carried by the caller).
-- :class:`RecurrentState`: the per-track state of a network with both (tracker and disparity).
+- :class:`RecurrentState`: the per-track state of a network with both (the tracker's).
 - :class:`FrameAttention`: per-feature MLP of [feature, state], self-attention over the features
   of one frame (masked to the same sequence), LayerScale skip, gated state update.
 
@@ -31,9 +31,8 @@ class FPNEncoder(nn.Module):
     """(B, C, H, W) -> per-pixel map (B, D, H, W) and bottleneck vector (B, W4).
 
     Bottom-up for a 31x31 patch: 1x1 (31) -> two 5x5 (23) -> two 5x5 (15) -> 3x3 stride 2 +
-    3x3 (5) -> 5x5 (1). Larger inputs (the disparity module's 63x63 template, its event
-    rectangle) leave a larger top level, max-pooled to the bottleneck vector (the identity at
-    31x31). Top-down: lateral 1x1 to ``out_channels``, bilinear upsampling, 3x3 smoothing.
+    3x3 (5) -> 5x5 (1). Larger inputs leave a larger top level, max-pooled to the bottleneck
+    vector (the identity at 31x31). Top-down: lateral 1x1 to ``out_channels``, bilinear upsampling, 3x3 smoothing.
     """
 
     def __init__(self, in_channels: int, widths: tuple[int, ...], out_channels: int):
