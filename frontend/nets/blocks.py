@@ -32,7 +32,8 @@ class FPNEncoder(nn.Module):
 
     Bottom-up for a 31x31 patch: 1x1 (31) -> two 5x5 (23) -> two 5x5 (15) -> 3x3 stride 2 +
     3x3 (5) -> 5x5 (1). Larger inputs leave a larger top level, max-pooled to the bottleneck
-    vector (the identity at 31x31). Top-down: lateral 1x1 to ``out_channels``, bilinear upsampling, 3x3 smoothing.
+    vector (the identity at 31x31). Top-down: lateral 1x1 to ``out_channels``, bilinear
+    upsampling, 3x3 smoothing.
     """
 
     def __init__(self, in_channels: int, widths: tuple[int, ...], out_channels: int):
