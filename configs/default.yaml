@@ -29,6 +29,8 @@ tracker:
   klt_fb_threshold_px: 1.0
   refresh_template: true
   max_step_px: 15.0
+  min_patch_events: 100
+  max_window_us: 40000
   device: cpu
   num_threads: 2
 disparity:

@@ -108,6 +108,15 @@ class TrackerConfig(_Section):
     )
     refresh_template: bool = Field(True, description="refresh templates from new frames")
     max_step_px: float = Field(15.0, gt=0, description="a step larger than this ends the track, px")
+    min_patch_events: int = Field(
+        100,
+        ge=0,
+        description="a network step waits for this many events in the median feature patch "
+        "(slow motion: longer windows, up to max_window_us); 0: step at every window",
+    )
+    max_window_us: int = Field(
+        40_000, gt=0, description="longest event window of one network step, us"
+    )
     device: str = Field("cpu", description="torch device for the network")
     num_threads: int = Field(2, gt=0, le=256, description="torch CPU threads")
 

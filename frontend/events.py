@@ -50,6 +50,36 @@ def sbt_max_patches(
     in_window = (t_all >= t0_us) & (t_all < t1_us)
     if not in_window.all():  # events outside the window would land in wrong channels
         x, y, t_us, p = (np.asarray(a)[in_window] for a in (x, y, t_us, p))
+    feature, event, row, col = _patch_cells(x, y, centers, rows, size)
+    if len(event) == 0:
+        return out.reshape(n, channels, rows, size)
+    tau = (np.asarray(t_us)[event] - t0_us) / window  # in [0, 1)
+    bins = np.minimum((tau * num_bins).astype(np.int64), num_bins - 1)
+    channel = 2 * bins + np.asarray(p)[event].astype(np.int64)
+    value = np.maximum(tau, 1e-6).astype(np.float32)  # (0, 1]: 0 stays "no event"
+    flat = ((feature * channels + channel) * rows + row) * size + col
+    np.maximum.at(out, flat, value)
+    return out.reshape(n, channels, rows, size)
+
+
+def patch_event_counts(
+    x: np.ndarray, y: np.ndarray, centers: np.ndarray, patch_size: int = 31
+) -> np.ndarray:
+    """(N,) int: the number of events (x, y) (M,) inside each feature's P x P patch (the cells
+    :func:`sbt_max_patches` fills)."""
+    centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
+    feature, *_ = _patch_cells(x, y, centers, patch_size, patch_size)
+    return np.bincount(feature, minlength=len(centers))
+
+
+def _patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
+    """Every (feature, event) pair with the event inside the feature's rows x size patch, and
+    the cell (row, col) it falls in: four (K,) int64 arrays. Events are sorted by column once,
+    each feature takes its column strip by binary search, then one vectorised pass."""
+    n = len(centers)
+    empty = np.zeros(0, np.int64)
+    if n == 0 or len(x) == 0:
+        return empty, empty, empty, empty
     ex = np.asarray(x, dtype=np.float64)
     order = np.argsort(ex, kind="stable")
     xs = ex[order]
@@ -58,7 +88,7 @@ def sbt_max_patches(
     hi = np.searchsorted(xs, left + size, side="left")
     counts = hi - lo
     if counts.sum() == 0:
-        return out.reshape(n, channels, rows, size)
+        return empty, empty, empty, empty
     # every (feature, event) pair of the features' column strips, without a Python loop
     feature = np.repeat(np.arange(n), counts)
     starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
@@ -67,14 +97,7 @@ def sbt_max_patches(
     row = np.floor(np.asarray(y, dtype=np.float64)[event] - (centers[feature, 1] - rows / 2))
     row = row.astype(np.int64)
     inside = (row >= 0) & (row < rows) & (col >= 0) & (col < size)
-    feature, event, row, col = feature[inside], event[inside], row[inside], col[inside]
-    tau = (np.asarray(t_us)[event] - t0_us) / window  # in [0, 1)
-    bins = np.minimum((tau * num_bins).astype(np.int64), num_bins - 1)
-    channel = 2 * bins + np.asarray(p)[event].astype(np.int64)
-    value = np.maximum(tau, 1e-6).astype(np.float32)  # (0, 1]: 0 stays "no event"
-    flat = ((feature * channels + channel) * rows + row) * size + col
-    np.maximum.at(out, flat, value)
-    return out.reshape(n, channels, rows, size)
+    return feature[inside], event[inside], row[inside], col[inside]
 
 
 def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, num_bins=5):

@@ -12,6 +12,11 @@ check; the confirmed result with the smaller forward-backward error is kept, and
 cannot confirm keeps its event prediction. ``events`` mode uses the network only. A track ends
 when it leaves the image or a step exceeds ``max_step_px``.
 
+Slow motion: a network step waits until the median feature patch holds ``min_patch_events``
+events (or ``max_window_us`` have passed, or a frame or new tracks arrive), so a step sees
+about as much motion as the network saw in training instead of a near-empty 10 ms patch
+(docs/benchmarks.md, "Feature tracking").
+
 Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
 """
 
@@ -26,7 +31,7 @@ import torch
 from evvo.config import TrackerConfig, TrackMode
 from evvo.errors import TrackingError
 from evvo.frontend import klt
-from evvo.frontend.events import sbt_max_patches
+from evvo.frontend.events import patch_event_counts, sbt_max_patches
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
 
 
@@ -80,6 +85,7 @@ class HybridTracker:
         self.record_history = record_history
         self._frame: np.ndarray | None = None
         self._frame_positions: dict[int, np.ndarray] = {}
+        self._pending = _PendingEvents()
 
     @torch.no_grad()
     def add(
@@ -94,6 +100,7 @@ class HybridTracker:
         ``uv + offset`` (frame plane; offset (N, 2), default 0) at ``t_us``."""
         if len(ids) == 0:
             return
+        self.flush()  # the new tracks' first step starts at their birth
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         offset = np.zeros_like(uv) if offset is None else np.asarray(offset, np.float64)
         enc = self.net.encode_template(templates_from_frame(frame, uv + offset))
@@ -111,12 +118,34 @@ class HybridTracker:
             if self.record_history:
                 self.history[k] = [(t_us, p.astype(np.float64))]
 
-    @torch.no_grad()
     def step(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> None:
-        """Advance every active track through the events of [t0_us, t1_us)."""
+        """Advance every active track through the events of [t0_us, t1_us) (the window may
+        wait for more events, see the module docstring)."""
         t = self.tracks
         if len(t) == 0:
+            self._pending.clear()
             return
+        x, y, t_us_events, p, t0_us = self._pending.join(x, y, t_us_events, p, t0_us)
+        c = self.config
+        if c.min_patch_events and t1_us - t0_us < c.max_window_us:
+            if np.median(patch_event_counts(x, y, t.uv, PATCH)) < c.min_patch_events:
+                self._pending.hold(x, y, t_us_events, p, t0_us, t1_us)
+                return
+        self._advance(x, y, t_us_events, p, t0_us, t1_us)
+
+    def flush(self) -> None:
+        """Step on the events still waiting for a longer window (before a frame or new
+        tracks)."""
+        t1_us = self._pending.t1_us
+        if self._pending.t0_us is not None and len(self.tracks):
+            x, y, ts, p, t0_us = self._pending.join(*_NO_EVENTS, 0)
+            if len(ts):
+                self._advance(x, y, ts, p, t0_us, t1_us)
+        self._pending.clear()
+
+    @torch.no_grad()
+    def _advance(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> None:
+        t = self.tracks
         patches = sbt_max_patches(
             x, y, t_us_events, p, t0_us, t1_us, t.uv, PATCH, self.config.num_bins
         )
@@ -135,6 +164,7 @@ class HybridTracker:
         offsets at this frame, from their (refined) frame positions (the disparity changed); a
         track whose new offset is NaN keeps its previous one.
         """
+        self.flush()
         t = self.tracks
         if not len(t):
             self._frame = image
@@ -192,6 +222,34 @@ class HybridTracker:
         t.template = tuple(a[keep] for a in t.template)
         if t.state is not None:
             t.state = t.state.select(keep)
+
+
+_NO_EVENTS = (np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64))
+
+
+@dataclass
+class _PendingEvents:
+    """Event windows held back for a longer network step (bounded by ``max_window_us``)."""
+
+    parts: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+    t0_us: int | None = None
+    t1_us: int | None = None
+
+    def hold(self, x, y, t_us, p, t0_us: int, t1_us: int) -> None:
+        self.parts, self.t0_us, self.t1_us = [(x, y, t_us, p)], t0_us, t1_us
+
+    def join(self, x, y, t_us, p, t0_us: int):
+        """The held events followed by these: (x, y, t_us, p, window start)."""
+        if self.t0_us is None:
+            return x, y, t_us, p, t0_us
+        parts = [*self.parts, (x, y, t_us, p)]
+        joined = [np.concatenate([np.asarray(a[i]) for a in parts]) for i in range(4)]
+        start = self.t0_us
+        self.clear()
+        return (*joined, start)
+
+    def clear(self) -> None:
+        self.parts, self.t0_us, self.t1_us = [], None, None
 
 
 def _grow_state(state: TrackerState | None, n: int) -> TrackerState | None:

@@ -14,6 +14,10 @@ correlated with the event map, a joint encoder reduces [template map, event map,
 to a vector, frame attention mixes the features of the frame, and a linear head gives the
 disparity offset from the strip's start in px. Deviation from the paper (documented): a 31x31
 template instead of 63x63 (the shared encoder's input), no recurrence over a track's frames.
+
+``peak_prior`` (a variant, chosen at training time and stored in the checkpoint's config): the
+head predicts a residual to the soft-argmax of the correlation along the disparity axis, so the
+output follows where the template matches instead of a learned prior over the disparity range.
 """
 
 from __future__ import annotations
@@ -51,10 +55,11 @@ PRESETS = {
 
 
 class DisparityNet(nn.Module):
-    def __init__(self, widths: DisparityWidths, num_bins: int = 5):
+    def __init__(self, widths: DisparityWidths, num_bins: int = 5, peak_prior: bool = False):
         super().__init__()
         self.widths = widths
         self.num_bins = num_bins
+        self.peak_prior = peak_prior
         d, w0 = widths.feature_dim, widths.encoder[0]
         self.template_encoder = FPNEncoder(3, widths.encoder, d)
         # stride 2 along the axis: (2B, 62, 31) -> (w0, 31, 31)
@@ -78,11 +83,19 @@ class DisparityNet(nn.Module):
         self.attention = FrameAttention(head, widths.heads)
         self.out = nn.Linear(head, 1)
         nn.init.zeros_(self.out.weight)
-        nn.init.constant_(self.out.bias, PATCH / 2)  # start in the middle of the range
+        # start in the middle of the range (with the peak prior: at the soft-argmax)
+        nn.init.constant_(self.out.bias, 0.0 if peak_prior else PATCH / 2)
+        # squashed row r holds strip rows 2r, 2r + 1; a template-size window at disparity
+        # offset d centres on strip row d + 15, so the row r matches d = 2r - 14.5
+        self.register_buffer(
+            "row_disparity", 2.0 * torch.arange(PATCH) - (PATCH // 2 - 0.5), persistent=False
+        )
 
     @classmethod
-    def from_preset(cls, preset: DisparityPreset | str, num_bins: int = 5) -> DisparityNet:
-        return cls(PRESETS[DisparityPreset(preset)], num_bins)
+    def from_preset(
+        cls, preset: DisparityPreset | str, num_bins: int = 5, peak_prior: bool = False
+    ) -> DisparityNet:
+        return cls(PRESETS[DisparityPreset(preset)], num_bins, peak_prior)
 
     def forward(
         self, template: torch.Tensor, strip: torch.Tensor, groups: torch.Tensor | None = None
@@ -98,4 +111,7 @@ class DisparityNet(nn.Module):
         x = torch.cat([self.reduce_template(t_map), self.reduce_events(e_map), corr], dim=1)
         vector = self.joint(x).flatten(1)
         fused = self.attention(vector, None, groups)
-        return self.out(fused)[:, 0]
+        out = self.out(fused)[:, 0]
+        if self.peak_prior:  # soft-argmax along the disparity axis (rows of the map)
+            out = out + corr[:, 0].sum(-1) @ self.row_disparity
+        return out

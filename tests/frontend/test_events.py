@@ -2,7 +2,7 @@ import numpy as np
 import pytest
 
 from evvo.errors import TrackingError
-from evvo.frontend.events import sbt_max_patches, sbt_max_patches_loop
+from evvo.frontend.events import patch_event_counts, sbt_max_patches, sbt_max_patches_loop
 
 
 def _events(rng, n, w=80, h=60, t0=1000, t1=11000):
@@ -66,3 +66,16 @@ def test_events_outside_the_window_are_ignored():
     p = np.zeros(3, np.int8)
     patch = sbt_max_patches(x, y, t, p, 0, 1000, np.array([[5.5, 5.5]]), patch_size=5)
     assert np.count_nonzero(patch) == 1 and patch.max() == pytest.approx(0.5)
+
+
+def test_patch_event_counts_match_a_brute_force_count():
+    rng = np.random.default_rng(3)
+    x = rng.uniform(0, 100, 500).astype(np.float32)
+    y = rng.uniform(0, 80, 500).astype(np.float32)
+    centers = rng.uniform(0, 100, (7, 2))
+    counts = patch_event_counts(x, y, centers, 31)
+    left, top = centers[:, :1] - 15.5, centers[:, 1:] - 15.5
+    col, row = np.floor(x[None] - left), np.floor(y[None] - top)
+    brute = ((col >= 0) & (col < 31) & (row >= 0) & (row < 31)).sum(1)
+    np.testing.assert_array_equal(counts, brute)
+    assert patch_event_counts(x[:0], y[:0], centers).tolist() == [0] * 7

@@ -29,7 +29,8 @@ def aligned(tmp_path_factory):
 def test_tracker_state_follows_added_and_dropped_tracks():
     torch.manual_seed(0)
     net = TrackerNet.from_preset("cpu")
-    tracker = HybridTracker(net, TrackerConfig(mode=TrackMode.events, max_step_px=1e9), (64, 48))
+    config = TrackerConfig(mode=TrackMode.events, max_step_px=1e9, min_patch_events=0)
+    tracker = HybridTracker(net, config, (64, 48))
     frame = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
     tracker.add(np.array([0, 1]), np.array([[20.0, 20.0], [40.0, 25.0]]), frame, 0)
     x = np.array([20, 21, 40], np.uint16)
@@ -43,6 +44,57 @@ def test_tracker_state_follows_added_and_dropped_tracks():
     assert tracker.tracks.state.lstm[0].shape[0] == len(tracker.tracks)
     with pytest.raises(TrackingError, match="events or hybrid"):
         HybridTracker(net, TrackerConfig(mode=TrackMode.klt), (64, 48))
+
+
+def _sparse_window(rng, t0_us, n=20, centre=(32, 24)):
+    """n events near ``centre`` in [t0_us, t0_us + 10 ms), time-ordered."""
+    x = np.clip(rng.normal(centre[0], 4, n), 0, 63).astype(np.uint16)
+    y = np.clip(rng.normal(centre[1], 4, n), 0, 47).astype(np.uint16)
+    t = np.sort(rng.integers(t0_us, t0_us + 10_000, n))
+    return x, y, t, rng.integers(0, 2, n).astype(np.int8), t0_us, t0_us + 10_000
+
+
+def test_slow_motion_windows_wait_for_events_up_to_the_longest_window(monkeypatch):
+    torch.manual_seed(0)
+    config = TrackerConfig(
+        mode=TrackMode.events, max_step_px=1e9, min_patch_events=50, max_window_us=40_000
+    )
+    tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (64, 48))
+    frame = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
+    tracker.add(np.array([0]), np.array([[32.0, 24.0]]), frame, 0)
+    windows = []
+    advance = tracker._advance
+
+    def spy(x, y, t, p, t0, t1):
+        windows.append((t0, t1, len(t)))
+        advance(x, y, t, p, t0, t1)
+
+    monkeypatch.setattr(tracker, "_advance", spy)
+    rng = np.random.default_rng(1)
+    tracker.step(*_sparse_window(rng, 0))  # 20 events < 50: held
+    assert windows == [] and len(tracker.history[0]) == 1
+    tracker.step(*_sparse_window(rng, 10_000))  # 40 < 50: held
+    tracker.step(*_sparse_window(rng, 20_000))  # 60 >= 50: one step over the three windows
+    assert windows == [(0, 30_000, 60)] and len(tracker.history[0]) == 2
+    for k in range(3, 7):  # 10 events a window: 40 after 40 ms, the longest window steps
+        tracker.step(*_sparse_window(rng, 10_000 * k, n=10))
+    assert windows[-1] == (30_000, 70_000, 40)
+    tracker.step(*_sparse_window(rng, 70_000, n=10))  # held, then a frame flushes it
+    tracker.frame(frame, 80_000)
+    assert windows[-1] == (70_000, 80_000, 10) and len(windows) == 3
+    assert tracker._pending.t0_us is None and tracker.history[0][-1][0] == 80_000
+
+
+def test_every_window_steps_without_the_event_threshold():
+    torch.manual_seed(0)
+    config = TrackerConfig(mode=TrackMode.events, max_step_px=1e9, min_patch_events=0)
+    tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (64, 48))
+    frame = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
+    tracker.add(np.array([0]), np.array([[32.0, 24.0]]), frame, 0)
+    rng = np.random.default_rng(1)
+    for k in range(3):
+        tracker.step(*_sparse_window(rng, 10_000 * k))
+    assert [t for t, _ in tracker.history[0]] == [0, 10_000, 20_000, 30_000]
 
 
 def test_eval_tracks_events_and_hybrid(aligned):

@@ -63,8 +63,11 @@ class TrainDisparityConfig(BaseModel):
     window_us: int = Field(20_000, gt=0, description="events before the frame, us")
     d_min: float = Field(0.0, ge=0, description="smallest disparity of the strip, px")
     num_bins: int = Field(5, gt=0)
+    peak_prior: bool = Field(
+        False, description="the head refines the soft-argmax of the correlation (DisparityNet)"
+    )
     shift_px: int = Field(
-        8, ge=0, lt=PATCH // 2, description="random shift of the strip along the axis, px"
+        8, ge=0, lt=PATCH, description="random shift of the strip along the axis, px"
     )
     iterations: int = Field(3000, gt=0)
     batch_frames: int = Field(4, gt=0)
@@ -239,7 +242,7 @@ def train_disparity(
     out_dir.mkdir(parents=True, exist_ok=True)
     train, held_out = build_datasets(cfg, rng, progress, ctx)
     frames = train.frames
-    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins).to(device)
+    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins, cfg.peak_prior).to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:
@@ -308,7 +311,9 @@ def load_disparity(path: Path) -> DisparityNet:
     """A trained network from a checkpoint written by :func:`train_disparity`."""
     ckpt = read_checkpoint(path, FORMAT, "disparity")
     config = ckpt.get("config", {})
-    net = DisparityNet.from_preset(ckpt["preset"], int(config.get("num_bins", 5)))
+    net = DisparityNet.from_preset(
+        ckpt["preset"], int(config.get("num_bins", 5)), bool(config.get("peak_prior", False))
+    )
     net.load_state_dict(ckpt["model"])
     net.trained_window_us = int(config.get("window_us", 20_000))
     net.trained_d_min = float(config.get("d_min", 0.0))

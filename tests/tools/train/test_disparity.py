@@ -24,6 +24,26 @@ def test_network_shapes_and_determinism():
     np.testing.assert_allclose(net(t, s2, groups)[:3].detach(), a[:3].detach(), atol=1e-6)
 
 
+def test_peak_prior_follows_the_correlation_and_is_kept_in_the_checkpoint(tmp_path):
+    from evvo.tools.train.checkpoints import save_checkpoint
+    from evvo.tools.train.disparity import FORMAT, TrainDisparityConfig, load_disparity
+
+    torch.manual_seed(0)
+    t, s = torch.rand(4, 3, 31, 31), torch.rand(4, 10, STRIP, 31)
+    plain = DisparityNet.from_preset("cpu").eval()
+    # an untrained plain head predicts the middle of the range whatever the input
+    torch.testing.assert_close(plain(t, s), torch.full((4,), 15.5))
+    peak = DisparityNet.from_preset("cpu", peak_prior=True).eval()
+    out = peak(t, s)  # untrained: the soft-argmax of the correlation, input-dependent
+    assert out.std() > 0 and ((out > -14.5) & (out < 45.5)).all()
+    path = tmp_path / "peak.pt"
+    cfg = TrainDisparityConfig(peak_prior=True)
+    save_checkpoint(path, peak, None, cfg, 0, {}, None, FORMAT)
+    loaded = load_disparity(path)
+    assert loaded.peak_prior
+    torch.testing.assert_close(loaded(t, s), out)
+
+
 @pytest.mark.parametrize(
     ("axis", "sign"),
     [(DisparityAxis.v, 1), (DisparityAxis.v, -1), (DisparityAxis.u, 1), (DisparityAxis.u, -1)],
