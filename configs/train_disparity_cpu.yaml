@@ -13,6 +13,7 @@ data:
 window_us: 20000
 d_min: 0.0
 num_bins: 5
+peak_prior: true  # the head refines the correlation's soft-argmax (frontend/nets/disparity_net.py)
 shift_px: 8
 iterations: 8000
 batch_frames: 4

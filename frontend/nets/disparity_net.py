@@ -15,9 +15,11 @@ to a vector, frame attention mixes the features of the frame, and a linear head 
 disparity offset from the strip's start in px. Deviation from the paper (documented): a 31x31
 template instead of 63x63 (the shared encoder's input), no recurrence over a track's frames.
 
-``peak_prior`` (a variant, chosen at training time and stored in the checkpoint's config): the
-head predicts a residual to the soft-argmax of the correlation along the disparity axis, so the
-output follows where the template matches instead of a learned prior over the disparity range.
+``peak_prior`` (our addition, chosen at training time and stored in the checkpoint's config; the
+committed ``cpu`` weights use it): the head predicts a residual to the soft-argmax of the
+correlation along the disparity axis, so the output follows where the template matches instead
+of regressing towards the disparities seen most in training (without it, held-out small
+disparities came out 0.8 px too large and 10-15 px ones 5 px too small; docs/benchmarks.md).
 """
 
 from __future__ import annotations

@@ -42,6 +42,31 @@ def disparity_metrics(predicted: np.ndarray, gt: np.ndarray) -> dict:
     }
 
 
+def errors_by_disparity(predicted: np.ndarray, gt: np.ndarray, bin_px: float = 5.0) -> list[dict]:
+    """Where the errors are: per GT-disparity bin [lo, lo + bin_px), the points with a
+    prediction, MAE and bias (mean signed error, px): a regression towards the common
+    disparities shows as a positive bias at small and a negative one at large disparities."""
+    valid = np.isfinite(predicted)
+    predicted, gt = predicted[valid], gt[valid]
+    if len(gt) == 0:
+        return []
+    rows = []
+    for lo in np.arange(0.0, float(gt.max()) + bin_px, bin_px):
+        m = (gt >= lo) & (gt < lo + bin_px)
+        if m.any():
+            signed = predicted[m] - gt[m]
+            rows.append(
+                {
+                    "gt_from_px": float(lo),
+                    "gt_to_px": float(lo + bin_px),
+                    "num_points": int(m.sum()),
+                    "mae_px": float(np.abs(signed).mean()),
+                    "bias_px": float(signed.mean()),
+                }
+            )
+    return rows
+
+
 def gt_disparity_samples(
     gt_tracks: TracksGroundTruth, frame_times_us: np.ndarray
 ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
@@ -93,13 +118,12 @@ def evaluate_disparity(
             reference.append(d_gt)
     if not predicted:
         raise GroundTruthError(f"{sequence}: no GT track visible in both cameras at a frame")
-    result = disparity_metrics(np.concatenate(predicted), np.concatenate(reference))
+    predicted, reference = np.concatenate(predicted), np.concatenate(reference)
+    result = disparity_metrics(predicted, reference)
     result.update(
         disparity=method.value,
-        gt_disparity_range_px=[
-            float(np.min(np.concatenate(reference))),
-            float(np.max(np.concatenate(reference))),
-        ],
+        by_gt_disparity=errors_by_disparity(predicted, reference),
+        gt_disparity_range_px=[float(np.min(reference)), float(np.max(reference))],
     )
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)

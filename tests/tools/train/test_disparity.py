@@ -97,5 +97,6 @@ def test_committed_config_is_valid():
     root = Path(__file__).resolve().parents[3]
     cfg = load_train_config(root / "configs" / "train_disparity_cpu.yaml")
     assert cfg.data.preset == "demo" and len(cfg.data.seeds) == 20 and cfg.shift_px == 8
+    assert cfg.peak_prior  # the committed weights refine the correlation peak
     assert cfg.data.seeds[-1] == 159  # the held-out seed, as in frontend/weights/disparity_cpu.md
     assert len(set(cfg.data.seeds)) == 20 and cfg.iterations == 8000

@@ -1,0 +1,17 @@
+import numpy as np
+
+from evvo.tools.evaluate.disparity import disparity_metrics, errors_by_disparity
+
+
+def test_metrics_and_errors_by_disparity_on_hand_made_points():
+    gt = np.array([1.0, 2.0, 3.0, 7.0, 8.0, 12.0])
+    pred = np.array([2.0, 2.5, np.nan, 6.0, 2.0, 12.5])  # errors 1, 0.5, -, -1, -6, 0.5
+    m = disparity_metrics(pred, gt)
+    assert m["num_points"] == 5 and np.isclose(m["coverage"], 5 / 6)
+    assert np.isclose(m["mae_px"], 9 / 5) and np.isclose(m["pe1"], 1 / 5)
+    assert np.isclose(m["pe4"], 1 / 5)
+    rows = errors_by_disparity(pred, gt, bin_px=5.0)
+    assert [(r["gt_from_px"], r["num_points"]) for r in rows] == [(0.0, 2), (5.0, 2), (10.0, 1)]
+    assert np.isclose(rows[0]["bias_px"], 0.75) and np.isclose(rows[1]["bias_px"], -3.5)
+    assert np.isclose(rows[1]["mae_px"], 3.5) and np.isclose(rows[2]["mae_px"], 0.5)
+    assert errors_by_disparity(np.full(3, np.nan), gt[:3]) == []
