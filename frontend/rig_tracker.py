@@ -110,13 +110,14 @@ class RigTracker:
         tr = self.tracker.tracks
         return features.detect(image_plane, config, tr.uv + tr.offset).astype(np.float64)
 
-    def events(self, window: EventWindow) -> None:
+    def events(self, window: EventWindow) -> bool:
+        """One event window; whether the tracks moved (see :meth:`HybridTracker.step`)."""
         if self.aligned:
             x, y = window.x, window.y
         else:
             xy = self.rect.event.rectify_events(window.x, window.y)
             x, y = xy[:, 0], xy[:, 1]
-        self.tracker.step(x, y, window.t_us, window.p, window.t0_us, window.t1_us)
+        return self.tracker.step(x, y, window.t_us, window.p, window.t0_us, window.t1_us)
 
     def positions(self) -> tuple[np.ndarray, np.ndarray]:
         """(ids (N,), raw event-camera pixels (N, 2)) of the active tracks."""
@@ -160,8 +161,10 @@ def drive(
 
     At each frame: disparity refresh and KLT (:meth:`RigTracker.frame`), then
     ``on_frame(frame, image_plane)`` (to start tracks), then ``(t, frame)`` is yielded. Windows
-    are ``window_us`` long and end at the next frame at the latest; after a window that does not
-    end at a frame, ``(t, None)`` is yielded.
+    are ``window_us`` long and end at the next frame at the latest; after a window that moved the
+    tracks and does not end at a frame, ``(t, None)`` is yielded (a window held for a longer
+    step yields nothing: the positions would be those of an earlier time). Events still held at
+    the end are stepped on (the tracks' history gets them).
     """
     times = frames.ts_us
     i = int(np.searchsorted(times, t0_us))
@@ -179,7 +182,10 @@ def drive(
         t_next = min(t + window_us, t1_us)
         if i < len(frames):
             t_next = min(t_next, int(times[i]))
-        tracker.events(events.read(t, t_next))
-        if t_next < t1_us and (i >= len(frames) or times[i] > t_next):
+        moved = tracker.events(events.read(t, t_next))
+        if moved and t_next < t1_us and (i >= len(frames) or times[i] > t_next):
             yield t_next, None
         t = t_next
+    last = tracker.tracker.flush()  # the held events reach the tracks' history
+    if last is not None and last < t1_us:
+        yield last, None

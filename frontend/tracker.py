@@ -118,30 +118,35 @@ class HybridTracker:
             if self.record_history:
                 self.history[k] = [(t_us, p.astype(np.float64))]
 
-    def step(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> None:
+    def step(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> bool:
         """Advance every active track through the events of [t0_us, t1_us) (the window may
-        wait for more events, see the module docstring)."""
+        wait for more events, see the module docstring). Returns whether the tracks moved
+        (False while the window waits: their positions are those of the last step)."""
         t = self.tracks
         if len(t) == 0:
             self._pending.clear()
-            return
+            return False
         x, y, t_us_events, p, t0_us = self._pending.join(x, y, t_us_events, p, t0_us)
         c = self.config
         if c.min_patch_events and t1_us - t0_us < c.max_window_us:
             if np.median(patch_event_counts(x, y, t.uv, PATCH)) < c.min_patch_events:
                 self._pending.hold(x, y, t_us_events, p, t0_us, t1_us)
-                return
+                return False
         self._advance(x, y, t_us_events, p, t0_us, t1_us)
+        return True
 
-    def flush(self) -> None:
-        """Step on the events still waiting for a longer window (before a frame or new
-        tracks)."""
+    def flush(self) -> int | None:
+        """Step on the events still waiting for a longer window (before a frame, new tracks,
+        or at the end); returns the end time of that step, None when nothing moved."""
         t1_us = self._pending.t1_us
+        moved = None
         if self._pending.t0_us is not None and len(self.tracks):
             x, y, ts, p, t0_us = self._pending.join(*_NO_EVENTS, 0)
             if len(ts):
                 self._advance(x, y, ts, p, t0_us, t1_us)
+                moved = t1_us
         self._pending.clear()
+        return moved
 
     @torch.no_grad()
     def _advance(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> None:

@@ -121,12 +121,14 @@ def test_run_events_mode_on_the_aligned_rig(sim_root, tmp_path):
             "hybrid",
             "--disparity",
             "gt",
+            "--set",
+            "tracker.min_patch_events=0",
             "--json",
         ],
     )
     assert result.exit_code == 0, result.output
     info = json.loads(result.stdout)
-    # the network steps at every 10 ms event window, not only at frames
+    # without the event threshold the network steps at every 10 ms window, not only at frames
     assert info["num_poses"] > 30 and info["counts"]["keyframes"] >= 1
 
 

@@ -19,7 +19,8 @@ template instead of 63x63 (the shared encoder's input), no recurrence over a tra
 committed ``cpu`` weights use it): the head predicts a residual to the soft-argmax of the
 correlation along the disparity axis, so the output follows where the template matches instead
 of regressing towards the disparities seen most in training (without it, held-out small
-disparities came out 0.8 px too large and 10-15 px ones 5 px too small; docs/benchmarks.md).
+disparities came out 0.8 px too large; 10-15 px ones are still about 5 px too small with it;
+docs/benchmarks.md).
 """
 
 from __future__ import annotations

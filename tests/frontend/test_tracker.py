@@ -71,10 +71,10 @@ def test_slow_motion_windows_wait_for_events_up_to_the_longest_window(monkeypatc
 
     monkeypatch.setattr(tracker, "_advance", spy)
     rng = np.random.default_rng(1)
-    tracker.step(*_sparse_window(rng, 0))  # 20 events < 50: held
+    assert not tracker.step(*_sparse_window(rng, 0))  # 20 events < 50: held
     assert windows == [] and len(tracker.history[0]) == 1
-    tracker.step(*_sparse_window(rng, 10_000))  # 40 < 50: held
-    tracker.step(*_sparse_window(rng, 20_000))  # 60 >= 50: one step over the three windows
+    assert not tracker.step(*_sparse_window(rng, 10_000))  # 40 < 50: held
+    assert tracker.step(*_sparse_window(rng, 20_000))  # 60 >= 50: one step over three windows
     assert windows == [(0, 30_000, 60)] and len(tracker.history[0]) == 2
     for k in range(3, 7):  # 10 events a window: 40 after 40 ms, the longest window steps
         tracker.step(*_sparse_window(rng, 10_000 * k, n=10))
@@ -83,6 +83,8 @@ def test_slow_motion_windows_wait_for_events_up_to_the_longest_window(monkeypatc
     tracker.frame(frame, 80_000)
     assert windows[-1] == (70_000, 80_000, 10) and len(windows) == 3
     assert tracker._pending.t0_us is None and tracker.history[0][-1][0] == 80_000
+    tracker.step(*_sparse_window(rng, 80_000, n=10))  # held at the end: flush() steps on it
+    assert tracker.flush() == 90_000 and tracker.flush() is None
 
 
 def test_every_window_steps_without_the_event_threshold():
