@@ -115,7 +115,10 @@ class TrackerConfig(_Section):
         "(slow motion: longer windows, up to max_window_us); 0: step at every window",
     )
     max_window_us: int = Field(
-        40_000, gt=0, description="longest event window of one network step, us"
+        40_000,
+        gt=0,
+        description="longest event window of one network step, us (whole data windows: "
+        "the step comes at the first window end at or past it)",
     )
     device: str = Field("cpu", description="torch device for the network")
     num_threads: int = Field(2, gt=0, le=256, description="torch CPU threads")

@@ -22,7 +22,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field
 
-from evvo.errors import TrackingError
+from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs
 from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet, DisparityPreset
 from evvo.frontend.nets.tracker_net import count_parameters
@@ -235,6 +235,12 @@ def train_disparity(
     distributed run; every rank trains on its shard and the gradients are averaged)."""
     ctx = ctx or DistContext()
     device = training_device(cfg.device, ctx)  # before any work: a clear error
+    if resume is not None:  # the same state-dict keys: a variant mismatch would load silently
+        trained = bool(read_checkpoint(resume, FORMAT, "disparity")["config"].get("peak_prior"))
+        if trained != cfg.peak_prior:
+            raise ConfigError(
+                f"{resume} was trained with peak_prior={trained}, the config says {cfg.peak_prior}"
+            )
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)

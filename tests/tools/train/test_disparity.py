@@ -42,6 +42,11 @@ def test_peak_prior_follows_the_correlation_and_is_kept_in_the_checkpoint(tmp_pa
     loaded = load_disparity(path)
     assert loaded.peak_prior
     torch.testing.assert_close(loaded(t, s), out)
+    from evvo.errors import ConfigError
+    from evvo.tools.train.disparity import train_disparity
+
+    with pytest.raises(ConfigError, match="peak_prior=True"):  # before any data is built
+        train_disparity(TrainDisparityConfig(peak_prior=False), tmp_path / "run", resume=path)
 
 
 @pytest.mark.parametrize(
