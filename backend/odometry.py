@@ -146,7 +146,9 @@ class Odometry:
         seen = lm >= 0
         guess = self._history.predict(t_us)
         T, source, inliers = guess, "predicted", np.zeros(len(lm), bool)
-        if not self.window.is_empty:
+        # no live landmark at all (the first frames, before any track has a depth): nothing to
+        # localise against yet; the motion prediction stands and it is no PnP failure
+        if not self.window.is_empty and self.landmarks:
             points = np.array([self.landmarks[j] for j in lm[seen]]).reshape(-1, 3)
             result = solve_pnp(
                 points,

@@ -121,3 +121,26 @@ def test_odometry_survives_tracking_loss():
     assert odo.counts.resets >= 1
     assert any(f.kind == "restart" for f in odo.failures)
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.5
+
+
+def test_frames_before_any_depth_are_no_failures():
+    """The first steps of a run, before any track has a depth: no landmark to localise
+    against, the prediction stands, nothing counts as a PnP failure; then landmarks start."""
+    rng = np.random.default_rng(2)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    traj = _trajectory(20)
+    T0 = traj[0][1]
+    for i, (t_us, T_true) in enumerate(traj):
+        T_rel = invert_se3(T0) @ T_true
+        ids, uv, z = _observe(transform_points(invert_se3(T0), points), T_rel, np.eye(4), rng, 0.3)
+
+        def depth_fn(mask, z=z, known=i >= 8):
+            d = z[mask] if known else np.full(int(mask.sum()), np.nan)
+            return d, 0.01 * d
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+        assert np.all(np.isfinite(pose.T_world_body))
+    assert odo.counts.pnp_failed == 0 and odo.counts.resets == 0 and not odo.failures
+    assert odo.counts.landmarks_created > 0 and odo.counts.pnp_ok > 0
+    assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.1
