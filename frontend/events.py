@@ -37,23 +37,40 @@ def sbt_max_patches(
         (N, 2 * num_bins, H, W) float32; cell (i, j) of a patch covers pixels with
         ``floor(x - (u - W / 2)) == j`` and ``floor(y - (v - H / 2)) == i``.
     """
-    window = t1_us - t0_us
-    if window <= 0:
+    if t1_us <= t0_us:
         raise TrackingError(f"event window [{t0_us}, {t1_us}) us is empty")
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
     rows, size = (patch_size, patch_size) if np.isscalar(patch_size) else patch_size
-    n, channels = len(centers), 2 * num_bins
-    out = np.zeros(n * channels * rows * size, np.float32)
+    n = len(centers)
     if n == 0 or len(t_us) == 0:
-        return out.reshape(n, channels, rows, size)
+        return np.zeros((n, 2 * num_bins, rows, size), np.float32)
     t_all = np.asarray(t_us)
     in_window = (t_all >= t0_us) & (t_all < t1_us)
     if not in_window.all():  # events outside the window would land in wrong channels
         x, y, t_us, p = (np.asarray(a)[in_window] for a in (x, y, t_us, p))
-    feature, event, row, col = _patch_cells(x, y, centers, rows, size)
+    cells = patch_cells(x, y, centers, rows, size)
+    return sbt_max_from_cells(cells, t_us, p, t0_us, t1_us, n, (rows, size), num_bins)
+
+
+def sbt_max_from_cells(
+    cells: tuple[np.ndarray, ...],
+    t_us: np.ndarray,
+    p: np.ndarray,
+    t0_us: int,
+    t1_us: int,
+    n: int,
+    shape: tuple[int, int],
+    num_bins: int = 5,
+) -> np.ndarray:
+    """SBT-Max patches (n, 2 * num_bins, rows, cols) from :func:`patch_cells` of events that
+    all lie in [t0_us, t1_us) (so a caller that counted the cells need not find them again)."""
+    rows, size = shape
+    channels = 2 * num_bins
+    out = np.zeros(n * channels * rows * size, np.float32)
+    feature, event, row, col = cells
     if len(event) == 0:
         return out.reshape(n, channels, rows, size)
-    tau = (np.asarray(t_us)[event] - t0_us) / window  # in [0, 1)
+    tau = (np.asarray(t_us)[event] - t0_us) / (t1_us - t0_us)  # in [0, 1)
     bins = np.minimum((tau * num_bins).astype(np.int64), num_bins - 1)
     channel = 2 * bins + np.asarray(p)[event].astype(np.int64)
     value = np.maximum(tau, 1e-6).astype(np.float32)  # (0, 1]: 0 stays "no event"
@@ -68,11 +85,11 @@ def patch_event_counts(
     """(N,) int: the number of events (x, y) (M,) inside each feature's P x P patch (the cells
     :func:`sbt_max_patches` fills)."""
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
-    feature, *_ = _patch_cells(x, y, centers, patch_size, patch_size)
+    feature, *_ = patch_cells(x, y, centers, patch_size, patch_size)
     return np.bincount(feature, minlength=len(centers))
 
 
-def _patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
+def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
     """Every (feature, event) pair with the event inside the feature's rows x size patch, and
     the cell (row, col) it falls in: four (K,) int64 arrays. Events are sorted by column once,
     each feature takes its column strip by binary search, then one vectorised pass."""

@@ -119,6 +119,10 @@ class RigTracker:
             x, y = xy[:, 0], xy[:, 1]
         return self.tracker.step(x, y, window.t_us, window.p, window.t0_us, window.t1_us)
 
+    def flush(self) -> int | None:
+        """Step on held events (see :meth:`HybridTracker.flush`)."""
+        return self.tracker.flush()
+
     def positions(self) -> tuple[np.ndarray, np.ndarray]:
         """(ids (N,), raw event-camera pixels (N, 2)) of the active tracks."""
         tr = self.tracker.tracks
@@ -186,6 +190,6 @@ def drive(
         if moved and t_next < t1_us and (i >= len(frames) or times[i] > t_next):
             yield t_next, None
         t = t_next
-    last = tracker.tracker.flush()  # the held events reach the tracks' history
+    last = tracker.flush()  # the held events reach the tracks' history
     if last is not None and last < t1_us:
         yield last, None

@@ -31,7 +31,7 @@ import torch
 from evvo.config import TrackerConfig, TrackMode
 from evvo.errors import TrackingError
 from evvo.frontend import klt
-from evvo.frontend.events import patch_event_counts, sbt_max_patches
+from evvo.frontend.events import patch_cells, sbt_max_from_cells
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
 
 
@@ -124,35 +124,35 @@ class HybridTracker:
         (False while the window waits: their positions are those of the last step)."""
         t = self.tracks
         if len(t) == 0:
-            self._pending.clear()
+            self._pending.take()
             return False
         x, y, t_us_events, p, t0_us = self._pending.join(x, y, t_us_events, p, t0_us)
+        cells = patch_cells(x, y, t.uv, PATCH, PATCH)  # counted here, filled by _advance
         c = self.config
         if c.min_patch_events and t1_us - t0_us < c.max_window_us:
-            if np.median(patch_event_counts(x, y, t.uv, PATCH)) < c.min_patch_events:
+            counts = np.bincount(cells[0], minlength=len(t))
+            if np.median(counts) < c.min_patch_events:
                 self._pending.hold(x, y, t_us_events, p, t0_us, t1_us)
                 return False
-        self._advance(x, y, t_us_events, p, t0_us, t1_us)
+        self._advance(t_us_events, p, t0_us, t1_us, cells)
         return True
 
     def flush(self) -> int | None:
         """Step on the events still waiting for a longer window (before a frame, new tracks,
         or at the end); returns the end time of that step, None when nothing moved."""
-        t1_us = self._pending.t1_us
-        moved = None
-        if self._pending.t0_us is not None and len(self.tracks):
-            x, y, ts, p, t0_us = self._pending.join(*_NO_EVENTS, 0)
-            if len(ts):
-                self._advance(x, y, ts, p, t0_us, t1_us)
-                moved = t1_us
-        self._pending.clear()
-        return moved
+        held, t0_us, t1_us = self._pending.take()
+        if held is None or len(held[2]) == 0 or not len(self.tracks):
+            return None
+        x, y, ts, p = held
+        self._advance(ts, p, t0_us, t1_us, patch_cells(x, y, self.tracks.uv, PATCH, PATCH))
+        return t1_us
 
     @torch.no_grad()
-    def _advance(self, x, y, t_us_events, p, t0_us: int, t1_us: int) -> None:
+    def _advance(self, t_us_events, p, t0_us: int, t1_us: int, cells) -> None:
+        """One network step on the events of [t0_us, t1_us), given their patch cells."""
         t = self.tracks
-        patches = sbt_max_patches(
-            x, y, t_us_events, p, t0_us, t1_us, t.uv, PATCH, self.config.num_bins
+        patches = sbt_max_from_cells(
+            cells, t_us_events, p, t0_us, t1_us, len(t), (PATCH, PATCH), self.config.num_bins
         )
         delta, t.state = self.net(t.template, torch.from_numpy(patches), t.state)
         delta = delta.numpy().astype(np.float64)
@@ -229,32 +229,34 @@ class HybridTracker:
             t.state = t.state.select(keep)
 
 
-_NO_EVENTS = (np.zeros(0), np.zeros(0), np.zeros(0, np.int64), np.zeros(0, np.int64))
-
-
 @dataclass
 class _PendingEvents:
-    """Event windows held back for a longer network step (bounded by ``max_window_us``)."""
+    """Event windows held back for a longer network step (bounded by ``max_window_us``):
+    their events (x, y, t_us, p) joined, and the span they cover."""
 
-    parts: list[tuple[np.ndarray, ...]] = field(default_factory=list)
+    events: tuple[np.ndarray, ...] | None = None
     t0_us: int | None = None
     t1_us: int | None = None
 
     def hold(self, x, y, t_us, p, t0_us: int, t1_us: int) -> None:
-        self.parts, self.t0_us, self.t1_us = [(x, y, t_us, p)], t0_us, t1_us
+        self.events, self.t0_us, self.t1_us = (x, y, t_us, p), t0_us, t1_us
 
     def join(self, x, y, t_us, p, t0_us: int):
-        """The held events followed by these: (x, y, t_us, p, window start)."""
-        if self.t0_us is None:
+        """The held events followed by these: (x, y, t_us, p, window start); empties."""
+        held, start, _ = self.take()
+        if held is None:
             return x, y, t_us, p, t0_us
-        parts = [*self.parts, (x, y, t_us, p)]
-        joined = [np.concatenate([np.asarray(a[i]) for a in parts]) for i in range(4)]
-        start = self.t0_us
-        self.clear()
+        joined = (
+            np.concatenate([np.asarray(a), np.asarray(b)])
+            for a, b in zip(held, (x, y, t_us, p), strict=True)
+        )
         return (*joined, start)
 
-    def clear(self) -> None:
-        self.parts, self.t0_us, self.t1_us = [], None, None
+    def take(self):
+        """(held events or None, t0_us, t1_us), and forget them."""
+        out = (self.events, self.t0_us, self.t1_us)
+        self.events, self.t0_us, self.t1_us = None, None, None
+        return out
 
 
 def _grow_state(state: TrackerState | None, n: int) -> TrackerState | None:

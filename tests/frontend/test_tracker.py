@@ -65,9 +65,9 @@ def test_slow_motion_windows_wait_for_events_up_to_the_longest_window(monkeypatc
     windows = []
     advance = tracker._advance
 
-    def spy(x, y, t, p, t0, t1):
+    def spy(t, p, t0, t1, cells):
         windows.append((t0, t1, len(t)))
-        advance(x, y, t, p, t0, t1)
+        advance(t, p, t0, t1, cells)
 
     monkeypatch.setattr(tracker, "_advance", spy)
     rng = np.random.default_rng(1)
