@@ -20,7 +20,13 @@ import numpy as np
 from evvo.backend.geometry import extrapolate, transform_points
 from evvo.backend.keyframes import KeyframeRef, keyframe_reason
 from evvo.backend.pnp import PnPResult, solve_pnp
-from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
+from evvo.backend.smoother import (
+    NewLandmarks,
+    Observations,
+    PinholeCamera,
+    Ranges,
+    SlidingWindow,
+)
 from evvo.config import BackendConfig
 from evvo.errors import BackendError
 from evvo.sequence.calib import invert_se3
@@ -197,8 +203,9 @@ class Odometry:
         obs = Observations(
             camera, np.concatenate([lm[use], new.ids]), np.concatenate([uv_px[use], uv_px[new_idx]])
         )
+        ranges = self._ranges_again(camera, uv_px, lm, use, depth_fn)
         try:
-            T = self.window.update(k, t_s, T_guess, [obs], new)
+            T = self.window.update(k, t_s, T_guess, [obs], new, ranges)
             jump = _jump(T, T_guess, self.config)
             if jump:
                 raise BackendError(f"smoother pose {jump}")
@@ -232,25 +239,33 @@ class Odometry:
         valid = np.isfinite(z) & (z > 0) & np.isfinite(sigma) & (sigma > 0)
         self.counts.depth_rejected += int((~valid).sum())
         idx = np.flatnonzero(candidates)[valid]
-        z, sigma = z[valid], sigma[valid]
-        cam = self.cameras[camera]
-        K = cam.K
-        rays = np.stack(
-            [
-                (uv_px[idx, 0] - K[0, 2]) / K[0, 0],
-                (uv_px[idx, 1] - K[1, 2]) / K[1, 1],
-                np.ones(len(idx)),
-            ],
-            axis=1,
-        )
-        p_cam = rays * z[:, None]
-        p_body = transform_points(cam.T_body_cam, p_cam)
-        range_m = np.linalg.norm(p_body, axis=1)
-        range_sigma = sigma * range_m / z
+        p_body, range_m, range_sigma = self._body_points(camera, uv_px[idx], z[valid], sigma[valid])
         ids = np.arange(self._next_landmark, self._next_landmark + len(idx), dtype=np.int64)
         self._next_landmark += len(idx)
         p_world = transform_points(T_world_body, p_body)
         return NewLandmarks(ids, p_world, range_m, range_sigma), idx
+
+    def _ranges_again(self, camera, uv_px, lm, use, depth_fn) -> Ranges:
+        """The depths this keyframe measures for landmarks it sees (``use``: (N,) bool)."""
+        again = use & (lm >= 0)
+        if not self.config.range_every_keyframe or not again.any():
+            return Ranges.empty()
+        z, sigma = depth_fn(again)
+        valid = np.isfinite(z) & (z > 0) & np.isfinite(sigma) & (sigma > 0)
+        idx = np.flatnonzero(again)[valid]
+        _, range_m, range_sigma = self._body_points(camera, uv_px[idx], z[valid], sigma[valid])
+        return Ranges(lm[idx], range_m, range_sigma)
+
+    def _body_points(self, camera, uv_px, z, sigma):
+        """Points (M, 3) in the body frame of pixels (M, 2) at depths ``z`` (M,) along
+        ``camera``'s axis, with their range from the body origin (M,) and its sigma (M,), m."""
+        K = self.cameras[camera].K
+        rays = np.column_stack(
+            [(uv_px[:, 0] - K[0, 2]) / K[0, 0], (uv_px[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(z))]
+        )
+        p_body = transform_points(self.cameras[camera].T_body_cam, rays * z[:, None])
+        range_m = np.linalg.norm(p_body, axis=1)
+        return p_body, range_m, sigma * range_m / z
 
     def _reject_outliers(self, k: int, obs: Observations) -> None:
         err = self.window.reprojection_errors(k, obs)

@@ -6,7 +6,9 @@ and landmarks ``l<j>`` (world points). Factors:
 - a projection factor (``GenericProjectionFactorCal3_S2`` with the camera's ``body_P_sensor``,
   Huber kernel) per observation, in any camera of the rig;
 - a range factor (``RangeFactor3D``) when a landmark is created, from the depth the disparity
-  module (or GT) gave, which fixes the scale;
+  module (or GT) gave, which fixes the scale, and one more at each later keyframe that measures
+  the landmark's depth again (:class:`Ranges`), so a long track's depth is the average of its
+  disparities, not its first one;
 - a prior on the first pose (and on the first pose after a reset) and a weak between factor
   from one keyframe to the next, so a keyframe that sees few landmarks stays determined.
 
@@ -79,6 +81,20 @@ class NewLandmarks:
 
 
 @dataclass
+class Ranges:
+    """Depths measured again at this keyframe: landmark ``ids`` (M,), range from the body origin
+    (M,) m with its sigma (M,) m."""
+
+    ids: np.ndarray
+    range_m: np.ndarray
+    range_sigma_m: np.ndarray
+
+    @staticmethod
+    def empty() -> Ranges:
+        return Ranges(np.zeros(0, np.int64), np.zeros(0), np.zeros(0))
+
+
+@dataclass
 class WindowState:
     """Current estimates: keyframe poses by index and landmark positions by id."""
 
@@ -127,9 +143,11 @@ class SlidingWindow:
         guess_T_world_body: np.ndarray,
         observations: list[Observations],
         new: NewLandmarks,
+        ranges: Ranges | None = None,
     ) -> np.ndarray:
-        """Add keyframe ``keyframe`` at ``t_s`` with its observations; returns its optimised
-        ``T_world_body``. Observations of landmarks not in the window are ignored.
+        """Add keyframe ``keyframe`` at ``t_s`` with its observations, the landmarks it creates
+        and the depths it measures again; returns its optimised ``T_world_body``. Observations
+        and ranges of landmarks not in the window are ignored.
 
         Raises:
             BackendError: gtsam could not solve the window (the caller resets it).
@@ -149,15 +167,21 @@ class SlidingWindow:
             relative = invert_se3(self.state.poses[k_prev]) @ guess_T_world_body
             between = gtsam.noiseModel.Diagonal.Sigmas(BETWEEN_SIGMAS)
             graph.add(gtsam.BetweenFactorPose3(X(k_prev), xk, to_pose3(relative), between))
+        new_ids = set(new.ids.tolist())
         for j, p, r, s in zip(
             new.ids.tolist(), new.p_world, new.range_m, new.range_sigma_m, strict=True
         ):
             if j in self.state.landmarks:
                 continue
             values.insert(L(j), np.asarray(p, np.float64))
-            noise = gtsam.noiseModel.Isotropic.Sigma(1, float(s))
-            graph.add(gtsam.RangeFactor3D(xk, L(j), float(r), noise))
+            graph.add(self._range_factor(xk, j, r, s))
             self.state.landmarks[j] = np.asarray(p, np.float64)
+        if ranges is not None:
+            for j, r, s in zip(
+                ranges.ids.tolist(), ranges.range_m, ranges.range_sigma_m, strict=True
+            ):
+                if j in self.state.landmarks and j not in new_ids:
+                    graph.add(self._range_factor(xk, j, r, s))
         for obs in observations:
             cal, body_P = self._cal[obs.camera], self._body_P[obs.camera]
             for j, uv in zip(obs.ids.tolist(), obs.uv_px, strict=True):
@@ -189,6 +213,13 @@ class SlidingWindow:
             raise BackendError(f"smoother gave no valid pose for keyframe {keyframe}")
         self._last_keyframe = (keyframe, t_s)
         return pose
+
+    def _range_factor(self, xk: int, j: int, range_m: float, sigma_m: float):
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
+        if self.config.range_huber_k > 0:
+            huber = gtsam.noiseModel.mEstimator.Huber.Create(self.config.range_huber_k)
+            noise = gtsam.noiseModel.Robust.Create(huber, noise)
+        return gtsam.RangeFactor3D(xk, L(j), float(range_m), noise)
 
     def reprojection_errors(self, keyframe: int, obs: Observations) -> np.ndarray:
         """(N,) px error of each observation against the current estimates (inf if unknown)."""

@@ -1,6 +1,3 @@
-# evvo default configuration: every tunable of every stage, with the model defaults.
-# Regenerate with: evvo config > configs/default.yaml (tests/test_config.py checks it matches).
-# Units are in the key names (_us, _s, _px, _m); see evvo/config.py for descriptions.
 data:
   event_camera: prophesee/left
   frame_camera: ovc/left
@@ -42,7 +39,8 @@ disparity:
   max_disparity_px: 90.0
   max_track_std_px: 2.0
   gt_relative_sigma: 0.01
-  sigma_px: 0.5
+  learned_sigma_px: 1.5
+  classical_sigma_px: 0.5
   classical_patch_px: 21
   event_window_us: 20000
   classical_min_score: 0.3
@@ -58,6 +56,8 @@ backend:
   keyframe_min_parallax_px: 8.0
   keyframe_min_tracked_fraction: 0.6
   keyframe_max_interval_s: 0.5
+  range_every_keyframe: false
+  range_huber_k: 1.345
   min_landmarks: 12
   max_jump_m: 1.0
   max_jump_deg: 30.0

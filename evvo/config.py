@@ -141,7 +141,12 @@ class DisparityConfig(_Section):
     gt_relative_sigma: float = Field(
         0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
     )
-    sigma_px: float = Field(0.5, gt=0, description="disparity noise of learned/classical, px")
+    learned_sigma_px: float = Field(
+        1.5, gt=0, description="disparity noise of the learned module (the landmark's depth), px"
+    )
+    classical_sigma_px: float = Field(
+        0.5, gt=0, description="disparity noise of the classical matcher (its depth), px"
+    )
     classical_patch_px: int = Field(21, ge=5, le=127, description="classical ZNCC patch side, px")
     event_window_us: int = Field(
         20_000, gt=0, description="events before the frame that disparity is matched in, us"
@@ -172,6 +177,12 @@ class BackendConfig(_Section):
     keyframe_min_tracked_fraction: float = Field(0.6, gt=0, le=1, description="below -> keyframe")
     keyframe_max_interval_s: float = Field(
         0.5, gt=0, description="longest gap between keyframes, s"
+    )
+    range_every_keyframe: bool = Field(
+        False, description="each keyframe measures its landmarks' depths again (range factors)"
+    )
+    range_huber_k: float = Field(
+        1.345, ge=0, description="Huber kernel on range factors, in sigmas (0: plain Gaussian)"
     )
     min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
     max_jump_m: float = Field(

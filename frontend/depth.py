@@ -167,6 +167,11 @@ class DisparityDepth:
         self.frame_camera = fr
         self.config = config.disparity
         self.matcher = matcher_cls(seq, config, self.rect)
+        self.sigma_px = (
+            config.disparity.learned_sigma_px
+            if config.disparity.method == DisparityMethod.learned
+            else config.disparity.classical_sigma_px
+        )
         self._history: dict[int, list[tuple[int, float]]] = {}
 
     def observe(self, step: TrackStep) -> None:
@@ -198,7 +203,7 @@ class DisparityDepth:
         rays = np.linalg.solve(self.rect.K_rect, np.column_stack([uv_rect, np.ones(n)]).T).T
         p_cam = (rays * z_rect[:, None]) @ self.rect.frame.R_rect_cam  # R^T p, row-wise
         z = p_cam[:, 2]
-        sigma = z * self.config.sigma_px / d  # dZ = Z^2 / (f b) dd = Z dd / d
+        sigma = z * self.sigma_px / d  # dZ = Z^2 / (f b) dd = Z dd / d
         return z, sigma
 
     def _measure(self, step: TrackStep, mask: np.ndarray) -> np.ndarray:

@@ -144,3 +144,33 @@ def test_frames_before_any_depth_are_no_failures():
     assert odo.counts.pnp_failed == 0 and odo.counts.resets == 0 and not odo.failures
     assert odo.counts.landmarks_created > 0 and odo.counts.pnp_ok > 0
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.1
+
+
+def test_depth_measured_again_at_keyframes_averages_its_noise():
+    """With independent depth noise at every keyframe (a well-calibrated stereo depth), the
+    range factor of each later keyframe makes a landmark's depth the average of its
+    measurements: the map ends closer to the truth than with the first measurement only."""
+    rng_points = np.random.default_rng(4)
+    points = _world_points(rng_points, 300)
+    traj = _trajectory(60)
+    T0 = traj[0][1]
+    local = transform_points(invert_se3(T0), points)
+    map_errors = {}
+    for again in (False, True):
+        rng = np.random.default_rng(5)
+        config = BackendConfig(range_every_keyframe=again, keyframe_min_parallax_px=2.0)
+        odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, config)
+        for t_us, T_true in traj:
+            ids, uv, z = _observe(local, invert_se3(T0) @ T_true, np.eye(4), rng, 0.2)
+            noisy = z * (1 + rng.normal(0, 0.08, len(z)))
+
+            def depth_fn(mask, noisy=noisy):
+                return noisy[mask], 0.08 * noisy[mask]
+
+            odo.process(t_us, "ev", ids, uv, depth_fn)
+        tracked = {j: t for t, j in odo._track_landmark.items()}
+        err = [np.linalg.norm(odo.landmarks[j] - local[t]) for j, t in tracked.items()]
+        assert len(err) > 30
+        map_errors[again] = float(np.median(err))
+        assert odo.counts.keyframes >= 5 and odo.counts.resets == 0
+    assert map_errors[True] < 0.8 * map_errors[False], map_errors
