@@ -31,7 +31,7 @@ from evvo.tools.distributed.ddp import (
     training_device,
     weights_digest,
 )
-from evvo.tools.simulate.config import build_config
+from evvo.tools.simulate.config import RigKind, build_config
 from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.checkpoints import (
     MetricsLog,
@@ -54,6 +54,11 @@ class TrainDataConfig(BaseModel):
     duration_s: float = Field(2.0, gt=0)
     seeds: list[int] = Field(default_factory=lambda: list(range(100, 112)))
     speeds: list[float] = Field(default_factory=lambda: [1.0, 2.0, 4.0])
+    rigs: list[RigKind] | None = Field(
+        None,
+        description="rig geometry of each seed, taken in turn like the speeds "
+        "(None: the trainer's default rig)",
+    )
     cache_dir: Path | None = None
 
     def simulated(
@@ -63,16 +68,20 @@ class TrainDataConfig(BaseModel):
         progress: bool = False,
         indices: list[int] | None = None,
     ) -> list[Path]:
-        """Simulate (once, cached) every seed (or those at ``indices``), the speeds taken in
-        turn; the data files."""
+        """Simulate (once, cached) every seed (or those at ``indices``), the speeds and rigs
+        (``rig`` when ``rigs`` is not set) taken in turn; the data files."""
         paths = []
         for i, seed in enumerate(self.seeds):
             if indices is not None and i not in indices:
                 continue
             speed = self.speeds[i % len(self.speeds)]
+            name = f"{prefix}_s{seed}_v{speed:g}"
+            if self.rigs:
+                rig = self.rigs[i % len(self.rigs)].value
+                name += "" if rig == RigKind.aligned.value else f"_{rig}"
             sim = build_config(
                 self.preset,
-                name=f"{prefix}_s{seed}_v{speed:g}",
+                name=name,
                 seed=seed,
                 duration_s=self.duration_s,
                 speed=speed,
@@ -246,6 +255,8 @@ def pose_supervised_loss(
     towards the reprojections (truncated L1)."""
     if seq.pose_gt is None:
         raise TrackingError("pose supervision needs pose ground truth")
+    if not seq.aligned:
+        raise TrackingError("pose supervision needs aligned-rig sequences (data.rigs: [aligned])")
     start = seq.starts[start_index]
     times = start.t_us + seq.step_us * np.arange(steps + 1)
     poses = seq.pose_gt.interpolate(times)  # (S + 1, 4, 4) T_world_cam

@@ -1,8 +1,12 @@
-"""Training data for the tracker: simulated aligned-rig sequences with GT tracks, in memory.
+"""Training data for the tracker: simulated sequences with GT tracks, in memory.
 
-A :class:`TrackSequence` holds one sequence's events (sorted by time), frames and GT tracks
-(frame-camera positions, which are the event camera's on the aligned rig) so that training can
-build SBT-Max patches at the network's own predictions, step after step.
+A :class:`TrackSequence` holds one sequence's events (sorted by time), templates and GT tracks
+in the event plane, so that training can build SBT-Max patches at the network's own
+predictions, step after step. The planes are those the tracker works in
+(:mod:`evvo.frontend.rig_tracker`): on the aligned rig the frame camera's pixels (which are the
+event camera's); on a side-by-side rig the rectified pair, with the template cut from the
+rectified frame at the track's frame position and the GT at its rectified event-camera position
+(the frame position moved by the GT disparity).
 """
 
 from __future__ import annotations
@@ -17,6 +21,8 @@ from evvo.frontend.tracker import templates_from_frame
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
 
+EVENT_CAMERA, FRAME_CAMERA = "prophesee/left", "ovc/left"
+
 
 @dataclass
 class Start:
@@ -24,32 +30,43 @@ class Start:
 
     frame_index: int
     t_us: int
-    gt_uv: np.ndarray  # (K, S + 1, 2): position at the start and after each step
-    templates: np.ndarray  # (K, 31, 31) float32 in [0, 1]
+    gt_uv: np.ndarray  # (K, S + 1, 2): event-plane position at the start and after each step
+    templates: np.ndarray  # (K, 31, 31) float32 in [0, 1], from the frame plane
 
 
 class TrackSequence:
     """Events, templates and GT of one simulated sequence, for a given step length."""
 
-    def __init__(self, data_path: Path, step_us: int, max_steps: int, patch: int = 31):
+    def __init__(self, data_path: Path, step_us: int, max_steps: int):
         with Sequence.open(data_path) as seq:
-            if not seq.is_aligned_rig():
-                raise TrackingError(
-                    f"{data_path}: training expects the aligned rig (--rig aligned)"
-                )
-            stream = seq.events()
+            self.aligned = seq.is_aligned_rig(EVENT_CAMERA, FRAME_CAMERA)
+            stream = seq.events(EVENT_CAMERA)
             window = stream.read(stream.t_first_us, stream.t_last_us + 1)
             self.x, self.y = window.x.astype(np.float32), window.y.astype(np.float32)
+            self.rect = None
+            if not self.aligned:
+                self.rect = seq.rectification(EVENT_CAMERA, FRAME_CAMERA)
+                xy = self.rect.event.rectify_events(window.x, window.y)
+                self.x, self.y = xy[:, 0].astype(np.float32), xy[:, 1].astype(np.float32)
             self.t_us, self.p = window.t_us, window.p
-            frames = seq.frames("ovc/left")
-            self.calib = seq.calibration("prophesee/left")
+            frames = seq.frames(FRAME_CAMERA)
+            self.calib = seq.calibration(EVENT_CAMERA)
             self.pose_gt = seq.pose_gt
             tracks = TracksGroundTruth(seq.paths.tracks_gt)
-            self.starts = self._starts(frames, tracks, step_us, max_steps, patch)
+            if not self.aligned and not tracks.has_disparity:
+                raise TrackingError(f"{data_path}: side-by-side GT tracks without disparity")
+            self.starts = self._starts(frames, tracks, step_us, max_steps)
         self.step_us = step_us
 
-    @staticmethod
-    def _starts(frames, tracks, step_us, max_steps, patch) -> list[Start]:
+    def _planes(self, tr, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """A track's (S, 2) event-plane positions at sample indices ``idx`` and its (2,)
+        frame-plane position at the first of them."""
+        if self.aligned:
+            uv = tr.uv[FRAME_CAMERA][idx]
+            return uv, uv[0]
+        return tr.uv_rect[EVENT_CAMERA][idx], tr.uv_rect[FRAME_CAMERA][idx[0]]
+
+    def _starts(self, frames, tracks, step_us, max_steps) -> list[Start]:
         by_frame: dict[int, list] = {}
         for k in range(len(tracks)):
             tr = tracks.track(k)
@@ -61,13 +78,19 @@ class TrackSequence:
                 tr.t_us[np.minimum(idx, len(tr.t_us) - 1)] != grid
             ):
                 continue
-            by_frame.setdefault(int(tr.t_start_us), []).append(tr.uv["ovc/left"][idx])
+            uv_event, uv_frame = self._planes(tr, idx)
+            if not (np.isfinite(uv_event).all() and np.isfinite(uv_frame).all()):
+                continue  # not seen by both cameras for the whole unroll
+            by_frame.setdefault(int(tr.t_start_us), []).append((uv_event, uv_frame))
         starts = []
-        for t_start, uvs in sorted(by_frame.items()):
+        for t_start, pairs in sorted(by_frame.items()):
             index = int(np.searchsorted(frames.ts_us, t_start))
             image = frames[index].image
-            gt = np.stack(uvs).astype(np.float32)
-            templates = templates_from_frame(image, gt[:, 0]).numpy()[:, 0]
+            if self.rect is not None:
+                image = self.rect.frame.rectify_image(image)
+            gt = np.stack([uv_event for uv_event, _ in pairs]).astype(np.float32)
+            uv_template = np.stack([uv_frame for _, uv_frame in pairs]).astype(np.float32)
+            templates = templates_from_frame(image, uv_template).numpy()[:, 0]
             starts.append(Start(index, t_start, gt, templates))
         return starts
 

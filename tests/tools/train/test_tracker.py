@@ -93,6 +93,9 @@ def test_bad_training_configs(tmp_path):
     path.write_text("unknown: 1\n")
     with pytest.raises(ConfigError, match="unknown"):
         load_train_config(path)
+    path.write_text("data: {rigs: [beside]}\n")
+    with pytest.raises(ConfigError, match="rigs"):
+        load_train_config(path)
     with pytest.raises(ConfigError, match="not found"):
         load_tracker(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"junk")
@@ -143,3 +146,37 @@ def test_committed_fine_tuning_config_is_valid():
     root = Path(__file__).resolve().parents[3]
     cfg = load_train_config(root / "configs" / "train_tracker_pose_cpu.yaml")
     assert cfg.supervision == "pose" and cfg.lr == 1e-6 and cfg.iterations == 700
+
+
+def test_side_by_side_samples_lie_in_the_rectified_planes(tmp_path):
+    """On the M3ED-like rig, a training track's template comes from the rectified frame at its
+    frame position and its GT lies in the rectified event image (frame position + disparity),
+    where the rectified events are: the planes the rig tracker works in."""
+    from evvo.frontend.tracker import templates_from_frame
+    from evvo.sequence.m3ed import Sequence
+    from evvo.sequence.tracks_gt import TracksGroundTruth
+    from evvo.tools.train.tracker_data import TrackSequence
+
+    data = TrainDataConfig(seeds=[3], speeds=[2.0], duration_s=0.4, rigs=["m3ed"])
+    data.cache_dir = tmp_path
+    path = data.simulated("train")[0]
+    assert path.name.endswith("_m3ed_data.h5")
+    seq = TrackSequence(path, 10_000, 3)
+    assert not seq.aligned and seq.starts
+    start = seq.starts[0]
+    with Sequence.open(path) as s:
+        rect = s.rectification("prophesee/left", "ovc/left")
+        frame = rect.frame.rectify_image(s.frames("ovc/left")[start.frame_index].image)
+        gt = TracksGroundTruth(s.paths.tracks_gt)
+        events = s.events().read(start.t_us, start.t_us + 10_000)
+    first = [gt.track(k) for k in range(len(gt)) if gt.track(k).t_start_us == start.t_us]
+    by_event_uv = {tuple(np.round(t.uv_rect["prophesee/left"][0], 3)): t for t in first}
+    for k in range(len(start.gt_uv)):
+        track = by_event_uv[tuple(np.round(start.gt_uv[k, 0], 3))]
+        expected = templates_from_frame(frame, track.uv_rect["ovc/left"][:1]).numpy()[0, 0]
+        assert np.allclose(start.templates[k], expected, atol=1e-6)
+        moved = start.gt_uv[k, 0] - track.uv_rect["ovc/left"][0]  # along the disparity axis only
+        assert abs(np.linalg.norm(moved) - track.disparity_px[0]) < 1e-3
+    xy = rect.event.rectify_events(events.x, events.y)
+    lo, hi = np.searchsorted(seq.t_us, [start.t_us, start.t_us + 10_000])
+    assert np.allclose(np.column_stack([seq.x[lo:hi], seq.y[lo:hi]]), xy, atol=1e-4)
