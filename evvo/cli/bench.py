@@ -63,6 +63,20 @@ def bench(
         bool,
         typer.Option("--batch", help="only eval-batch local-serial vs Ray with 2 workers"),
     ] = False,
+    seeds: Annotated[
+        list[int] | None,
+        typer.Option(
+            "--seed", help="--pipeline: sequence seed (repeatable; default the held-out 300-302)"
+        ),
+    ] = None,
+    modes: Annotated[
+        list[str] | None,
+        typer.Option(
+            "--mode",
+            help="--pipeline: TRACKS/DISPARITY to run, e.g. hybrid/learned (repeatable; "
+            "default the paper's table)",
+        ),
+    ] = None,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -114,7 +128,12 @@ def bench(
                 overrides=tuple(overrides or ()),
             )
         else:
-            result = run_pipeline_benchmark(work, overrides=tuple(overrides or ()))
+            chosen = {}
+            if seeds:
+                chosen["seeds"] = tuple(seeds)
+            if modes:
+                chosen["modes"] = tuple(_mode(m) for m in modes)
+            result = run_pipeline_benchmark(work, overrides=tuple(overrides or ()), **chosen)
         text = format_pipeline_report(result)
     elif tracking:
         from evvo.config import load_config
@@ -143,3 +162,19 @@ def bench(
         print_json(result)
     else:
         typer.echo(text)
+
+
+def _mode(text: str) -> tuple[str, str]:
+    """``tracks/disparity`` -> (tracks, disparity), checked against the config's choices."""
+    from evvo.config import DisparityMethod, TrackMode
+    from evvo.errors import ConfigError
+
+    tracks, _, disparity = text.partition("/")
+    track_modes = [m.value for m in TrackMode]
+    methods = [m.value for m in DisparityMethod]
+    if tracks not in track_modes or disparity not in methods:
+        raise ConfigError(
+            f"--mode '{text}': expected TRACKS/DISPARITY with TRACKS one of "
+            f"{'|'.join(track_modes)} and DISPARITY one of {'|'.join(methods)}"
+        )
+    return tracks, disparity

@@ -141,3 +141,27 @@ def test_disparity_benchmark_reports_every_figure(tmp_path):
     assert {(r["preset"], r["tracks"]) for r in result["latency"]} == {("cpu", 4), ("paper", 4)}
     text = bd.format_disparity_report(result)
     assert "| learned |" in text and "| classical |" in text and "paper" in text
+
+
+def test_pipeline_bench_takes_seeds_and_modes(monkeypatch, tmp_path):
+    import evvo.tools.bench.pipeline as tp
+
+    seen = {}
+
+    def fake(work, overrides=(), **chosen):
+        seen.update(chosen, overrides=overrides)
+        return {"rows": []}
+
+    monkeypatch.setattr(tp, "run_pipeline_benchmark", fake)
+    monkeypatch.setattr(tp, "format_pipeline_report", lambda result: "report")
+    args = ["bench", "--pipeline", "--workdir", str(tmp_path), "--seed", "305", "--seed", "306"]
+    args += ["--mode", "hybrid/learned", "--set", "disparity.learned_sigma_px=2"]
+    result = CliRunner().invoke(app, args)
+    assert result.exit_code == 0, result.output
+    assert seen == {
+        "seeds": (305, 306),
+        "modes": (("hybrid", "learned"),),
+        "overrides": ("disparity.learned_sigma_px=2",),
+    }
+    bad = CliRunner().invoke(app, ["bench", "--pipeline", "--mode", "hybrid"])
+    assert bad.exit_code == 2 and "TRACKS/DISPARITY" in bad.output
