@@ -191,8 +191,9 @@ def eval_tracks(
     json_out: JsonOpt = False,
 ) -> None:
     """Feature-tracking metrics of the paper (feature age, inlier ratio, expected FA) against
-    the simulator's GT tracks, for KLT, the learned event tracker or both (hybrid). The network
-    modes run on the aligned rig (simulate with --rig aligned) so far."""
+    the simulator's GT tracks, for KLT, the learned event tracker or both (hybrid), on either
+    rig: KLT in the frame camera; the network modes in the event camera's pixels (rectified on
+    a side-by-side rig, where a track is judged only while the event camera sees it)."""
     from evvo.config import load_config
     from evvo.errors import ConfigError
     from evvo.tools.evaluate.tracking import evaluate_tracks

@@ -89,15 +89,39 @@ def track_metrics(
 
 
 def gt_tracks_on(
-    gt_tracks: TracksGroundTruth, camera: str, rectified: bool = False
+    gt_tracks: TracksGroundTruth,
+    camera: str,
+    rectified: bool = False,
+    image_size: tuple[int, int] | None = None,
 ) -> tuple[list[tuple[np.ndarray, np.ndarray, int, int]], dict[int, list[int]]]:
     """GT tracks as ``(t_us, uv, t_start_us, t_end_us)`` in ``camera`` (raw or rectified
-    pixels), and track ids by start."""
+    pixels), and track ids by start.
+
+    ``image_size`` (w, h) of the plane: each track is judged only while ``camera`` sees it
+    inside the image (as far as a tracker keeps tracks: 1 px from the border); it ends at its
+    first sample outside, and one that starts outside has no span (``t_end == t_start``). A GT
+    track lives as long as the frame camera sees it, and on a side-by-side rig the event camera
+    may not see it at all (its event position outside the event image).
+    """
     gt, starts = [], {}
     for k in range(len(gt_tracks)):
         tr = gt_tracks.track(k)
-        uv = tr.uv_rect[camera] if rectified else tr.uv[camera]
-        gt.append((tr.t_us, uv.astype(np.float64), tr.t_start_us, tr.t_end_us))
+        uv = (tr.uv_rect[camera] if rectified else tr.uv[camera]).astype(np.float64)
+        t_end = int(tr.t_end_us)
+        if image_size is not None:
+            w, h = image_size
+            with np.errstate(invalid="ignore"):
+                inside = (
+                    tr.visible[camera]
+                    & (uv[:, 0] >= 1)
+                    & (uv[:, 0] <= w - 2)
+                    & (uv[:, 1] >= 1)
+                    & (uv[:, 1] <= h - 2)
+                )
+            out = np.flatnonzero(~inside & (tr.t_us >= tr.t_start_us))
+            if len(out):
+                t_end = min(t_end, max(int(tr.t_us[out[0]]), int(tr.t_start_us)))
+        gt.append((tr.t_us, uv, tr.t_start_us, t_end))
         starts.setdefault(int(tr.t_start_us), []).append(k)
     return gt, starts
 
@@ -169,7 +193,9 @@ def network_tracks(
         raise TrackingError(f"{gt_tracks.path}: no GT tracks")
     history = run_rig_tracker(seq, gt_tracks, evvo_config, net, starts)
     if plane != "ovc/left":
-        gt, _ = gt_tracks_on(gt_tracks, "prophesee/left", rectified=True)
+        alpha = evvo_config.data.rectify_alpha
+        size = seq.rectification("prophesee/left", "ovc/left", alpha).size
+        gt, _ = gt_tracks_on(gt_tracks, "prophesee/left", rectified=True, image_size=size)
     predicted = []
     for k in range(len(gt)):
         hist = history.get(k, [])

@@ -92,3 +92,30 @@ def test_inlier_needs_both_first_steps():
     m = track_metrics([(t, uv, t0, t1)], [PredictedTrack(t, jumpy)])
     assert m["inlier_ratio_per_threshold"][3] == 0.0  # tau = 4 px
     assert m["inlier_ratio_per_threshold"][5] == 1.0  # tau = 6 px
+
+
+def test_side_by_side_gt_is_judged_only_where_the_event_camera_sees_it(tmp_path):
+    """A GT track lives while the frame camera sees it; in the event plane of a side-by-side
+    rig it is judged only while its event position is visible and inside the image."""
+    from evvo.sequence.m3ed import Sequence
+    from evvo.sequence.tracks_gt import TracksGroundTruth
+    from evvo.tools.evaluate.tracking import gt_tracks_on
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    simulate(build_config("tiny", name="sb", seed=200, duration_s=1.0, rig="m3ed"), tmp_path)
+    with Sequence.open(str(tmp_path / "sb" / "sb_data.h5")) as seq:
+        size = seq.rectification("prophesee/left", "ovc/left").size
+        tracks = TracksGroundTruth(seq.paths.tracks_gt)
+    full, _ = gt_tracks_on(tracks, "prophesee/left", rectified=True)
+    judged, _ = gt_tracks_on(tracks, "prophesee/left", rectified=True, image_size=size)
+    w, h = size
+    shortened = 0
+    for k, ((t, uv, t0, t1), (_, _, _, t1_full)) in enumerate(zip(judged, full, strict=True)):
+        span = (t >= t0) & (t < t1)
+        assert t1 <= t1_full
+        shortened += t1 < t1_full
+        visible = tracks.track(k).visible["prophesee/left"][span]
+        assert visible.all()
+        assert np.all((uv[span] >= 1) & (uv[span] <= np.array([w - 2, h - 2])))
+    assert shortened > 0  # the rig leaves some tracks outside the event image
