@@ -151,6 +151,15 @@ class DisparityConfig(_Section):
     event_window_us: int = Field(
         20_000, gt=0, description="events before the frame that disparity is matched in, us"
     )
+    min_strip_events: int = Field(
+        0,
+        ge=0,
+        description="learned: a longer event window until the median strip holds this many "
+        "events (0: always the trained window)",
+    )
+    max_event_window_us: int = Field(
+        80_000, gt=0, description="learned: the longest event window before a frame, us"
+    )
     classical_min_score: float = Field(
         0.3, ge=-1, le=1, description="ZNCC score below which a match is rejected"
     )

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import torch
 
-from evvo.frontend.events import sbt_max_patches
+from evvo.frontend.events import patch_cells, sbt_max_patches
 from evvo.frontend.nets.disparity_net import PATCH, STRIP
 from evvo.sequence.rectify import DisparityAxis
 
@@ -24,6 +24,17 @@ def _canonical(a: np.ndarray, axis: DisparityAxis, sign: int) -> np.ndarray:
     if sign < 0:
         a = a[..., ::-1, :]
     return np.ascontiguousarray(a)
+
+
+def strip_geometry(
+    uv_frame_rect: np.ndarray, axis: DisparityAxis, sign: int, d_min: float, margin: int = 0
+) -> tuple[np.ndarray, tuple[int, int]]:
+    """Centres (N, 2) of the event strips of features at rectified frame positions (N, 2), and
+    the strip's (rows, cols) in image orientation."""
+    centre = np.asarray(uv_frame_rect, np.float64).reshape(-1, 2).copy()
+    centre[:, int(axis)] += sign * (d_min + PATCH / 2)
+    rows = STRIP + 2 * margin
+    return centre, ((rows, PATCH) if axis == DisparityAxis.v else (PATCH, rows))
 
 
 def disparity_inputs(
@@ -63,10 +74,7 @@ def disparity_inputs(
     template = np.stack(
         [patches.astype(np.float32) / 255.0, *np.broadcast_arrays(gx, gy)], axis=1
     ).astype(np.float32)
-    centre = uv.copy()
-    centre[:, int(axis)] += sign * (d_min + PATCH / 2)
-    rows = STRIP + 2 * margin
-    shape = (rows, PATCH) if axis == DisparityAxis.v else (PATCH, rows)
+    centre, shape = strip_geometry(uv, axis, sign, d_min, margin)
     x = events_xy_rect[:, 0] if len(events_xy_rect) else np.zeros(0)
     y = events_xy_rect[:, 1] if len(events_xy_rect) else np.zeros(0)
     strip = sbt_max_patches(x, y, t_us, p, t0_us, t1_us, centre, shape, num_bins)
@@ -74,7 +82,15 @@ def disparity_inputs(
 
 
 class LearnedMatcher:
-    """Disparity of features at a frame: events of the window before it, one batched forward."""
+    """Disparity of features at a frame: events of the window before it, one batched forward.
+
+    The window is the one the network was trained on (20 ms), made longer (doubled, up to
+    ``disparity.max_event_window_us``) while the median strip of the frame's features holds
+    fewer than ``disparity.min_strip_events`` events: at slow motion 20 ms hold too few events
+    and the network's disparity comes out several px too large (docs/benchmarks.md). The
+    SBT-Max bins are normalised by the window, so a longer window at slow motion looks like the
+    trained window at normal speed (as for the tracker's slow-motion steps).
+    """
 
     def __init__(self, seq, config, rect):
         from evvo.frontend.weights import load_disparity_weights
@@ -94,11 +110,8 @@ class LearnedMatcher:
         if frame.t_us - self.window_us < 0:  # no full event window before the first frames
             return np.full(len(uv_frame_rect), np.nan)
         if self._cache is None or self._cache[0] != frame.t_us:
-            t0 = frame.t_us - self.window_us
-            w = self.events.read(t0, frame.t_us)
-            xy = self.rect.event.rectify_events(w.x, w.y)
             image = self.rect.frame.rectify_image(frame.image)
-            self._cache = (frame.t_us, image, (xy, w.t_us, w.p, t0, frame.t_us))
+            self._cache = (frame.t_us, image, self._events_before(frame.t_us, uv_frame_rect))
         _, image, (xy, t, p, t0, t1) = self._cache
         template, strip = disparity_inputs(
             image,
@@ -115,3 +128,22 @@ class LearnedMatcher:
         )
         out = self.net(torch.from_numpy(template), torch.from_numpy(strip))
         return self.d_min + out.numpy().astype(np.float64)
+
+    def _events_before(self, t_us: int, uv_frame_rect: np.ndarray) -> tuple:
+        """(rectified xy (M, 2), t (M,), p (M,), t0, t1) of the window before ``t_us``."""
+        window = self.window_us
+        while True:
+            t0 = max(t_us - window, 0)
+            w = self.events.read(t0, t_us)
+            xy = self.rect.event.rectify_events(w.x, w.y)
+            if window >= self.config.max_event_window_us or self.config.min_strip_events == 0:
+                break
+            centre, (rows, cols) = strip_geometry(
+                uv_frame_rect, self.rect.axis, self.rect.disparity_sign, self.d_min
+            )
+            feature, *_ = patch_cells(xy[:, 0], xy[:, 1], centre, rows, cols)
+            counts = np.bincount(feature, minlength=len(centre))
+            if np.median(counts) >= self.config.min_strip_events or t0 == 0:
+                break
+            window = min(2 * window, self.config.max_event_window_us)
+        return xy, w.t_us, w.p, t0, t_us

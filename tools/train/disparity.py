@@ -2,8 +2,10 @@
 side-by-side sequences.
 
 Samples: at every frame of every training sequence, up to ``tracks_per_frame`` GT tracks visible
-in both cameras (rectified frame position, GT disparity ``f * b / Z``), their template and event
-strip built once (float16) from the events of ``window_us`` before the frame. An iteration takes
+in both cameras (rectified frame position, GT disparity ``f * b / Z``) and, with
+``corners_per_frame``, Harris corners with their GT disparity from the depth maps; their
+template and event strip built once (float16) from the events of ``window_us`` before the
+frame. An iteration takes
 the samples of ``batch_frames`` random frames (frame attention within each frame), mirrors them
 across the epipolar axis at random, and minimises the L1 error of the disparity with Adam.
 Checkpoints hold weights, optimiser, config and metrics; ``--resume`` continues.
@@ -54,6 +56,12 @@ class DisparityDataConfig(TrainDataConfig):
     preset: str = "demo"
     seeds: list[int] = Field(default_factory=lambda: list(range(150, 160)))
     tracks_per_frame: int = Field(12, gt=1)
+    corners_per_frame: int = Field(
+        0,
+        ge=0,
+        description="also up to this many Harris corners per frame (the pipeline's features, "
+        "often on depth edges), GT disparity from the depth maps",
+    )
 
 
 class TrainDisparityConfig(BaseModel):
@@ -68,6 +76,9 @@ class TrainDisparityConfig(BaseModel):
     )
     shift_px: int = Field(
         8, ge=0, lt=PATCH, description="random shift of the strip along the axis, px"
+    )
+    init_checkpoint: Path | None = Field(
+        None, description="start from these weights (same preset and peak_prior)"
     )
     iterations: int = Field(3000, gt=0)
     batch_frames: int = Field(4, gt=0)
@@ -108,6 +119,7 @@ def build_samples(
         frame_stream = seq.frames("ovc/left")
         events = seq.events("prophesee/left")
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
+        corners = _CornerDisparity(seq, rect) if cfg.data.corners_per_frame else None
         for k, t in enumerate(sorted(by_time)):
             uv, d = by_time[t]
             keep = (d >= cfg.d_min) & (d < cfg.d_min + PATCH - 1)
@@ -115,9 +127,16 @@ def build_samples(
             if t < cfg.window_us or len(d) < 2:
                 continue
             pick = rng.permutation(len(d))[: cfg.data.tracks_per_frame]
+            uv, d = uv[pick], d[pick]
+            image = rect.frame.rectify_image(frame_stream.at(t).image)
+            if corners is not None:
+                uv_c, d_c = corners(image, t)
+                keep = (d_c >= cfg.d_min) & (d_c < cfg.d_min + PATCH - 1)
+                pick = rng.permutation(int(keep.sum()))[: cfg.data.corners_per_frame]
+                uv = np.concatenate([uv, uv_c[keep][pick]])
+                d = np.concatenate([d, d_c[keep][pick]])
             w = events.read(t - cfg.window_us, t)
             xy = rect.event.rectify_events(w.x, w.y)
-            image = rect.frame.rectify_image(frame_stream.at(t).image)
             template, strip = disparity_inputs(
                 image,
                 xy,
@@ -125,7 +144,7 @@ def build_samples(
                 w.p,
                 t - cfg.window_us,
                 t,
-                uv[pick],
+                uv,
                 rect.axis,
                 rect.disparity_sign,
                 cfg.d_min,
@@ -134,8 +153,8 @@ def build_samples(
             )
             templates.append(template.astype(np.float16))
             strips.append(strip.astype(np.float16))
-            targets.append(d[pick].astype(np.float32))
-            frames.append(np.full(len(pick), frame_offset + k))
+            targets.append(d.astype(np.float32))
+            frames.append(np.full(len(d), frame_offset + k))
     if not targets:
         raise TrackingError(f"{path}: no GT disparity sample")
     return DisparitySamples(
@@ -144,6 +163,30 @@ def build_samples(
         np.concatenate(targets),
         np.concatenate(frames),
     )
+
+
+class _CornerDisparity:
+    """Harris corners of a rectified frame (as the pipeline detects them) with their GT
+    disparity from the depth maps; corners without one (no surface, a depth jump at the pixel)
+    are left out."""
+
+    def __init__(self, seq: Sequence, rect):
+        from evvo.config import EvvoConfig
+        from evvo.frontend.depth import GTDepth, GTDisparity
+
+        config = EvvoConfig()
+        self.features = config.features
+        self.gt = GTDisparity(
+            GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera
+        )
+
+    def __call__(self, image_rect: np.ndarray, t_us: int) -> tuple[np.ndarray, np.ndarray]:
+        from evvo.frontend import features
+
+        uv = features.detect(image_rect, self.features, np.zeros((0, 2))).astype(np.float64)
+        d = self.gt.at("frame", uv, t_us) if len(uv) else np.zeros(0)
+        ok = np.isfinite(d)
+        return uv[ok], d[ok]
 
 
 def build_datasets(
@@ -248,7 +291,16 @@ def train_disparity(
     out_dir.mkdir(parents=True, exist_ok=True)
     train, held_out = build_datasets(cfg, rng, progress, ctx)
     frames = train.frames
-    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins, cfg.peak_prior).to(device)
+    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins, cfg.peak_prior)
+    if cfg.init_checkpoint is not None:
+        init = load_disparity(cfg.init_checkpoint)
+        if init.peak_prior != cfg.peak_prior:
+            raise ConfigError(
+                f"{cfg.init_checkpoint} was trained with peak_prior={init.peak_prior}, "
+                f"the config says {cfg.peak_prior}"
+            )
+        net.load_state_dict(init.state_dict())
+    net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
     if resume is not None:

@@ -105,3 +105,38 @@ def test_committed_config_is_valid():
     assert cfg.peak_prior  # the committed weights refine the correlation peak
     assert cfg.data.seeds[-1] == 159  # the held-out seed, as in frontend/weights/disparity_cpu.md
     assert len(set(cfg.data.seeds)) == 20 and cfg.iterations == 8000
+
+
+def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
+    """With corners_per_frame, each frame adds Harris corners whose target is the GT
+    disparity of the depth maps at the corner; the GT-track samples stay the same."""
+    from evvo.config import EvvoConfig
+    from evvo.frontend.depth import GTDepth, GTDisparity
+    from evvo.sequence.m3ed import Sequence
+    from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
+
+    base = TrainDisparityConfig.model_validate(
+        {"data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(tmp_path)}}
+    )
+    with_corners = base.model_copy(deep=True)
+    with_corners.data.corners_per_frame = 6
+    path = base.data.simulated("disp")[0]
+    plain = build_samples(path, base, np.random.default_rng(0))
+    mixed = build_samples(path, with_corners, np.random.default_rng(0))
+    assert len(mixed.target) > len(plain.target)
+    frame = plain.frame[0]
+    n_tracks = int((plain.frame == frame).sum())
+    rows = np.flatnonzero(mixed.frame == frame)
+    np.testing.assert_array_equal(mixed.target[rows[:n_tracks]], plain.target[plain.frame == frame])
+    corners = rows[n_tracks:]
+    assert 0 < len(corners) <= 6
+    # the corner's template centre (normalised image coordinates) gives its position back
+    config = EvvoConfig()
+    with Sequence.open(path) as seq:
+        rect = seq.rectification()
+        t = int(seq.frames("ovc/left").ts_us[int(frame)])
+        h, w = rect.size[1], rect.size[0]
+        centre = mixed.template[corners][:, 1:, 15, 15].astype(np.float64)  # (x, y) channels
+        uv = np.column_stack([(centre[:, 0] + 0.5) * w, (centre[:, 1] + 0.5) * h])
+        gt = GTDisparity(GTDepth(seq, config), rect, "prophesee/left", "ovc/left")
+        np.testing.assert_allclose(mixed.target[corners], gt.at("frame", uv, t), atol=0.05)
