@@ -5,10 +5,11 @@ and landmarks ``l<j>`` (world points). Factors:
 
 - a projection factor (``GenericProjectionFactorCal3_S2`` with the camera's ``body_P_sensor``,
   Huber kernel) per observation, in any camera of the rig;
-- a range factor (``RangeFactor3D``) when a landmark is created, from the depth the disparity
-  module (or GT) gave, which fixes the scale, and one more at each later keyframe that measures
-  the landmark's depth again (:class:`Ranges`), so a long track's depth is the average of its
-  disparities, not its first one;
+- a range factor (``RangeFactor3D``, Huber kernel) when a landmark is created, from the depth
+  the disparity module (or GT) gave, which fixes the scale; optionally
+  (``backend.range_every_keyframe``) one more at each later keyframe that measures the
+  landmark's depth again (:class:`Ranges`), so a long track's depth is the average of its
+  measurements, not its first one;
 - a prior on the first pose (and on the first pose after a reset) and a weak between factor
   from one keyframe to the next, so a keyframe that sees few landmarks stays determined.
 
@@ -182,6 +183,8 @@ class SlidingWindow:
             ):
                 if j in self.state.landmarks and j not in new_ids:
                     graph.add(self._range_factor(xk, j, r, s))
+                    stamps[L(j)] = t_s  # a factor on it: it stays in the window
+                    self._last_seen_s[j] = t_s
         for obs in observations:
             cal, body_P = self._cal[obs.camera], self._body_P[obs.camera]
             for j, uv in zip(obs.ids.tolist(), obs.uv_px, strict=True):

@@ -1,3 +1,6 @@
+# evvo default configuration: every tunable of every stage, with the model defaults.
+# Regenerate with: evvo config > configs/default.yaml (tests/test_config.py checks it matches).
+# Units are in the key names (_us, _s, _px, _m); see evvo/config.py for descriptions.
 data:
   event_camera: prophesee/left
   frame_camera: ovc/left

@@ -12,7 +12,7 @@ import cv2
 import numpy as np
 import torch
 
-from evvo.frontend.events import patch_cells, sbt_max_patches
+from evvo.frontend.events import patch_event_counts, sbt_max_patches
 from evvo.frontend.nets.disparity_net import PATCH, STRIP
 from evvo.sequence.rectify import DisparityAxis
 
@@ -86,10 +86,10 @@ class LearnedMatcher:
 
     The window is the one the network was trained on (20 ms), made longer (doubled, up to
     ``disparity.max_event_window_us``) while the median strip of the frame's features holds
-    fewer than ``disparity.min_strip_events`` events: at slow motion 20 ms hold too few events
-    and the network's disparity comes out several px too large (docs/benchmarks.md). The
-    SBT-Max bins are normalised by the window, so a longer window at slow motion looks like the
-    trained window at normal speed (as for the tracker's slow-motion steps).
+    fewer than ``disparity.min_strip_events`` events (off by default: on the tuning sequences
+    it did not help consistently; docs/benchmarks.md). The SBT-Max bins are normalised by the
+    window, so a longer window at slow motion looks like the trained window at normal speed
+    (as for the tracker's slow-motion steps).
     """
 
     def __init__(self, seq, config, rect):
@@ -110,16 +110,23 @@ class LearnedMatcher:
         if frame.t_us - self.window_us < 0:  # no full event window before the first frames
             return np.full(len(uv_frame_rect), np.nan)
         if self._cache is None or self._cache[0] != frame.t_us:
+            # the longest window once per frame; each call takes the part its features need
+            longest = self.window_us
+            if self.config.min_strip_events > 0:
+                longest = max(longest, self.config.max_event_window_us)
+            w = self.events.read(max(frame.t_us - longest, 0), frame.t_us)
+            xy = self.rect.event.rectify_events(w.x, w.y)
             image = self.rect.frame.rectify_image(frame.image)
-            self._cache = (frame.t_us, image, self._events_before(frame.t_us, uv_frame_rect))
-        _, image, (xy, t, p, t0, t1) = self._cache
+            self._cache = (frame.t_us, image, (xy, w.t_us, w.p))
+        _, image, events = self._cache
+        xy, t, p, t0 = self._window(frame.t_us, uv_frame_rect, *events)
         template, strip = disparity_inputs(
             image,
             xy,
             t,
             p,
             t0,
-            t1,
+            frame.t_us,
             uv_frame_rect,
             self.rect.axis,
             self.rect.disparity_sign,
@@ -129,21 +136,22 @@ class LearnedMatcher:
         out = self.net(torch.from_numpy(template), torch.from_numpy(strip))
         return self.d_min + out.numpy().astype(np.float64)
 
-    def _events_before(self, t_us: int, uv_frame_rect: np.ndarray) -> tuple:
-        """(rectified xy (M, 2), t (M,), p (M,), t0, t1) of the window before ``t_us``."""
+    def _window(self, t_us: int, uv_frame_rect: np.ndarray, xy, t, p) -> tuple:
+        """The events (rectified xy (M, 2), t (M,), p (M,)) of the window before ``t_us`` for
+        these features, and its start: the trained window, doubled while their median strip
+        holds fewer than ``min_strip_events`` events."""
+        c = self.config
+        centre, shape = strip_geometry(
+            uv_frame_rect, self.rect.axis, self.rect.disparity_sign, self.d_min
+        )
         window = self.window_us
         while True:
             t0 = max(t_us - window, 0)
-            w = self.events.read(t0, t_us)
-            xy = self.rect.event.rectify_events(w.x, w.y)
-            if window >= self.config.max_event_window_us or self.config.min_strip_events == 0:
+            lo = int(np.searchsorted(t, t0))
+            if c.min_strip_events == 0 or window >= c.max_event_window_us or t0 == 0:
                 break
-            centre, (rows, cols) = strip_geometry(
-                uv_frame_rect, self.rect.axis, self.rect.disparity_sign, self.d_min
-            )
-            feature, *_ = patch_cells(xy[:, 0], xy[:, 1], centre, rows, cols)
-            counts = np.bincount(feature, minlength=len(centre))
-            if np.median(counts) >= self.config.min_strip_events or t0 == 0:
+            counts = patch_event_counts(xy[lo:, 0], xy[lo:, 1], centre, shape)
+            if np.median(counts) >= c.min_strip_events:
                 break
-            window = min(2 * window, self.config.max_event_window_us)
-        return xy, w.t_us, w.p, t0, t_us
+            window = min(2 * window, c.max_event_window_us)
+        return xy[lo:], t[lo:], p[lo:], t0

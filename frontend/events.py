@@ -80,12 +80,13 @@ def sbt_max_from_cells(
 
 
 def patch_event_counts(
-    x: np.ndarray, y: np.ndarray, centers: np.ndarray, patch_size: int = 31
+    x: np.ndarray, y: np.ndarray, centers: np.ndarray, patch_size: int | tuple[int, int] = 31
 ) -> np.ndarray:
-    """(N,) int: the number of events (x, y) (M,) inside each feature's P x P patch (the cells
-    :func:`sbt_max_patches` fills)."""
+    """(N,) int: the number of events (x, y) (M,) inside each feature's P x P (or rows x cols)
+    patch (the cells :func:`sbt_max_patches` fills)."""
     centers = np.asarray(centers, dtype=np.float64).reshape(-1, 2)
-    feature, *_ = patch_cells(x, y, centers, patch_size, patch_size)
+    rows, cols = (patch_size, patch_size) if np.isscalar(patch_size) else patch_size
+    feature, *_ = patch_cells(x, y, centers, rows, cols)
     return np.bincount(feature, minlength=len(centers))
 
 

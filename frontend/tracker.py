@@ -55,6 +55,19 @@ def templates_from_frame(image: np.ndarray, uv: np.ndarray) -> torch.Tensor:
     return torch.from_numpy(np.stack(patches).astype(np.float32) / 255.0)[:, None]
 
 
+def inside_image(uv: np.ndarray, size: tuple[int, int], margin_px: float = 1.0) -> np.ndarray:
+    """(N,) bool: positions (N, 2) at least ``margin_px`` inside a (w, h) image, where a track
+    is kept (NaN positions are outside)."""
+    w, h = size
+    with np.errstate(invalid="ignore"):
+        return (
+            (uv[:, 0] >= margin_px)
+            & (uv[:, 0] <= w - 1 - margin_px)
+            & (uv[:, 1] >= margin_px)
+            & (uv[:, 1] <= h - 1 - margin_px)
+        )
+
+
 class HybridTracker:
     """Feeds events, frames and new features; records every track's positions over time."""
 
@@ -200,13 +213,7 @@ class HybridTracker:
         return self._frame_positions[int(track_id)]
 
     def _inside(self, uv: np.ndarray) -> np.ndarray:
-        margin = 1.0
-        return (
-            (uv[:, 0] >= margin)
-            & (uv[:, 0] <= self.width - 1 - margin)
-            & (uv[:, 1] >= margin)
-            & (uv[:, 1] <= self.height - 1 - margin)
-        )
+        return inside_image(uv, (self.width, self.height))
 
     def _record(self, t_us: int, replace: bool = False) -> None:
         if not self.record_history:

@@ -118,22 +118,15 @@ def bench(
         from evvo.tools.bench.pipeline import format_pipeline_report, run_pipeline_benchmark
 
         work = workdir or Path("runs") / "bench-pipeline"
+        chosen: dict = {"overrides": tuple(overrides or ())}
         if quick:
-            result = run_pipeline_benchmark(
-                work,
-                seeds=(300,),
-                modes=(("gt", "gt"), ("klt", "gt")),
-                preset="tiny",
-                duration_s=0.5,
-                overrides=tuple(overrides or ()),
-            )
-        else:
-            chosen = {}
-            if seeds:
-                chosen["seeds"] = tuple(seeds)
-            if modes:
-                chosen["modes"] = tuple(_mode(m) for m in modes)
-            result = run_pipeline_benchmark(work, overrides=tuple(overrides or ()), **chosen)
+            chosen.update(seeds=(300,), modes=(("gt", "gt"), ("klt", "gt")))
+            chosen.update(preset="tiny", duration_s=0.5)
+        if seeds:
+            chosen["seeds"] = tuple(seeds)
+        if modes:
+            chosen["modes"] = tuple(_mode(m) for m in modes)
+        result = run_pipeline_benchmark(work, **chosen)
         text = format_pipeline_report(result)
     elif tracking:
         from evvo.config import load_config

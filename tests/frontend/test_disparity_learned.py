@@ -59,38 +59,34 @@ def test_event_window_grows_until_the_strips_hold_enough_events(held_out):
 
     from evvo.config import EvvoConfig
     from evvo.frontend.disparity_learned import LearnedMatcher, strip_geometry
-    from evvo.frontend.events import patch_cells
+    from evvo.frontend.events import patch_event_counts
     from evvo.sequence.m3ed import Sequence
-
-    def median_count(matcher, xy, uv):
-        rect = matcher.rect
-        centre, (rows, cols) = strip_geometry(uv, rect.axis, rect.disparity_sign, matcher.d_min)
-        feature, *_ = patch_cells(xy[:, 0], xy[:, 1], centre, rows, cols)
-        return np.median(np.bincount(feature, minlength=len(uv)))
 
     config = EvvoConfig()
     with Sequence.open(held_out) as seq:
         rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
-        t = int(seq.frames(config.data.frame_camera).ts_us[-1])
+        frame = seq.frames(config.data.frame_camera)[-1]
+        t = frame.t_us
         uv = np.array([[80.0, 40.0], [160.0, 60.0], [240.0, 50.0]])
-        fixed = LearnedMatcher(seq, config, rect)
-        xy, *_, t0, t1 = fixed._events_before(t, uv)
-        assert t1 - t0 == fixed.window_us == 20_000  # the trained window by default
-        at_20ms = median_count(fixed, xy, uv)
-        assert at_20ms > 0
-        config.disparity.min_strip_events = int(1.5 * at_20ms) + 1
-        grown = LearnedMatcher(seq, config, rect)
-        xy, *_, t0, t1 = grown._events_before(t, uv)
-        # the shortest of 20 / 40 / 80 ms whose median strip holds enough events
         events = seq.events(config.data.event_camera)
-        enough = []
-        for window in (20_000, 40_000, 80_000):
-            w = events.read(t - window, t)
-            count = median_count(grown, rect.event.rectify_events(w.x, w.y), uv)
-            enough.append(count >= config.disparity.min_strip_events)
-        expected = (20_000, 40_000, 80_000)[enough.index(True)] if any(enough) else 80_000
-        assert not enough[0] and t1 - t0 == expected
-        config.disparity.min_strip_events = 10**9  # never enough: the longest window
-        capped = LearnedMatcher(seq, config, rect)
-        *_, t0, t1 = capped._events_before(t, uv)
-        assert t1 - t0 == min(config.disparity.max_event_window_us, t)
+        centre, shape = strip_geometry(uv, rect.axis, rect.disparity_sign, 0.0)
+
+        def median_count(window_us):
+            w = events.read(t - window_us, t)
+            xy = rect.event.rectify_events(w.x, w.y)
+            return np.median(patch_event_counts(xy[:, 0], xy[:, 1], centre, shape))
+
+        def window_of(min_events):
+            config.disparity.min_strip_events = min_events
+            matcher = LearnedMatcher(seq, config, rect)
+            assert matcher.d_min == 0.0
+            matcher(frame, uv)  # fills the per-frame cache
+            *_, t0 = matcher._window(t, uv, *matcher._cache[2])
+            return t - t0
+
+        at_20, at_40 = median_count(20_000), median_count(40_000)
+        assert 0 < at_20 < at_40
+        assert window_of(0) == 20_000  # the trained window by default
+        assert window_of(int(at_20)) == 20_000  # enough events already
+        assert window_of(int((at_20 + at_40) / 2)) == 40_000  # one doubling is enough
+        assert window_of(10**9) == config.disparity.max_event_window_us  # never enough

@@ -23,6 +23,7 @@ import numpy as np
 from evvo.config import TrackerConfig
 from evvo.errors import GroundTruthError, TrackingError
 from evvo.frontend import klt
+from evvo.frontend.tracker import inside_image
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
 
@@ -109,15 +110,7 @@ def gt_tracks_on(
         uv = (tr.uv_rect[camera] if rectified else tr.uv[camera]).astype(np.float64)
         t_end = int(tr.t_end_us)
         if image_size is not None:
-            w, h = image_size
-            with np.errstate(invalid="ignore"):
-                inside = (
-                    tr.visible[camera]
-                    & (uv[:, 0] >= 1)
-                    & (uv[:, 0] <= w - 2)
-                    & (uv[:, 1] >= 1)
-                    & (uv[:, 1] <= h - 2)
-                )
+            inside = tr.visible[camera] & inside_image(uv, image_size)
             out = np.flatnonzero(~inside & (tr.t_us >= tr.t_start_us))
             if len(out):
                 t_end = min(t_end, max(int(tr.t_us[out[0]]), int(tr.t_start_us)))

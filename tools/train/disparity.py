@@ -55,6 +55,7 @@ class DisparityDataConfig(TrainDataConfig):
 
     preset: str = "demo"
     seeds: list[int] = Field(default_factory=lambda: list(range(150, 160)))
+    rigs: None = Field(None, description="not used: disparity needs the side-by-side rig")
     tracks_per_frame: int = Field(12, gt=1)
     corners_per_frame: int = Field(
         0,
@@ -267,6 +268,29 @@ class _L1Loss(torch.nn.Module):
         return torch.nn.functional.l1_loss(pred, target)
 
 
+def _init_weights(cfg: TrainDisparityConfig) -> DisparityNet:
+    """The weights of ``init_checkpoint``, checked against the config: a fine-tuning run must
+    keep the network's variant and its inputs."""
+    ckpt = read_checkpoint(cfg.init_checkpoint, FORMAT, "disparity")
+    trained = ckpt.get("config", {})
+    wanted = {
+        "preset": cfg.preset.value,
+        "num_bins": cfg.num_bins,
+        "peak_prior": cfg.peak_prior,
+        "window_us": cfg.window_us,
+        "d_min": cfg.d_min,
+    }
+    defaults = {"num_bins": 5, "peak_prior": False, "window_us": 20_000, "d_min": 0.0}
+    for key, value in wanted.items():
+        was = ckpt["preset"] if key == "preset" else trained.get(key, defaults[key])
+        if was != value:
+            raise ConfigError(
+                f"init_checkpoint {cfg.init_checkpoint} was trained with {key}={was}, "
+                f"the config says {value}"
+            )
+    return load_disparity(cfg.init_checkpoint)
+
+
 def train_disparity(
     cfg: TrainDisparityConfig,
     out_dir: Path,
@@ -284,6 +308,7 @@ def train_disparity(
             raise ConfigError(
                 f"{resume} was trained with peak_prior={trained}, the config says {cfg.peak_prior}"
             )
+    init = _init_weights(cfg) if cfg.init_checkpoint is not None else None  # before the data
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)
@@ -292,13 +317,7 @@ def train_disparity(
     train, held_out = build_datasets(cfg, rng, progress, ctx)
     frames = train.frames
     net = DisparityNet.from_preset(cfg.preset, cfg.num_bins, cfg.peak_prior)
-    if cfg.init_checkpoint is not None:
-        init = load_disparity(cfg.init_checkpoint)
-        if init.peak_prior != cfg.peak_prior:
-            raise ConfigError(
-                f"{cfg.init_checkpoint} was trained with peak_prior={init.peak_prior}, "
-                f"the config says {cfg.peak_prior}"
-            )
+    if init is not None:
         net.load_state_dict(init.state_dict())
     net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)

@@ -19,7 +19,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from evvo.errors import TrackingError
 from evvo.frontend.events import sbt_max_patches
@@ -122,6 +122,12 @@ class TrainTrackerConfig(BaseModel):
 
     def unroll_at(self, iteration: int) -> int:
         return schedule_at(self.unroll_schedule, iteration)
+
+    @model_validator(mode="after")
+    def _pose_needs_the_aligned_rig(self) -> TrainTrackerConfig:
+        if self.supervision == "pose" and any(r != RigKind.aligned for r in self.data.rigs or []):
+            raise ValueError("pose supervision needs aligned-rig sequences (data.rigs: [aligned])")
+        return self
 
 
 def load_train_config(path: Path) -> TrainTrackerConfig:

@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from evvo.errors import TrackingError
-from evvo.frontend.tracker import templates_from_frame
+from evvo.frontend.tracker import inside_image, templates_from_frame
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
 
@@ -66,6 +66,13 @@ class TrackSequence:
             return uv, uv[0]
         return tr.uv_rect[EVENT_CAMERA][idx], tr.uv_rect[FRAME_CAMERA][idx[0]]
 
+    def _seen_by_events(self, tr, idx: np.ndarray, uv_event: np.ndarray) -> bool:
+        """Side by side: the event camera sees the track inside its image for the whole unroll
+        (a GT track lives as long as the frame camera sees it)."""
+        return bool(
+            tr.visible[EVENT_CAMERA][idx].all() and inside_image(uv_event, self.rect.size).all()
+        )
+
     def _starts(self, frames, tracks, step_us, max_steps) -> list[Start]:
         by_frame: dict[int, list] = {}
         for k in range(len(tracks)):
@@ -79,8 +86,8 @@ class TrackSequence:
             ):
                 continue
             uv_event, uv_frame = self._planes(tr, idx)
-            if not (np.isfinite(uv_event).all() and np.isfinite(uv_frame).all()):
-                continue  # not seen by both cameras for the whole unroll
+            if not self.aligned and not self._seen_by_events(tr, idx, uv_event):
+                continue
             by_frame.setdefault(int(tr.t_start_us), []).append((uv_event, uv_frame))
         starts = []
         for t_start, pairs in sorted(by_frame.items()):

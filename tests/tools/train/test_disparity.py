@@ -47,6 +47,10 @@ def test_peak_prior_follows_the_correlation_and_is_kept_in_the_checkpoint(tmp_pa
 
     with pytest.raises(ConfigError, match="peak_prior=True"):  # before any data is built
         train_disparity(TrainDisparityConfig(peak_prior=False), tmp_path / "run", resume=path)
+    for wrong in ({"peak_prior": False}, {"num_bins": 4}, {"window_us": 40_000}):
+        init = TrainDisparityConfig(**{"peak_prior": True, "init_checkpoint": path, **wrong})
+        with pytest.raises(ConfigError, match="init_checkpoint"):
+            train_disparity(init, tmp_path / "run")
 
 
 @pytest.mark.parametrize(
@@ -113,6 +117,8 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
     from evvo.config import EvvoConfig
     from evvo.frontend.depth import GTDepth, GTDisparity
     from evvo.sequence.m3ed import Sequence
+    from evvo.sequence.tracks_gt import TracksGroundTruth
+    from evvo.tools.evaluate.disparity import gt_disparity_samples
     from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
 
     base = TrainDisparityConfig.model_validate(
@@ -134,7 +140,9 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
     config = EvvoConfig()
     with Sequence.open(path) as seq:
         rect = seq.rectification()
-        t = int(seq.frames("ovc/left").ts_us[int(frame)])
+        frames = seq.frames("ovc/left")
+        tracks = TracksGroundTruth(seq.paths.tracks_gt)
+        t = sorted(gt_disparity_samples(tracks, frames.ts_us))[int(frame)]  # build_samples' k
         h, w = rect.size[1], rect.size[0]
         centre = mixed.template[corners][:, 1:, 15, 15].astype(np.float64)  # (x, y) channels
         uv = np.column_stack([(centre[:, 0] + 0.5) * w, (centre[:, 1] + 0.5) * h])

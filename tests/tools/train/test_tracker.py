@@ -96,6 +96,9 @@ def test_bad_training_configs(tmp_path):
     path.write_text("data: {rigs: [beside]}\n")
     with pytest.raises(ConfigError, match="rigs"):
         load_train_config(path)
+    path.write_text("supervision: pose\ndata: {rigs: [aligned, m3ed]}\n")
+    with pytest.raises(ConfigError, match="aligned"):
+        load_train_config(path)
     with pytest.raises(ConfigError, match="not found"):
         load_tracker(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"junk")
@@ -152,7 +155,7 @@ def test_side_by_side_samples_lie_in_the_rectified_planes(tmp_path):
     """On the M3ED-like rig, a training track's template comes from the rectified frame at its
     frame position and its GT lies in the rectified event image (frame position + disparity),
     where the rectified events are: the planes the rig tracker works in."""
-    from evvo.frontend.tracker import templates_from_frame
+    from evvo.frontend.tracker import inside_image, templates_from_frame
     from evvo.sequence.m3ed import Sequence
     from evvo.sequence.tracks_gt import TracksGroundTruth
     from evvo.tools.train.tracker_data import TrackSequence
@@ -176,7 +179,11 @@ def test_side_by_side_samples_lie_in_the_rectified_planes(tmp_path):
         expected = templates_from_frame(frame, track.uv_rect["ovc/left"][:1]).numpy()[0, 0]
         assert np.allclose(start.templates[k], expected, atol=1e-6)
         moved = start.gt_uv[k, 0] - track.uv_rect["ovc/left"][0]  # along the disparity axis only
-        assert abs(np.linalg.norm(moved) - track.disparity_px[0]) < 1e-3
+        assert abs(moved[1 - int(rect.axis)]) < 1e-3
+        assert abs(abs(moved[int(rect.axis)]) - track.disparity_px[0]) < 1e-3
+    # every target lies where the event camera sees it, inside its image
+    gt = np.concatenate([s.gt_uv.reshape(-1, 2) for s in seq.starts])
+    assert inside_image(gt, rect.size).all()
     xy = rect.event.rectify_events(events.x, events.y)
     lo, hi = np.searchsorted(seq.t_us, [start.t_us, start.t_us + 10_000])
     assert np.allclose(np.column_stack([seq.x[lo:hi], seq.y[lo:hi]]), xy, atol=1e-4)
