@@ -1,8 +1,10 @@
 """Committed network weights and the one place they are loaded from.
 
 ``tracker_cpu.pt`` is produced by ``evvo train tracker --config configs/train_tracker_cpu.yaml``
-and ``disparity_cpu.pt`` by ``evvo train disparity --config configs/train_disparity_cpu.yaml``;
-their commands, data seeds, wall times and metrics are in the ``.md`` files beside them.
+and ``disparity_cpu.pt`` in two stages: ``evvo train disparity --config
+configs/train_disparity_cpu.yaml`` (GT tracks; kept as ``disparity_cpu_tracks.pt``), then
+``--config configs/train_disparity_corners_cpu.yaml`` (fine-tuning with Harris corners); their
+commands, data seeds, wall times and metrics are in the ``.md`` files beside them.
 """
 
 from __future__ import annotations

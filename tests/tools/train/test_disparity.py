@@ -148,3 +148,19 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
         uv = np.column_stack([(centre[:, 0] + 0.5) * w, (centre[:, 1] + 0.5) * h])
         gt = GTDisparity(GTDepth(seq, config), rect, "prophesee/left", "ovc/left")
         np.testing.assert_allclose(mixed.target[corners], gt.at("frame", uv, t), atol=0.05)
+
+
+def test_committed_fine_tuning_config_is_valid():
+    """The committed weights: configs/train_disparity_cpu.yaml (GT tracks, kept as
+    disparity_cpu_tracks.pt), then this fine-tuning with Harris corners."""
+    from pathlib import Path
+
+    from evvo.tools.train.disparity import _init_weights, load_train_config
+
+    root = Path(__file__).resolve().parents[3]
+    first = load_train_config(root / "configs" / "train_disparity_cpu.yaml")
+    cfg = load_train_config(root / "configs" / "train_disparity_corners_cpu.yaml")
+    assert cfg.data.corners_per_frame == 12 and cfg.data.seeds == first.data.seeds
+    assert cfg.init_checkpoint == Path("frontend/weights/disparity_cpu_tracks.pt")
+    cfg.init_checkpoint = root / cfg.init_checkpoint
+    assert _init_weights(cfg).peak_prior  # the first stage's weights fit this config
