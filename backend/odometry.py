@@ -98,6 +98,14 @@ class _History:
         return extrapolate(Ta, ta, Tb, tb, t_us)
 
 
+def _valid_depths(depth_fn: DepthFn, mask: np.ndarray):
+    """(indices into mask's steps (M,), depth (M,), sigma (M,)) of the features ``mask`` selects
+    that have a usable depth (finite and positive, with a positive sigma)."""
+    z, sigma = depth_fn(mask)
+    valid = np.isfinite(z) & (z > 0) & np.isfinite(sigma) & (sigma > 0)
+    return np.flatnonzero(mask)[valid], z[valid], sigma[valid]
+
+
 def _jump(T: np.ndarray, T_predicted: np.ndarray, config: BackendConfig) -> str:
     """Why ``T`` is too far from the motion prediction ('' when it is not): guards against
     poses that explode on bad correspondences."""
@@ -235,11 +243,9 @@ class Odometry:
         candidates = (lm < 0) & ~np.isin(track_ids, list(self._retired_tracks))
         if not candidates.any():
             return NewLandmarks.empty(), np.zeros(0, np.int64)
-        z, sigma = depth_fn(candidates)
-        valid = np.isfinite(z) & (z > 0) & np.isfinite(sigma) & (sigma > 0)
-        self.counts.depth_rejected += int((~valid).sum())
-        idx = np.flatnonzero(candidates)[valid]
-        p_body, range_m, range_sigma = self._body_points(camera, uv_px[idx], z[valid], sigma[valid])
+        idx, z, sigma = _valid_depths(depth_fn, candidates)
+        self.counts.depth_rejected += int(candidates.sum()) - len(idx)
+        p_body, range_m, range_sigma = self._body_points(camera, uv_px[idx], z, sigma)
         ids = np.arange(self._next_landmark, self._next_landmark + len(idx), dtype=np.int64)
         self._next_landmark += len(idx)
         p_world = transform_points(T_world_body, p_body)
@@ -250,10 +256,8 @@ class Odometry:
         again = use & (lm >= 0)
         if not self.config.range_every_keyframe or not again.any():
             return Ranges.empty()
-        z, sigma = depth_fn(again)
-        valid = np.isfinite(z) & (z > 0) & np.isfinite(sigma) & (sigma > 0)
-        idx = np.flatnonzero(again)[valid]
-        _, range_m, range_sigma = self._body_points(camera, uv_px[idx], z[valid], sigma[valid])
+        idx, z, sigma = _valid_depths(depth_fn, again)
+        _, range_m, range_sigma = self._body_points(camera, uv_px[idx], z, sigma)
         return Ranges(lm[idx], range_m, range_sigma)
 
     def _body_points(self, camera, uv_px, z, sigma):

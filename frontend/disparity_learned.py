@@ -141,14 +141,16 @@ class LearnedMatcher:
         these features, and its start: the trained window, doubled while their median strip
         holds fewer than ``min_strip_events`` events."""
         c = self.config
+        window = self.window_us
+        if c.min_strip_events == 0:  # the trained window: the cache holds just that
+            return xy, t, p, max(t_us - window, 0)
         centre, shape = strip_geometry(
             uv_frame_rect, self.rect.axis, self.rect.disparity_sign, self.d_min
         )
-        window = self.window_us
         while True:
             t0 = max(t_us - window, 0)
             lo = int(np.searchsorted(t, t0))
-            if c.min_strip_events == 0 or window >= c.max_event_window_us or t0 == 0:
+            if window >= c.max_event_window_us or t0 == 0:
                 break
             counts = patch_event_counts(xy[lo:, 0], xy[lo:, 1], centre, shape)
             if np.median(counts) >= c.min_strip_events:

@@ -41,6 +41,17 @@ def _observe(points, T_world_body, T_body_cam, rng, noise_px, drift=None):
     return np.flatnonzero(visible), uv[visible], p_cam[visible, 2]
 
 
+def _event_camera_steps(points_world, n: int, rng, noise_px: float):
+    """The steps of one event camera (identity on the body) along ``_trajectory(n)``, world =
+    the body at the first step: (i, t_us, T_world_body (4, 4), ids, uv (N, 2), z (N,))."""
+    traj = _trajectory(n)
+    T0_inv = invert_se3(traj[0][1])
+    local = transform_points(T0_inv, points_world)
+    for i, (t_us, T_true) in enumerate(traj):
+        T_rel = T0_inv @ T_true
+        yield (i, t_us, T_rel, *_observe(local, T_rel, np.eye(4), rng, noise_px))
+
+
 @pytest.mark.parametrize("smoother", [SmootherKind.incremental, SmootherKind.batch])
 def test_odometry_recovers_known_poses(smoother):
     rng = np.random.default_rng(3)
@@ -101,16 +112,10 @@ def test_odometry_survives_tracking_loss():
     rng = np.random.default_rng(1)
     points = _world_points(rng, 300)
     odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
-    traj = _trajectory(60)
-    T0 = traj[0][1]
-    for i, (t_us, T_true) in enumerate(traj):
-        T_rel = invert_se3(T0) @ T_true
+    for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 60, rng, 0.3):  # noqa: B007 (T_rel: the last one is checked below)
         if 20 <= i < 30:
             ids, uv, z = np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0)
         else:
-            ids, uv, z = _observe(
-                transform_points(invert_se3(T0), points), T_rel, np.eye(4), rng, 0.3
-            )
             ids = ids + (1000 if i >= 30 else 0)  # new tracks after the loss
 
         def depth_fn(mask, z=z):
@@ -129,11 +134,7 @@ def test_frames_before_any_depth_are_no_failures():
     rng = np.random.default_rng(2)
     points = _world_points(rng, 300)
     odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
-    traj = _trajectory(20)
-    T0 = traj[0][1]
-    for i, (t_us, T_true) in enumerate(traj):
-        T_rel = invert_se3(T0) @ T_true
-        ids, uv, z = _observe(transform_points(invert_se3(T0), points), T_rel, np.eye(4), rng, 0.3)
+    for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 20, rng, 0.3):  # noqa: B007 (T_rel: the last one is checked below)
 
         def depth_fn(mask, z=z, known=i >= 8):
             d = z[mask] if known else np.full(int(mask.sum()), np.nan)
@@ -152,16 +153,13 @@ def test_depth_measured_again_at_keyframes_averages_its_noise():
     measurements: the map ends closer to the truth than with the first measurement only."""
     rng_points = np.random.default_rng(4)
     points = _world_points(rng_points, 300)
-    traj = _trajectory(60)
-    T0 = traj[0][1]
-    local = transform_points(invert_se3(T0), points)
+    local = transform_points(invert_se3(_trajectory(1)[0][1]), points)
     map_errors = {}
     for again in (False, True):
         rng = np.random.default_rng(5)
         config = BackendConfig(range_every_keyframe=again, keyframe_min_parallax_px=2.0)
         odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, config)
-        for t_us, T_true in traj:
-            ids, uv, z = _observe(local, invert_se3(T0) @ T_true, np.eye(4), rng, 0.2)
+        for _, t_us, _, ids, uv, z in _event_camera_steps(points, 60, rng, 0.2):
             noisy = z * (1 + rng.normal(0, 0.08, len(z)))
 
             def depth_fn(mask, noisy=noisy):

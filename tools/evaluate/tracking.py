@@ -89,6 +89,15 @@ def track_metrics(
     }
 
 
+def seen_in_image(
+    track, camera: str, uv: np.ndarray, image_size: tuple[int, int], samples=slice(None)
+) -> np.ndarray:
+    """(S,) bool: ``camera`` sees the GT track at its samples (all, or ``samples``) with the
+    positions ``uv`` (S, 2) of its plane inside an image of ``image_size`` (w, h), as far as a
+    tracker keeps tracks."""
+    return track.visible[camera][samples] & inside_image(uv, image_size)
+
+
 def gt_tracks_on(
     gt_tracks: TracksGroundTruth,
     camera: str,
@@ -110,7 +119,7 @@ def gt_tracks_on(
         uv = (tr.uv_rect[camera] if rectified else tr.uv[camera]).astype(np.float64)
         t_end = int(tr.t_end_us)
         if image_size is not None:
-            inside = tr.visible[camera] & inside_image(uv, image_size)
+            inside = seen_in_image(tr, camera, uv, image_size)
             out = np.flatnonzero(~inside & (tr.t_us >= tr.t_start_us))
             if len(out):
                 t_end = min(t_end, max(int(tr.t_us[out[0]]), int(tr.t_start_us)))

@@ -17,9 +17,10 @@ from pathlib import Path
 import numpy as np
 
 from evvo.errors import TrackingError
-from evvo.frontend.tracker import inside_image, templates_from_frame
+from evvo.frontend.tracker import templates_from_frame
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.evaluate.tracking import seen_in_image
 
 EVENT_CAMERA, FRAME_CAMERA = "prophesee/left", "ovc/left"
 
@@ -39,12 +40,12 @@ class TrackSequence:
 
     def __init__(self, data_path: Path, step_us: int, max_steps: int):
         with Sequence.open(data_path) as seq:
-            self.aligned = seq.is_aligned_rig(EVENT_CAMERA, FRAME_CAMERA)
+            aligned = seq.is_aligned_rig(EVENT_CAMERA, FRAME_CAMERA)
             stream = seq.events(EVENT_CAMERA)
             window = stream.read(stream.t_first_us, stream.t_last_us + 1)
             self.x, self.y = window.x.astype(np.float32), window.y.astype(np.float32)
             self.rect = None
-            if not self.aligned:
+            if not aligned:
                 self.rect = seq.rectification(EVENT_CAMERA, FRAME_CAMERA)
                 xy = self.rect.event.rectify_events(window.x, window.y)
                 self.x, self.y = xy[:, 0].astype(np.float32), xy[:, 1].astype(np.float32)
@@ -53,10 +54,15 @@ class TrackSequence:
             self.calib = seq.calibration(EVENT_CAMERA)
             self.pose_gt = seq.pose_gt
             tracks = TracksGroundTruth(seq.paths.tracks_gt)
-            if not self.aligned and not tracks.has_disparity:
+            if not aligned and not tracks.has_disparity:
                 raise TrackingError(f"{data_path}: side-by-side GT tracks without disparity")
             self.starts = self._starts(frames, tracks, step_us, max_steps)
         self.step_us = step_us
+
+    @property
+    def aligned(self) -> bool:
+        """Aligned rig (one image plane); else the rectified side-by-side pair."""
+        return self.rect is None
 
     def _planes(self, tr, idx: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """A track's (S, 2) event-plane positions at sample indices ``idx`` and its (2,)
@@ -69,9 +75,7 @@ class TrackSequence:
     def _seen_by_events(self, tr, idx: np.ndarray, uv_event: np.ndarray) -> bool:
         """Side by side: the event camera sees the track inside its image for the whole unroll
         (a GT track lives as long as the frame camera sees it)."""
-        return bool(
-            tr.visible[EVENT_CAMERA][idx].all() and inside_image(uv_event, self.rect.size).all()
-        )
+        return bool(seen_in_image(tr, EVENT_CAMERA, uv_event, self.rect.size, idx).all())
 
     def _starts(self, frames, tracks, step_us, max_steps) -> list[Start]:
         by_frame: dict[int, list] = {}
@@ -93,7 +97,7 @@ class TrackSequence:
         for t_start, pairs in sorted(by_frame.items()):
             index = int(np.searchsorted(frames.ts_us, t_start))
             image = frames[index].image
-            if self.rect is not None:
+            if not self.aligned:
                 image = self.rect.frame.rectify_image(image)
             gt = np.stack([uv_event for uv_event, _ in pairs]).astype(np.float32)
             uv_template = np.stack([uv_frame for _, uv_frame in pairs]).astype(np.float32)

@@ -87,18 +87,15 @@ def test_train_command_writes_checkpoints_metrics_and_resumes(tiny_config, tmp_p
 
 def test_bad_training_configs(tmp_path):
     path = tmp_path / "bad.yaml"
-    path.write_text("iterations: -1\n")
-    with pytest.raises(ConfigError, match="iterations"):
-        load_train_config(path)
-    path.write_text("unknown: 1\n")
-    with pytest.raises(ConfigError, match="unknown"):
-        load_train_config(path)
-    path.write_text("data: {rigs: [beside]}\n")
-    with pytest.raises(ConfigError, match="rigs"):
-        load_train_config(path)
-    path.write_text("supervision: pose\ndata: {rigs: [aligned, m3ed]}\n")
-    with pytest.raises(ConfigError, match="aligned"):
-        load_train_config(path)
+    for text, message in (
+        ("iterations: -1\n", "iterations"),
+        ("unknown: 1\n", "unknown"),
+        ("data: {rigs: [beside]}\n", "rigs"),
+        ("supervision: pose\ndata: {rigs: [aligned, m3ed]}\n", "aligned"),
+    ):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=message):
+            load_train_config(path)
     with pytest.raises(ConfigError, match="not found"):
         load_tracker(tmp_path / "none.pt")
     (tmp_path / "junk.pt").write_bytes(b"junk")
