@@ -224,10 +224,18 @@ def eval_disparity(
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
     out: Annotated[Path | None, typer.Option("--out", help="write metrics.json here")] = None,
+    points: Annotated[
+        str,
+        typer.Option(
+            "--points",
+            help="tracks: at the GT tracks' points; corners: at the pipeline's Harris corners "
+            "(GT from the depth maps; depth-edge and flat corners apart)",
+        ),
+    ] = "tracks",
     json_out: JsonOpt = False,
 ) -> None:
     """Sparse disparity between the frame camera and the event camera against the simulator's
-    GT tracks: MAE, RMSE, 1PE and 4PE (px), at every frame (side-by-side rig only)."""
+    GT: MAE, RMSE, 1PE and 4PE (px), at every frame (side-by-side rig only)."""
     from evvo.config import load_config
     from evvo.errors import ConfigError
     from evvo.tools.evaluate.disparity import evaluate_disparity
@@ -235,7 +243,7 @@ def eval_disparity(
     if disparity not in ("learned", "classical"):
         raise ConfigError(f"--disparity '{disparity}': choose learned or classical")
     cfg = load_config(config_file, overrides or [])
-    result = evaluate_disparity(sequence, data_root, disparity, cfg, out)
+    result = evaluate_disparity(sequence, data_root, disparity, cfg, out, points)
     if json_out:
         print_json(result)
         return

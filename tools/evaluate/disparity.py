@@ -10,6 +10,7 @@ matches).
 from __future__ import annotations
 
 import json
+import warnings
 from pathlib import Path
 
 import numpy as np
@@ -88,19 +89,61 @@ def gt_disparity_samples(
     return {t: (np.array(uv, np.float64), np.array(d, np.float64)) for t, (uv, d) in out.items()}
 
 
+class CornerDisparity:
+    """Harris corners of a rectified frame (as the pipeline detects them) with their GT
+    disparity from the depth maps; corners without one (no surface, a depth jump at the pixel)
+    are left out."""
+
+    def __init__(self, seq: Sequence, rect):
+        from evvo.config import EvvoConfig
+        from evvo.frontend.depth import GTDepth, GTDisparity
+
+        config = EvvoConfig()
+        self.features = config.features
+        self.gt = GTDisparity(
+            GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera
+        )
+
+    EDGE_OFFSETS_PX = np.stack(np.meshgrid(np.arange(-4, 5, 2), np.arange(-4, 5, 2)), -1)
+
+    def __call__(self, image_rect: np.ndarray, t_us: int) -> tuple[np.ndarray, np.ndarray]:
+        from evvo.frontend import features
+
+        uv = features.detect(image_rect, self.features, np.zeros((0, 2))).astype(np.float64)
+        d = self.gt.at("frame", uv, t_us) if len(uv) else np.zeros(0)
+        ok = np.isfinite(d)
+        return uv[ok], d[ok]
+
+    def on_depth_edge(self, uv_rect: np.ndarray, t_us: int, spread_px: float = 0.5):
+        """(N,) bool: the GT disparity varies by ``spread_px`` or more within +-4 px of each
+        rectified frame position (N, 2): a depth edge."""
+        offsets = self.EDGE_OFFSETS_PX.reshape(-1, 2)
+        around = (uv_rect[:, None, :] + offsets[None]).reshape(-1, 2)
+        d = self.gt.at("frame", around, t_us).reshape(len(uv_rect), -1)
+        with np.errstate(invalid="ignore"), warnings.catch_warnings():
+            warnings.simplefilter("ignore", RuntimeWarning)  # all-NaN neighbourhoods
+            return (np.nanmax(d, axis=1) - np.nanmin(d, axis=1)) >= spread_px
+
+
 def evaluate_disparity(
     sequence: str,
     data_root=None,
     method: str = "classical",
     config: EvvoConfig | None = None,
     out_dir: Path | None = None,
+    points: str = "tracks",
 ) -> dict:
+    """Metrics of ``method`` at the GT tracks' points (``points="tracks"``) or at the Harris
+    corners the pipeline detects in every rectified frame (``"corners"``, GT from the depth
+    maps; with ``by_depth_edge``: the corners on depth edges and the flat ones apart)."""
     from evvo.frontend.depth import matcher_class
 
     config = config or EvvoConfig()
     method = DisparityMethod(method)
     if method == DisparityMethod.gt:
         raise ConfigError("--disparity gt is the reference; choose learned or classical")
+    if points not in ("tracks", "corners"):
+        raise ConfigError(f"--points '{points}': choose tracks or corners")
     with Sequence.open(sequence, data_root) as seq:
         if not seq.paths.tracks_gt.is_file():
             raise GroundTruthError(f"{seq.paths.tracks_gt}: no GT tracks (simulated only)")
@@ -111,9 +154,13 @@ def evaluate_disparity(
         frames = seq.frames(fr)
         samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
         matcher = matcher_class(method)(seq, config, rect)
-        predicted, reference = [], []
+        corners = CornerDisparity(seq, rect) if points == "corners" else None
+        predicted, reference, edge = [], [], []
         for t in sorted(samples):
             uv, d_gt = samples[t]
+            if corners is not None:
+                uv, d_gt = corners(rect.frame.rectify_image(frames.at(t).image), t)
+                edge.append(corners.on_depth_edge(uv, t))
             predicted.append(matcher(frames.at(t), uv))
             reference.append(d_gt)
     if not predicted:
@@ -122,10 +169,25 @@ def evaluate_disparity(
     result = disparity_metrics(predicted, reference)
     result.update(
         disparity=method.value,
+        points=points,
         by_gt_disparity=errors_by_disparity(predicted, reference),
         gt_disparity_range_px=[float(np.min(reference)), float(np.max(reference))],
     )
+    if corners is not None:
+        edge = np.concatenate(edge)
+        result["by_depth_edge"] = {
+            name: {
+                **disparity_metrics(predicted[m], reference[m]),
+                **_bias(predicted[m], reference[m]),
+            }
+            for name, m in (("edge", edge), ("flat", ~edge))
+        }
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
+
+
+def _bias(predicted: np.ndarray, gt: np.ndarray) -> dict:
+    valid = np.isfinite(predicted)
+    return {"bias_px": float((predicted[valid] - gt[valid]).mean()) if valid.any() else None}

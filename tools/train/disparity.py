@@ -36,7 +36,11 @@ from evvo.tools.distributed.ddp import (
     training_device,
     weights_digest,
 )
-from evvo.tools.evaluate.disparity import disparity_metrics, gt_disparity_samples
+from evvo.tools.evaluate.disparity import (
+    CornerDisparity,
+    disparity_metrics,
+    gt_disparity_samples,
+)
 from evvo.tools.train.checkpoints import (
     MetricsLog,
     load_yaml_model,
@@ -120,7 +124,7 @@ def build_samples(
         frame_stream = seq.frames("ovc/left")
         events = seq.events("prophesee/left")
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
-        corners = _CornerDisparity(seq, rect) if cfg.data.corners_per_frame else None
+        corners = CornerDisparity(seq, rect) if cfg.data.corners_per_frame else None
         for k, t in enumerate(sorted(by_time)):
             uv, d = by_time[t]
             keep = (d >= cfg.d_min) & (d < cfg.d_min + PATCH - 1)
@@ -164,30 +168,6 @@ def build_samples(
         np.concatenate(targets),
         np.concatenate(frames),
     )
-
-
-class _CornerDisparity:
-    """Harris corners of a rectified frame (as the pipeline detects them) with their GT
-    disparity from the depth maps; corners without one (no surface, a depth jump at the pixel)
-    are left out."""
-
-    def __init__(self, seq: Sequence, rect):
-        from evvo.config import EvvoConfig
-        from evvo.frontend.depth import GTDepth, GTDisparity
-
-        config = EvvoConfig()
-        self.features = config.features
-        self.gt = GTDisparity(
-            GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera
-        )
-
-    def __call__(self, image_rect: np.ndarray, t_us: int) -> tuple[np.ndarray, np.ndarray]:
-        from evvo.frontend import features
-
-        uv = features.detect(image_rect, self.features, np.zeros((0, 2))).astype(np.float64)
-        d = self.gt.at("frame", uv, t_us) if len(uv) else np.zeros(0)
-        ok = np.isfinite(d)
-        return uv[ok], d[ok]
 
 
 def build_datasets(

@@ -15,3 +15,25 @@ def test_metrics_and_errors_by_disparity_on_hand_made_points():
     assert np.isclose(rows[0]["bias_px"], 0.75) and np.isclose(rows[1]["bias_px"], -3.5)
     assert np.isclose(rows[1]["mae_px"], 3.5) and np.isclose(rows[2]["mae_px"], 0.5)
     assert errors_by_disparity(np.full(3, np.nan), gt[:3]) == []
+
+
+def test_evaluation_at_the_pipelines_corners(tmp_path):
+    """--points corners: the Harris corners of every frame with their GT disparity from the
+    depth maps, split into depth-edge and flat corners."""
+    import pytest
+
+    from evvo.errors import ConfigError
+    from evvo.tools.evaluate.disparity import evaluate_disparity
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    path = simulate(build_config("demo", name="c", seed=8, duration_s=0.3), tmp_path).data_path
+    tracks = evaluate_disparity(str(path), None, "classical")
+    corners = evaluate_disparity(str(path), None, "classical", points="corners")
+    assert tracks["points"] == "tracks" and "by_depth_edge" not in tracks
+    assert corners["points"] == "corners" and corners["num_points"] != tracks["num_points"]
+    parts = corners["by_depth_edge"]
+    assert parts["edge"]["num_points"] + parts["flat"]["num_points"] == corners["num_points"]
+    assert parts["edge"]["num_points"] > 0 and parts["flat"]["num_points"] > 0
+    with pytest.raises(ConfigError, match="--points"):
+        evaluate_disparity(str(path), None, "classical", points="edges")
