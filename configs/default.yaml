@@ -43,6 +43,8 @@ disparity:
   max_track_std_px: 2.0
   gt_relative_sigma: 0.01
   learned_sigma_px: 1.5
+  learned_sigma_scale: 1.0
+  max_sigma_px: null
   classical_sigma_px: 0.5
   classical_patch_px: 21
   event_window_us: 20000

@@ -142,7 +142,22 @@ class DisparityConfig(_Section):
         0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
     )
     learned_sigma_px: float = Field(
-        1.5, gt=0, description="disparity noise of the learned module (the landmark's depth), px"
+        1.5,
+        gt=0,
+        description="disparity noise of the learned module (the landmark's depth) when its "
+        "network has no uncertainty head, px",
+    )
+    learned_sigma_scale: float = Field(
+        1.0,
+        gt=0,
+        description="with the uncertainty head: a feature's disparity sigma is this times the "
+        "predicted error scale's standard deviation (sqrt(2) b)",
+    )
+    max_sigma_px: float | None = Field(
+        None,
+        gt=0,
+        strict=False,
+        description="reject disparities whose sigma is above this, px (null: keep all)",
     )
     classical_sigma_px: float = Field(
         0.5, gt=0, description="disparity noise of the classical matcher (its depth), px"

@@ -127,7 +127,8 @@ class ClassicalMatcher:
         self.events = seq.events(config.data.event_camera)
         self._cache: tuple[int, np.ndarray, np.ndarray] | None = None
 
-    def __call__(self, frame, uv_frame_rect: np.ndarray) -> np.ndarray:
+    def __call__(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(disparity (N,) px, its sigma (N,) px: ``classical_sigma_px``)."""
         from evvo.frontend.disparity_classical import (
             event_count_image,
             gradient_image,
@@ -141,17 +142,18 @@ class ClassicalMatcher:
             self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))
         _, grad, events = self._cache
         d, _ = match_disparity(grad, events, uv_frame_rect, self.rect, self.config)
-        return d
+        return d, np.full(len(d), self.config.classical_sigma_px)
 
 
 class DisparityDepth:
     """Depth of features at frames from a disparity matcher (classical or learned):
     ``Z_rect = f * baseline / d``, turned into the depth along the feature's camera.
 
-    :meth:`observe` measures every track's disparity at each frame; a landmark's depth needs
-    its track's disparity to be consistent over its last frames (the current one within
-    ``max_track_std_px`` of the median of the earlier ones, at least two frames), which rejects
-    the matches that jump at depth discontinuities and weak matches.
+    :meth:`observe` measures every track's disparity (and its sigma) at each frame; a
+    landmark's depth needs its track's disparity to be consistent over its last frames (the
+    current one within ``max_track_std_px`` of the median of the earlier ones, at least two
+    frames), which rejects the matches that jump at depth discontinuities and weak matches, and
+    its current sigma at most ``max_sigma_px`` (the learned module's uncertainty head).
     """
 
     HISTORY = 4  # frames of disparity kept per track
@@ -167,12 +169,7 @@ class DisparityDepth:
         self.frame_camera = fr
         self.config = config.disparity
         self.matcher = matcher_cls(seq, config, self.rect)
-        self.sigma_px = (
-            config.disparity.learned_sigma_px
-            if config.disparity.method == DisparityMethod.learned
-            else config.disparity.classical_sigma_px
-        )
-        self._history: dict[int, list[tuple[int, float]]] = {}
+        self._history: dict[int, list[tuple[int, float, float]]] = {}  # (t_us, d, sigma) px
 
     def observe(self, step: TrackStep) -> None:
         """Measure the disparity of every track of a frame step."""
@@ -180,14 +177,15 @@ class DisparityDepth:
             return
         if step.disparity_px is not None:  # the tracker measured them at these positions
             d = self._valid(np.asarray(step.disparity_px, np.float64))
+            sigma = np.asarray(step.disparity_sigma_px, np.float64)
         else:
-            d = self._measure(step, np.ones(len(step), bool))
+            d, sigma = self._measure(step, np.ones(len(step), bool))
         current = set(step.ids.tolist())
         self._history = {k: v for k, v in self._history.items() if k in current}
-        for k, dk in zip(step.ids.tolist(), d, strict=True):
+        for k, dk, sk in zip(step.ids.tolist(), d, sigma, strict=True):
             hist = self._history.setdefault(k, [])
             if not hist or hist[-1][0] != step.t_us:
-                hist.append((step.t_us, float(dk)))
+                hist.append((step.t_us, float(dk), float(sk)))
                 del hist[: -self.HISTORY]
 
     def __call__(self, step: TrackStep, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -198,24 +196,30 @@ class DisparityDepth:
         if any(not self._history.get(k) or self._history[k][-1][0] != step.t_us for k in ids):
             self.observe(step)
         d = np.array([self._consistent(self._history.get(k, [])) for k in ids.tolist()])
+        sigma_px = np.array(
+            [self._history[k][-1][2] if self._history.get(k) else np.nan for k in ids.tolist()]
+        )
+        if self.config.max_sigma_px is not None:
+            d = np.where(sigma_px <= self.config.max_sigma_px, d, np.nan)
         uv_rect = self.rect.frame.rectify_points(step.uv_px[mask])
         z_rect = self.rect.disparity_to_depth(d)
         rays = np.linalg.solve(self.rect.K_rect, np.column_stack([uv_rect, np.ones(n)]).T).T
         p_cam = (rays * z_rect[:, None]) @ self.rect.frame.R_rect_cam  # R^T p, row-wise
         z = p_cam[:, 2]
-        sigma = z * self.sigma_px / d  # dZ = Z^2 / (f b) dd = Z dd / d
+        sigma = z * sigma_px / d  # dZ = Z^2 / (f b) dd = Z dd / d
         return z, sigma
 
-    def _measure(self, step: TrackStep, mask: np.ndarray) -> np.ndarray:
+    def _measure(self, step: TrackStep, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         uv_rect = self.rect.frame.rectify_points(step.uv_px[mask])
-        return self._valid(self.matcher(step.frame, uv_rect))
+        d, sigma = self.matcher(step.frame, uv_rect)
+        return self._valid(d), sigma
 
     def _valid(self, d: np.ndarray) -> np.ndarray:
         c = self.config
         return np.where((d >= max(c.min_disparity_px, 0.5)) & (d <= c.max_disparity_px), d, np.nan)
 
-    def _consistent(self, hist: list[tuple[int, float]]) -> float:
-        values = np.array([d for _, d in hist])
+    def _consistent(self, hist: list[tuple[int, float, float]]) -> float:
+        values = np.array([d for _, d, _ in hist])
         if len(values) < 2 or not np.isfinite(values[-1]):
             return np.nan
         earlier = values[:-1][np.isfinite(values[:-1])]
@@ -233,17 +237,23 @@ def depth_source(seq: Sequence, config: EvvoConfig):
 
 
 def disparity_source(seq: Sequence, config: EvvoConfig, rect):
-    """The callable ``(frame, uv_frame_rect) -> disparity_px`` the side-by-side tracker uses
-    at every frame, for ``disparity.method``."""
+    """The callable ``(frame, uv_frame_rect) -> (disparity_px, sigma_px)`` the side-by-side
+    tracker uses at every frame, for ``disparity.method`` (GT: sigma 0)."""
     method = config.disparity.method
     if method != DisparityMethod.gt:
         return matcher_class(method)(seq, config, rect)
     gt = GTDisparity(GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera)
-    return lambda frame, uv: gt.at("frame", uv, frame.t_us)
+
+    def gt_disparity(frame, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        d = gt.at("frame", uv, frame.t_us)
+        return d, np.zeros(len(d))
+
+    return gt_disparity
 
 
 def matcher_class(method: DisparityMethod):
-    """The matcher of a non-GT disparity method: ``cls(seq, config, rect)(frame, uv_rect)``."""
+    """The matcher of a non-GT disparity method: ``cls(seq, config, rect)(frame, uv_rect) ->
+    (disparity (N,) px, sigma (N,) px)``."""
     if method == DisparityMethod.classical:
         return ClassicalMatcher
     from evvo.frontend.disparity_learned import LearnedMatcher

@@ -104,11 +104,15 @@ class LearnedMatcher:
         self._cache: tuple[int, np.ndarray, tuple] | None = None
 
     @torch.no_grad()
-    def __call__(self, frame, uv_frame_rect: np.ndarray) -> np.ndarray:
-        if len(uv_frame_rect) == 0:
-            return np.zeros(0)
+    def __call__(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(disparity (N,) px, its sigma (N,) px) of rectified frame positions (N, 2): the sigma
+        from the network's uncertainty head (``learned_sigma_scale * sqrt(2) * b``), else the
+        constant ``learned_sigma_px``."""
+        n = len(uv_frame_rect)
+        if n == 0:
+            return np.zeros(0), np.zeros(0)
         if frame.t_us - self.window_us < 0:  # no full event window before the first frames
-            return np.full(len(uv_frame_rect), np.nan)
+            return np.full(n, np.nan), np.full(n, np.nan)
         if self._cache is None or self._cache[0] != frame.t_us:
             # the longest window once per frame; each call takes the part its features need
             longest = self.window_us
@@ -133,8 +137,11 @@ class LearnedMatcher:
             self.d_min,
             self.net.num_bins,
         )
-        out = self.net(torch.from_numpy(template), torch.from_numpy(strip))
-        return self.d_min + out.numpy().astype(np.float64)
+        out, scale = self.net.predict(torch.from_numpy(template), torch.from_numpy(strip))
+        d = self.d_min + out.numpy().astype(np.float64)
+        if scale is None:
+            return d, np.full(n, self.config.learned_sigma_px)
+        return d, self.config.learned_sigma_scale * np.sqrt(2.0) * scale.numpy().astype(np.float64)
 
     def _window(self, t_us: int, uv_frame_rect: np.ndarray, xy, t, p) -> tuple:
         """The events (rectified xy (M, 2), t (M,), p (M,)) of the window before ``t_us`` for

@@ -21,9 +21,9 @@ from evvo.frontend.tracker import HybridTracker
 from evvo.sequence.events import EventWindow
 from evvo.sequence.m3ed import Sequence
 
-# disparity(frame, uv_frame_rect (N, 2)) -> (N,) px at those rectified frame positions, NaN
-# where unknown
-DisparityFn = Callable[[object, np.ndarray], np.ndarray]
+# disparity(frame, uv_frame_rect (N, 2)) -> (disparity (N,) px at those rectified frame
+# positions, NaN where unknown; its sigma (N,) px)
+DisparityFn = Callable[[object, np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 
 class RigTracker:
@@ -52,8 +52,9 @@ class RigTracker:
         self.disparity = disparity
         self.tracker = HybridTracker(net, config, size, record_history)
         self.event_calib = seq.calibration(event_camera)
-        # the disparity each track was given at the last frame: (frame time, {id: px})
-        self._measured: tuple[int, dict[int, float]] = (-1, {})
+        # the disparity each track was given at the last frame, with its sigma:
+        # (frame time, {id: (px, sigma px)})
+        self._measured: tuple[int, dict[int, tuple[float, float]]] = (-1, {})
 
     # --- image planes ---------------------------------------------------------------------
 
@@ -78,8 +79,8 @@ class RigTracker:
         if not self.aligned:
 
             def offset_fn(uv_frame: np.ndarray) -> np.ndarray:
-                d = self.disparity(frame, uv_frame)
-                self._remember(frame.t_us, self.tracker.tracks.ids, d)
+                d, sigma = self.disparity(frame, uv_frame)
+                self._remember(frame.t_us, self.tracker.tracks.ids, d, sigma)
                 return uv_frame - self.rect.frame_from_event(uv_frame, -d)  # frame - event
 
         self.tracker.frame(image_plane, frame.t_us, offset_fn)
@@ -93,13 +94,17 @@ class RigTracker:
         disparity_px: np.ndarray | None = None,
     ) -> np.ndarray:
         """Start tracks at frame-plane positions; returns the (N,) bool of those started (a
-        side-by-side track needs a valid disparity: given, or from the disparity source)."""
+        side-by-side track needs a valid disparity: given (sigma 0), or from the disparity
+        source)."""
         uv_f = np.asarray(uv_frame_plane, np.float64).reshape(-1, 2)
         if self.aligned:
             self.tracker.add(ids, uv_f, image_plane, frame.t_us)
             return np.ones(len(uv_f), bool)
-        d = self.disparity(frame, uv_f) if disparity_px is None else disparity_px
-        self._remember(frame.t_us, ids, d)
+        if disparity_px is None:
+            d, sigma = self.disparity(frame, uv_f)
+        else:
+            d, sigma = disparity_px, np.zeros(len(uv_f))
+        self._remember(frame.t_us, ids, d, sigma)
         ok = np.isfinite(d) & (d > 0)
         uv_e = self.rect.frame_from_event(uv_f[ok], -np.asarray(d)[ok])  # event = frame + s d
         self.tracker.add(np.asarray(ids)[ok], uv_e, image_plane, frame.t_us, uv_f[ok] - uv_e)
@@ -128,22 +133,24 @@ class RigTracker:
         tr = self.tracker.tracks
         return tr.ids.copy(), self.event_raw(tr.uv)
 
-    def _remember(self, t_us: int, ids: np.ndarray, d: np.ndarray) -> None:
+    def _remember(self, t_us: int, ids: np.ndarray, d: np.ndarray, sigma: np.ndarray) -> None:
         t, known = self._measured
         if t != t_us:
             known = {}
-        ids_list, d_list = np.asarray(ids).tolist(), np.asarray(d, np.float64).ravel().tolist()
-        known.update(zip(ids_list, d_list, strict=True))
+        d_list = np.asarray(d, np.float64).ravel().tolist()
+        pairs = zip(d_list, np.asarray(sigma, np.float64).ravel().tolist(), strict=True)
+        known.update(zip(np.asarray(ids).tolist(), pairs, strict=True))
         self._measured = (t_us, known)
 
-    def frame_disparities(self, t_us: int, ids: np.ndarray) -> np.ndarray | None:
-        """(N,) px the tracks ``ids`` were given at the frame of ``t_us`` (at their frame
-        positions, by the disparity source), so that depth need not measure them again; None
-        on the aligned rig or when a track has none."""
+    def frame_disparities(self, t_us: int, ids: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+        """(disparity (N,) px, sigma (N,) px) the tracks ``ids`` were given at the frame of
+        ``t_us`` (at their frame positions, by the disparity source), so that depth need not
+        measure them again; None on the aligned rig or when a track has none."""
         t, known = self._measured
         if self.aligned or t != t_us or any(k not in known for k in ids.tolist()):
             return None
-        return np.array([known[k] for k in ids.tolist()], np.float64)
+        pairs = np.array([known[k] for k in ids.tolist()], np.float64).reshape(-1, 2)
+        return pairs[:, 0], pairs[:, 1]
 
     def frame_positions(self) -> tuple[np.ndarray, np.ndarray]:
         """(ids (N,), raw frame-camera pixels (N, 2)): where the tracks are in the frame."""

@@ -38,6 +38,7 @@ class TrackStep:
         depth_m: (N,) GT depth along the camera's z (``gt`` tracks only), else None.
         disparity_px: (N,) disparity the side-by-side tracker measured at this frame for each
             track (network modes), else None: the depth module reuses it.
+        disparity_sigma_px: (N,) its sigma, px, with ``disparity_px``.
     """
 
     t_us: int
@@ -47,6 +48,7 @@ class TrackStep:
     frame: Frame | None = None
     depth_m: np.ndarray | None = None
     disparity_px: np.ndarray | None = None
+    disparity_sigma_px: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -157,9 +159,8 @@ def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> 
     for t, frame in drive(tracker, frames, events, t0_us, t1_us, config.data.window_us, start_new):
         if frame is not None:  # at a frame the tracks are measured in the frame (KLT)
             ids, uv = tracker.frame_positions()
-            yield TrackStep(
-                t, fr_cam, ids, uv, frame, disparity_px=tracker.frame_disparities(t, ids)
-            )
+            d, sigma = tracker.frame_disparities(t, ids) or (None, None)
+            yield TrackStep(t, fr_cam, ids, uv, frame, disparity_px=d, disparity_sigma_px=sigma)
         else:
             ids, uv = tracker.positions()
             yield TrackStep(t, ev_cam, ids, uv, None)

@@ -181,9 +181,38 @@ def test_network_frame_steps_carry_the_trackers_disparity(sim_root):
             if not len(step.ids):
                 continue
             assert step.disparity_px is not None and step.disparity_px.shape == step.ids.shape
-            again = depth._measure(step, np.ones(len(step.ids), bool))
+            again, sigma = depth._measure(step, np.ones(len(step.ids), bool))
             reused = depth._valid(step.disparity_px)
             assert np.array_equal(np.isfinite(again), np.isfinite(reused))
             assert np.allclose(again[np.isfinite(again)], reused[np.isfinite(reused)], atol=0.05)
+            assert np.array_equal(step.disparity_sigma_px, sigma)  # classical: the constant
             frames += 1
     assert frames >= 3
+
+
+def test_depth_weights_and_rejects_by_each_disparitys_sigma(sim_root):
+    """A matcher's per-feature sigma sets the depth's sigma (dZ = Z dd / d), and above
+    disparity.max_sigma_px the depth is rejected."""
+    from evvo.config import load_config
+    from evvo.frontend.depth import DisparityDepth
+    from evvo.frontend.track_sources import TrackStep
+    from evvo.sequence.m3ed import Sequence
+
+    class Matcher:  # disparity 5 px everywhere, sigma 0.5 / 1 / 3 px in turn
+        def __init__(self, seq, config, rect):
+            pass
+
+        def __call__(self, frame, uv):
+            return np.full(len(uv), 5.0), np.resize([0.5, 1.0, 3.0], len(uv))
+
+    cfg = load_config(None, ["disparity.method=learned", "disparity.max_sigma_px=2.0"])
+    with Sequence.open("m3ed/side", sim_root) as seq:
+        depth = DisparityDepth(seq, cfg, Matcher)
+        frames = seq.frames("ovc/left")
+        uv = np.array([[40.0, 40.0], [60.0, 50.0], [80.0, 60.0]])
+        ids = np.arange(3)
+        for k in (2, 3):  # a track's depth needs two consistent frames
+            step = TrackStep(int(frames.ts_us[k]), "ovc/left", ids, uv, frames.at(frames.ts_us[k]))
+            z, sigma = depth(step, np.ones(3, bool))
+    assert np.isfinite(z[:2]).all() and np.isnan(z[2])
+    np.testing.assert_allclose(sigma[:2] / z[:2], [0.5 / 5.0, 1.0 / 5.0])

@@ -255,3 +255,16 @@ def eval_disparity(
         f"{result['coverage']:.2f}): MAE {result['mae_px']:.3f} px, RMSE {result['rmse_px']:.3f} "
         f"px, 1PE {result['pe1']:.3f}, 4PE {result['pe4']:.3f}"
     )
+    if "uncertainty" in result:
+        u = result["uncertainty"]
+        typer.echo(
+            f"  sigma ranks the errors: Spearman {u['spearman']:.3f}; the half with the smallest "
+            f"sigma: MAE {u['kept_50']['mae_px']:.3f} px"
+        )
+    if "kept_by_max_sigma" in result:
+        k = result["kept_by_max_sigma"]
+        kept = f"MAE {k['mae_px']:.3f} px, 4PE {k['pe4']:.3f}" if k["num_points"] else "none"
+        typer.echo(
+            f"  sigma <= {k['max_sigma_px']:g} px (kept by the pipeline): {k['share']:.2f} of "
+            f"the points, {kept}"
+        )

@@ -21,6 +21,12 @@ correlation along the disparity axis, so the output follows where the template m
 of regressing towards the disparities seen most in training (without it, held-out small
 disparities came out 0.8 px too large; 10-15 px ones are still about 5 px too small with it;
 docs/benchmarks.md).
+
+``uncertainty`` (our addition, for the issue's "reject low-confidence disparities"): a small head
+on the same fused vector predicts the scale ``b`` (px) of a Laplace distribution of the
+disparity error, trained with its negative log-likelihood on the detached disparity (so the
+disparity itself still learns from L1 alone; ``evvo train disparity`` with ``uncertainty``).
+The pipeline weights each feature's depth with it and rejects the uncertain ones.
 """
 
 from __future__ import annotations
@@ -58,11 +64,18 @@ PRESETS = {
 
 
 class DisparityNet(nn.Module):
-    def __init__(self, widths: DisparityWidths, num_bins: int = 5, peak_prior: bool = False):
+    def __init__(
+        self,
+        widths: DisparityWidths,
+        num_bins: int = 5,
+        peak_prior: bool = False,
+        uncertainty: bool = False,
+    ):
         super().__init__()
         self.widths = widths
         self.num_bins = num_bins
         self.peak_prior = peak_prior
+        self.uncertainty = uncertainty
         d, w0 = widths.feature_dim, widths.encoder[0]
         self.template_encoder = FPNEncoder(3, widths.encoder, d)
         # stride 2 along the axis: (2B, 62, 31) -> (w0, 31, 31)
@@ -88,6 +101,13 @@ class DisparityNet(nn.Module):
         nn.init.zeros_(self.out.weight)
         # start in the middle of the range (with the peak prior: at the soft-argmax)
         nn.init.constant_(self.out.bias, 0.0 if peak_prior else PATCH / 2)
+        self.log_scale = None
+        if uncertainty:  # log of the Laplace scale b, px; starts at b = 1 px
+            self.log_scale = nn.Sequential(
+                nn.BatchNorm1d(head), nn.Linear(head, 32), nn.ReLU(), nn.Linear(32, 1)
+            )
+            nn.init.zeros_(self.log_scale[-1].weight)
+            nn.init.zeros_(self.log_scale[-1].bias)
         # squashed row r holds strip rows 2r, 2r + 1; a template-size window at disparity
         # offset d centres on strip row d + 15, so the row r matches d = 2r - 14.5
         self.register_buffer(
@@ -96,15 +116,26 @@ class DisparityNet(nn.Module):
 
     @classmethod
     def from_preset(
-        cls, preset: DisparityPreset | str, num_bins: int = 5, peak_prior: bool = False
+        cls,
+        preset: DisparityPreset | str,
+        num_bins: int = 5,
+        peak_prior: bool = False,
+        uncertainty: bool = False,
     ) -> DisparityNet:
-        return cls(PRESETS[DisparityPreset(preset)], num_bins, peak_prior)
+        return cls(PRESETS[DisparityPreset(preset)], num_bins, peak_prior, uncertainty)
 
     def forward(
         self, template: torch.Tensor, strip: torch.Tensor, groups: torch.Tensor | None = None
     ) -> torch.Tensor:
         """template (N, 3, 31, 31), strip (N, 2B, 62, 31), groups (N,) frame ids ->
         disparity offset from the strip's start (N,) px."""
+        return self.predict(template, strip, groups)[0]
+
+    def predict(
+        self, template: torch.Tensor, strip: torch.Tensor, groups: torch.Tensor | None = None
+    ) -> tuple[torch.Tensor, torch.Tensor | None]:
+        """As :meth:`forward`, with the Laplace scale of its error (N,) px (None without the
+        ``uncertainty`` head)."""
         t_map, bottleneck = self.template_encoder(template)
         e_map, _ = self.event_encoder(self.squash(strip))
         key = self.key(bottleneck)
@@ -117,4 +148,6 @@ class DisparityNet(nn.Module):
         out = self.out(fused)[:, 0]
         if self.peak_prior:  # soft-argmax along the disparity axis (rows of the map)
             out = out + corr[:, 0].sum(-1) @ self.row_disparity
-        return out
+        if self.log_scale is None:
+            return out, None
+        return out, torch.exp(self.log_scale(fused)[:, 0].clamp(-5.0, 5.0))

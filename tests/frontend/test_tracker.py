@@ -161,7 +161,7 @@ def test_side_by_side_tracks_start_at_the_gt_event_position(side_by_side):
         assert ok.all()
         expected = np.array([tr.uv_rect["prophesee/left"][0] for tr in tracks])
         np.testing.assert_allclose(rt.tracker.tracks.uv, expected, atol=0.05)
-        d_maps = rt.disparity(frame, uv_frame)
+        d_maps, _ = rt.disparity(frame, uv_frame)
         good = np.isfinite(d_maps)
         assert good.mean() > 0.7  # the rest sit near depth edges
         np.testing.assert_allclose(d_maps[good], d_gt[good], rtol=0.03, atol=0.1)

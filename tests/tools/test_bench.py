@@ -124,9 +124,9 @@ def test_disparity_benchmark_reports_every_figure(tmp_path):
 
     torch.manual_seed(0)
     ckpt = tmp_path / "d.pt"
-    net = DisparityNet.from_preset("cpu")
-    save_checkpoint(ckpt, net, None, TrainDisparityConfig(), 0, {}, None, FORMAT)
-    cfg = load_config(None, [f"disparity.checkpoint={ckpt}"])
+    net = DisparityNet.from_preset("cpu", uncertainty=True)  # untrained: b = 1 px everywhere
+    save_checkpoint(ckpt, net, None, TrainDisparityConfig(uncertainty=True), 0, {}, None, FORMAT)
+    cfg = load_config(None, [f"disparity.checkpoint={ckpt}", "disparity.max_sigma_px=2.0"])
     result = bd.run_disparity_benchmark(
         cfg,
         tmp_path / "cache",
@@ -141,6 +141,10 @@ def test_disparity_benchmark_reports_every_figure(tmp_path):
     assert {(r["preset"], r["tracks"]) for r in result["latency"]} == {("cpu", 4), ("paper", 4)}
     text = bd.format_disparity_report(result)
     assert "| learned |" in text and "| classical |" in text and "paper" in text
+    # what the pipeline keeps: every point (sigma sqrt(2) and 0.5 px)
+    kept = {r["method"]: r for r in bd.summarise(result)}
+    assert kept["learned, sigma <= 2 px"]["num_points"] == kept["learned"]["num_points"]
+    assert "| learned, sigma <= 2 px |" in text and "| classical, sigma <= 2 px |" in text
 
 
 def test_pipeline_bench_takes_seeds_and_modes(monkeypatch, tmp_path):

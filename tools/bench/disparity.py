@@ -97,6 +97,23 @@ def summarise(result: dict) -> list[dict]:
                 "num_points": int(weights.sum()),
             }
         )
+        kept = [r["kept_by_max_sigma"] for r in rows if r.get("kept_by_max_sigma")]
+        if kept and all(k["num_points"] for k in kept):  # what the pipeline keeps
+            n = np.array([k["num_points"] for k in kept], np.float64)
+            out.append(
+                {
+                    "method": f"{method}, sigma <= {kept[0]['max_sigma_px']:g} px",
+                    **{
+                        k: float(np.average([r[k] for r in kept], weights=n))
+                        for k in ("mae_px", "pe1", "pe4")
+                    },
+                    "coverage": float(n.sum() / weights.sum()),
+                    "rmse_px": float(
+                        np.sqrt(np.average([r["rmse_px"] ** 2 for r in kept], weights=n))
+                    ),
+                    "num_points": int(n.sum()),
+                }
+            )
     return out
 
 

@@ -43,6 +43,26 @@ def disparity_metrics(predicted: np.ndarray, gt: np.ndarray) -> dict:
     }
 
 
+def scale_metrics(scale_px: np.ndarray, abs_error_px: np.ndarray) -> dict:
+    """How a predicted error scale (N,) ranks absolute errors (N,): Spearman rank correlation,
+    mean scale against the MAE (a calibrated Laplace scale b is the expected |error|; a sigma is
+    sqrt(2) b), and the MAE / share above 2 px of the half and the 70 % with the smallest
+    scale."""
+    rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731
+    out = {
+        "spearman": float(np.corrcoef(rank(scale_px), rank(abs_error_px))[0, 1]),
+        "mean_scale_px": float(scale_px.mean()),
+        "mae_px": float(abs_error_px.mean()),
+    }
+    for share in (0.5, 0.7):
+        kept = abs_error_px[scale_px <= np.quantile(scale_px, share)]
+        out[f"kept_{round(100 * share)}"] = {
+            "mae_px": float(kept.mean()),
+            "above_2px": float((kept > 2).mean()),
+        }
+    return out
+
+
 def errors_by_disparity(predicted: np.ndarray, gt: np.ndarray, bin_px: float = 5.0) -> list[dict]:
     """Where the errors are: per GT-disparity bin [lo, lo + bin_px), the points with a
     prediction, MAE and bias (mean signed error, px): a regression towards the common
@@ -155,17 +175,20 @@ def evaluate_disparity(
         samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
         matcher = matcher_class(method)(seq, config, rect)
         corners = CornerDisparity(seq, rect) if points == "corners" else None
-        predicted, reference, edge = [], [], []
+        predicted, sigmas, reference, edge = [], [], [], []
         for t in sorted(samples):
             uv, d_gt = samples[t]
             if corners is not None:
                 uv, d_gt = corners(rect.frame.rectify_image(frames.at(t).image), t)
                 edge.append(corners.on_depth_edge(uv, t))
-            predicted.append(matcher(frames.at(t), uv))
+            d, sigma = matcher(frames.at(t), uv)
+            predicted.append(d)
+            sigmas.append(sigma)
             reference.append(d_gt)
     if not predicted:
         raise GroundTruthError(f"{sequence}: no GT track visible in both cameras at a frame")
     predicted, reference = np.concatenate(predicted), np.concatenate(reference)
+    sigma = np.concatenate(sigmas)
     result = disparity_metrics(predicted, reference)
     result.update(
         disparity=method.value,
@@ -181,6 +204,19 @@ def evaluate_disparity(
                 **_bias(predicted[m], reference[m]),
             }
             for name, m in (("edge", edge), ("flat", ~edge))
+        }
+    valid = np.isfinite(predicted) & np.isfinite(sigma)
+    if valid.any() and np.ptp(sigma[valid]) > 0:  # a per-feature sigma (uncertainty head)
+        result["uncertainty"] = scale_metrics(
+            sigma[valid], np.abs(predicted[valid] - reference[valid])
+        )
+    max_sigma = config.disparity.max_sigma_px
+    if max_sigma is not None:  # what the pipeline keeps
+        kept = sigma <= max_sigma
+        result["kept_by_max_sigma"] = {
+            "max_sigma_px": max_sigma,
+            "share": float(kept[np.isfinite(predicted)].mean()) if valid.any() else 0.0,
+            **disparity_metrics(predicted[kept], reference[kept]),
         }
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,12 @@ template and event strip built once (float16) from the events of ``window_us`` b
 frame. An iteration takes
 the samples of ``batch_frames`` random frames (frame attention within each frame), mirrors them
 across the epipolar axis at random, and minimises the L1 error of the disparity with Adam.
-Checkpoints hold weights, optimiser, config and metrics; ``--resume`` continues.
+With ``uncertainty`` the network also has the error-scale head (:class:`DisparityNet`), trained
+with the Laplace negative log-likelihood of the detached disparity error; with
+``train_only_uncertainty`` only that head trains, on top of ``init_checkpoint``'s frozen
+weights, ideally on sequences the disparity never trained on (so that the errors it learns are
+those of unseen data). Checkpoints hold weights, optimiser, config and metrics; ``--resume``
+continues.
 """
 
 from __future__ import annotations
@@ -22,7 +27,7 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field
+from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs
@@ -40,6 +45,7 @@ from evvo.tools.evaluate.disparity import (
     CornerDisparity,
     disparity_metrics,
     gt_disparity_samples,
+    scale_metrics,
 )
 from evvo.tools.train.checkpoints import (
     MetricsLog,
@@ -85,6 +91,13 @@ class TrainDisparityConfig(BaseModel):
     init_checkpoint: Path | None = Field(
         None, description="start from these weights (same preset and peak_prior)"
     )
+    uncertainty: bool = Field(
+        False, description="the network has the error-scale head (Laplace NLL, DisparityNet)"
+    )
+    train_only_uncertainty: bool = Field(
+        False,
+        description="train only the error-scale head on init_checkpoint's frozen weights",
+    )
     iterations: int = Field(3000, gt=0)
     batch_frames: int = Field(4, gt=0)
     lr: float = Field(1e-3, gt=0)
@@ -93,6 +106,12 @@ class TrainDisparityConfig(BaseModel):
     device: Literal["cpu", "cuda"] = Field("cpu", description="where the network trains")
     checkpoint_every: int = Field(250, gt=0)
     log_every: int = Field(25, gt=0)
+
+    @model_validator(mode="after")
+    def _head_only_needs_weights(self) -> TrainDisparityConfig:
+        if self.train_only_uncertainty and not (self.uncertainty and self.init_checkpoint):
+            raise ValueError("train_only_uncertainty needs uncertainty: true and init_checkpoint")
+        return self
 
 
 def load_train_config(path: Path) -> TrainDisparityConfig:
@@ -233,19 +252,28 @@ def _batch(
     )
 
 
-class _L1Loss(torch.nn.Module):
-    """The training loss as a module (one ``DistributedDataParallel`` forward per iteration)."""
+class _Loss(torch.nn.Module):
+    """The training loss as a module (one ``DistributedDataParallel`` forward per iteration):
+    (loss to minimise, L1 error px). The loss is the L1 error, plus the Laplace negative
+    log-likelihood ``|e| / b + log b`` of the detached error with the ``uncertainty`` head (the
+    NLL alone when only the head trains)."""
 
-    def __init__(self, net: DisparityNet, d_min: float):
+    def __init__(self, net: DisparityNet, d_min: float, head_only: bool = False):
         super().__init__()
         self.net = net
         self.d_min = d_min
+        self.head_only = head_only
 
     def forward(self, template, strip, target, groups):
         device = next(self.net.parameters()).device
         template, strip, target = template.to(device), strip.to(device), target.to(device)
-        pred = self.d_min + self.net(template, strip, groups.to(device))
-        return torch.nn.functional.l1_loss(pred, target)
+        out, scale = self.net.predict(template, strip, groups.to(device))
+        l1 = torch.nn.functional.l1_loss(self.d_min + out, target)
+        if scale is None:
+            return l1, l1
+        error = (self.d_min + out.detach() - target).abs()
+        nll = (error / scale + torch.log(scale)).mean()
+        return (nll if self.head_only else l1 + nll), l1
 
 
 def _init_weights(cfg: TrainDisparityConfig) -> DisparityNet:
@@ -268,6 +296,10 @@ def _init_weights(cfg: TrainDisparityConfig) -> DisparityNet:
                 f"init_checkpoint {cfg.init_checkpoint} was trained with {key}={was}, "
                 f"the config says {value}"
             )
+    if trained.get("uncertainty", False) and not cfg.uncertainty:
+        raise ConfigError(
+            f"init_checkpoint {cfg.init_checkpoint} has the uncertainty head; set uncertainty: true"
+        )
     return load_disparity(cfg.init_checkpoint)
 
 
@@ -296,32 +328,42 @@ def train_disparity(
     out_dir.mkdir(parents=True, exist_ok=True)
     train, held_out = build_datasets(cfg, rng, progress, ctx)
     frames = train.frames
-    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins, cfg.peak_prior)
-    if init is not None:
-        net.load_state_dict(init.state_dict())
+    net = DisparityNet.from_preset(cfg.preset, cfg.num_bins, cfg.peak_prior, cfg.uncertainty)
+    if init is not None:  # a new uncertainty head keeps its initialisation
+        missing, _ = net.load_state_dict(init.state_dict(), strict=False)
+        if any(not k.startswith("log_scale.") for k in missing):
+            raise ConfigError(f"init_checkpoint {cfg.init_checkpoint}: missing weights {missing}")
+    if cfg.train_only_uncertainty:
+        for name, param in net.named_parameters():
+            param.requires_grad_(name.startswith("log_scale."))
     net = net.to(device)
-    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=cfg.lr)
     first = 0
     if resume is not None:
         first = resume_from(resume, net, opt, rng, FORMAT, "disparity")
         if ctx.rank:  # the checkpoint holds rank 0's stream: the others draw afresh
             rng = np.random.default_rng([cfg.seed, ctx.rank, first])
-    model = ctx.wrap(_L1Loss(net, cfg.d_min))
+    model = ctx.wrap(_Loss(net, cfg.d_min, cfg.train_only_uncertainty))
     started = time.perf_counter()
-    header = ["iteration", "loss_px", "wall_s"]
+    header = ["iteration", "loss", "l1_px", "wall_s"]
     with MetricsLog(out_dir / "metrics.csv", header, resume is not None, ctx.is_main) as metrics:
         for it in range(first, cfg.iterations):
-            net.train()
+            if cfg.train_only_uncertainty:  # frozen batch-norm statistics but the head's
+                net.eval()
+                net.log_scale.train()
+            else:
+                net.train()
             chosen = rng.choice(frames, size=min(cfg.batch_frames, len(frames)), replace=False)
-            loss = model(*_batch(train, chosen, rng, cfg.shift_px))
+            loss, l1 = model(*_batch(train, chosen, rng, cfg.shift_px))
             opt.zero_grad()
             loss.backward()  # distributed: gradients averaged over the ranks here
             torch.nn.utils.clip_grad_norm_(net.parameters(), 1.0)
             opt.step()
             if it % cfg.log_every == 0 or it == cfg.iterations - 1:
-                loss_value = ctx.mean(loss.item())
-                metrics.row([it, f"{loss_value:.4f}", f"{time.perf_counter() - started:.1f}"])
-                log.info("it %d loss %.3f px", it, loss_value)
+                loss_value, l1_value = ctx.mean(loss.item()), ctx.mean(l1.item())
+                wall = f"{time.perf_counter() - started:.1f}"
+                metrics.row([it, f"{loss_value:.4f}", f"{l1_value:.4f}", wall])
+                log.info("it %d loss %.3f, L1 %.3f px", it, loss_value, l1_value)
             if ctx.is_main and ((it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1):
                 save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, FORMAT)
     num_samples = sum(ctx.gather(len(train.target)))
@@ -346,22 +388,28 @@ def train_disparity(
 
 @torch.no_grad()
 def validate(net: DisparityNet, samples: DisparitySamples, cfg: TrainDisparityConfig) -> dict:
-    """Disparity metrics on held-out samples, and for a constant (their median) reference."""
+    """Disparity metrics on held-out samples, and for a constant (their median) reference;
+    with the uncertainty head, how well its scale ranks the errors (:func:`scale_metrics`)."""
     net.eval()
-    preds = []
+    preds, scales = [], []
     for f in samples.frames:
         template, strip, _, groups = _batch(samples, np.array([f]), None, cfg.shift_px)
         device = next(net.parameters()).device
-        pred = net(template.to(device), strip.to(device), groups.to(device))
+        pred, scale = net.predict(template.to(device), strip.to(device), groups.to(device))
         preds.append(cfg.d_min + pred.cpu().numpy())
+        if scale is not None:
+            scales.append(scale.cpu().numpy())
     order = np.concatenate([np.flatnonzero(samples.frame == f) for f in samples.frames])
-    pred = np.concatenate(preds)
-    target = samples.target[order]
+    pred = np.concatenate(preds).astype(np.float64)
+    target = samples.target[order].astype(np.float64)
     constant = np.full_like(target, np.median(target))
-    return {
-        **disparity_metrics(pred.astype(np.float64), target.astype(np.float64)),
-        "constant_median": disparity_metrics(constant, target.astype(np.float64)),
+    out = {
+        **disparity_metrics(pred, target),
+        "constant_median": disparity_metrics(constant, target),
     }
+    if scales:
+        out["uncertainty"] = scale_metrics(np.concatenate(scales), np.abs(pred - target))
+    return out
 
 
 def load_disparity(path: Path) -> DisparityNet:
@@ -369,7 +417,10 @@ def load_disparity(path: Path) -> DisparityNet:
     ckpt = read_checkpoint(path, FORMAT, "disparity")
     config = ckpt.get("config", {})
     net = DisparityNet.from_preset(
-        ckpt["preset"], int(config.get("num_bins", 5)), bool(config.get("peak_prior", False))
+        ckpt["preset"],
+        int(config.get("num_bins", 5)),
+        bool(config.get("peak_prior", False)),
+        bool(config.get("uncertainty", False)),
     )
     net.load_state_dict(ckpt["model"])
     net.trained_window_us = int(config.get("window_us", 20_000))

@@ -164,3 +164,85 @@ def test_committed_fine_tuning_config_is_valid():
     assert cfg.init_checkpoint == Path("frontend/weights/disparity_cpu_tracks.pt")
     cfg.init_checkpoint = root / cfg.init_checkpoint
     assert _init_weights(cfg).peak_prior  # the first stage's weights fit this config
+
+
+def test_uncertainty_head_trains_alone_on_frozen_weights(tmp_path):
+    """Stage 3: only the error-scale head trains (Laplace NLL); every other weight stays the
+    init checkpoint's; validation says how the scale ranks the errors; the pipeline's matcher
+    gives sigma = learned_sigma_scale * sqrt(2) * b."""
+    from evvo.tools.train.checkpoints import save_checkpoint
+    from evvo.tools.train.disparity import (
+        FORMAT,
+        TrainDisparityConfig,
+        load_disparity,
+        train_disparity,
+    )
+
+    torch.manual_seed(0)
+    init = DisparityNet.from_preset("cpu", peak_prior=True)
+    init_path = tmp_path / "init.pt"
+    save_checkpoint(
+        init_path, init, None, TrainDisparityConfig(peak_prior=True), 0, {}, None, FORMAT
+    )
+    data = {"preset": "tiny", "duration_s": 0.5, "seeds": [3, 4], "speeds": [2.0]}
+    cfg = TrainDisparityConfig.model_validate(
+        {
+            "data": {**data, "cache_dir": str(tmp_path / "cache")},
+            "peak_prior": True,
+            "init_checkpoint": init_path,
+            "uncertainty": True,
+            "train_only_uncertainty": True,
+            "iterations": 60,
+            "batch_frames": 2,
+            "lr": 3e-3,
+            "log_every": 1,
+        }
+    )
+    summary = train_disparity(cfg, tmp_path / "run")
+    rows = (tmp_path / "run" / "metrics.csv").read_text().split()[1:]
+    nll = [float(r.split(",")[1]) for r in rows]
+    assert np.mean(nll[-10:]) < np.mean(nll[:10]) - 0.1
+    assert set(summary["validation"]["uncertainty"]) >= {"spearman", "mean_scale_px", "kept_50"}
+    net = load_disparity(tmp_path / "run" / "disparity.pt")
+    trained = net.state_dict()
+    for name, value in init.state_dict().items():  # frozen, batch-norm statistics included
+        torch.testing.assert_close(trained[name], value, msg=name)
+    t, s = torch.rand(5, 3, 31, 31), torch.rand(5, 10, STRIP, 31)
+    d, scale = net.predict(t, s)
+    assert d.shape == scale.shape == (5,) and (scale > 0).all()
+    torch.testing.assert_close(net(t, s), d)
+    assert DisparityNet.from_preset("cpu").eval().predict(t, s)[1] is None
+
+
+def test_head_only_training_needs_an_init_checkpoint_with_the_head_on():
+    from pydantic import ValidationError
+
+    from evvo.tools.train.disparity import TrainDisparityConfig
+
+    with pytest.raises(ValidationError, match="train_only_uncertainty"):
+        TrainDisparityConfig(uncertainty=True, train_only_uncertainty=True)
+    with pytest.raises(ValidationError, match="train_only_uncertainty"):
+        TrainDisparityConfig(train_only_uncertainty=True, init_checkpoint="x.pt")
+
+
+def test_committed_uncertainty_config_is_valid():
+    """Stage 3 (frontend/weights/disparity_cpu.md): the error-scale head alone, on the stage-2
+    weights, from sequences neither earlier stage trained on; the committed weights have it."""
+    from pathlib import Path
+
+    from evvo.frontend.weights import DEFAULT_DISPARITY
+    from evvo.tools.train.checkpoints import read_checkpoint
+    from evvo.tools.train.disparity import FORMAT, load_train_config
+
+    root = Path(__file__).resolve().parents[3]
+    second = load_train_config(root / "configs" / "train_disparity_corners_cpu.yaml")
+    cfg = load_train_config(root / "configs" / "train_disparity_uncertainty_cpu.yaml")
+    assert cfg.uncertainty and cfg.train_only_uncertainty
+    assert cfg.init_checkpoint == Path("runs/train_disparity_corners_cpu/disparity.pt")
+    assert not set(cfg.data.seeds) & set(second.data.seeds)
+    for key in ("preset", "peak_prior", "num_bins", "window_us", "d_min"):
+        assert getattr(cfg, key) == getattr(second, key), key
+    committed = read_checkpoint(DEFAULT_DISPARITY["cpu"], FORMAT, "disparity")
+    assert committed["config"]["uncertainty"] and committed["config"]["data"]["seeds"] == (
+        cfg.data.seeds
+    )
