@@ -1,9 +1,10 @@
 """Committed network weights and the one place they are loaded from.
 
 ``tracker_cpu.pt`` is produced by ``evvo train tracker --config configs/train_tracker_cpu.yaml``
-and ``disparity_cpu.pt`` in two stages: ``evvo train disparity --config
+and ``disparity_cpu.pt`` in three stages: ``evvo train disparity --config
 configs/train_disparity_cpu.yaml`` (GT tracks; kept as ``disparity_cpu_tracks.pt``), then
-``--config configs/train_disparity_corners_cpu.yaml`` (fine-tuning with Harris corners); their
+``--config configs/train_disparity_corners_cpu.yaml`` (fine-tuning with Harris corners), then
+``--config configs/train_disparity_uncertainty_cpu.yaml`` (the uncertainty head alone); their
 commands, data seeds, wall times and metrics are in the ``.md`` files beside them.
 """
 
