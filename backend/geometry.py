@@ -67,3 +67,19 @@ def pose_is_sane(T: np.ndarray, max_translation_m: float = 1e4) -> bool:
         and abs(np.linalg.det(R) - 1) < 1e-5
         and np.linalg.norm(T[:3, 3]) < max_translation_m
     )
+
+
+def inverse_range_error(
+    T_world_body: gtsam.Pose3, p_world: np.ndarray, inverse_range_m: float
+) -> tuple[float, np.ndarray, np.ndarray]:
+    """``1 / |p - t| - inverse_range_m`` for the body origin ``t``, with its Jacobians (1, 6)
+    in gtsam's Pose3 tangent (rotation, then translation in the body frame: ``t + R dv``) and
+    (1, 3) in the point."""
+    R = T_world_body.rotation().matrix()
+    delta = np.asarray(p_world, np.float64) - T_world_body.translation()
+    r = float(np.linalg.norm(delta))
+    d_dr = -1.0 / (r * r)
+    H_pose = np.zeros((1, 6))
+    H_pose[0, 3:] = d_dr * (-(delta @ R) / r)
+    H_point = (d_dr * delta / r).reshape(1, 3)
+    return 1.0 / r - inverse_range_m, H_pose, H_point

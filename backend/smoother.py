@@ -6,7 +6,10 @@ and landmarks ``l<j>`` (world points). Factors:
 - a projection factor (``GenericProjectionFactorCal3_S2`` with the camera's ``body_P_sensor``,
   Huber kernel) per observation, in any camera of the rig;
 - a range factor (``RangeFactor3D``, Huber kernel) when a landmark is created, from the depth
-  the disparity module (or GT) gave, which fixes the scale; optionally
+  the disparity module (or GT) gave, which fixes the scale; with ``backend.range_model:
+  inverse_range`` the same measurement as a Gaussian in ``1 / range`` (a ``CustomFactor``),
+  which is how a disparity's error maps to depth: a disparity 1 px too large moves a far point
+  much nearer than one 1 px too small moves it farther; optionally
   (``backend.range_every_keyframe``) one more at each later keyframe that measures the
   landmark's depth again (:class:`Ranges`), so a long track's depth is the average of its
   measurements, not its first one;
@@ -26,8 +29,8 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from evvo.backend.geometry import from_pose3, pose_is_sane, to_pose3
-from evvo.config import BackendConfig, SmootherKind
+from evvo.backend.geometry import from_pose3, inverse_range_error, pose_is_sane, to_pose3
+from evvo.config import BackendConfig, RangeModel, SmootherKind
 from evvo.errors import BackendError
 from evvo.sequence.calib import invert_se3
 
@@ -218,11 +221,27 @@ class SlidingWindow:
         return pose
 
     def _range_factor(self, xk: int, j: int, range_m: float, sigma_m: float):
-        noise = gtsam.noiseModel.Isotropic.Sigma(1, float(sigma_m))
+        inverse = self.config.range_model == RangeModel.inverse_range
+        # d(1/r) = dr / r^2: the same measurement's sigma in inverse range, 1/m
+        sigma = float(sigma_m) / float(range_m) ** 2 if inverse else float(sigma_m)
+        noise = gtsam.noiseModel.Isotropic.Sigma(1, sigma)
         if self.config.range_huber_k > 0:
             huber = gtsam.noiseModel.mEstimator.Huber.Create(self.config.range_huber_k)
             noise = gtsam.noiseModel.Robust.Create(huber, noise)
-        return gtsam.RangeFactor3D(xk, L(j), float(range_m), noise)
+        if not inverse:
+            return gtsam.RangeFactor3D(xk, L(j), float(range_m), noise)
+        measured = 1.0 / float(range_m)
+
+        def error(this: gtsam.CustomFactor, values: gtsam.Values, H: list | None) -> np.ndarray:
+            pose_key, point_key = this.keys()
+            e, H_pose, H_point = inverse_range_error(
+                values.atPose3(pose_key), values.atPoint3(point_key), measured
+            )
+            if H is not None:
+                H[0], H[1] = H_pose, H_point
+            return np.array([e])
+
+        return gtsam.CustomFactor(noise, [xk, L(j)], error)
 
     def reprojection_errors(self, keyframe: int, obs: Observations) -> np.ndarray:
         """(N,) px error of each observation against the current estimates (inf if unknown)."""

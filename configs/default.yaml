@@ -65,6 +65,7 @@ backend:
   keyframe_max_interval_s: 0.5
   range_every_keyframe: false
   range_huber_k: 1.345
+  range_model: range
   min_landmarks: 12
   max_jump_m: 1.0
   max_jump_deg: 30.0

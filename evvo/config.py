@@ -50,6 +50,13 @@ class SmootherKind(str, enum.Enum):
     batch = "batch"  # gtsam.BatchFixedLagSmoother (Levenberg-Marquardt)
 
 
+class RangeModel(str, enum.Enum):
+    """How a landmark's measured depth enters the sliding window."""
+
+    range = "range"  # gtsam.RangeFactor3D: Gaussian in range (sigma from the disparity's)
+    inverse_range = "inverse_range"  # Gaussian in 1 / range: in disparity, as stereo measures
+
+
 class DataConfig(_Section):
     """Which sensors to read and how the event stream is cut into windows."""
 
@@ -207,6 +214,12 @@ class BackendConfig(_Section):
     )
     range_huber_k: float = Field(
         1.345, ge=0, description="Huber kernel on range factors, in sigmas (0: plain Gaussian)"
+    )
+    range_model: RangeModel = Field(
+        RangeModel.range,
+        strict=False,
+        description="range: Gaussian in range; inverse_range: Gaussian in 1 / range (the "
+        "disparity's own error model: lenient towards far, strict towards near)",
     )
     min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
     max_jump_m: float = Field(

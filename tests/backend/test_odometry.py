@@ -52,13 +52,20 @@ def _event_camera_steps(points_world, n: int, rng, noise_px: float):
         yield (i, t_us, T_rel, *_observe(local, T_rel, np.eye(4), rng, noise_px))
 
 
-@pytest.mark.parametrize("smoother", [SmootherKind.incremental, SmootherKind.batch])
-def test_odometry_recovers_known_poses(smoother):
+@pytest.mark.parametrize(
+    ("smoother", "range_model"),
+    [
+        (SmootherKind.incremental, "range"),
+        (SmootherKind.batch, "range"),
+        (SmootherKind.incremental, "inverse_range"),
+    ],
+)
+def test_odometry_recovers_known_poses(smoother, range_model):
     rng = np.random.default_rng(3)
     points = _world_points(rng, 400)
     T_body_frame = se3_exp(np.array([0.01, -0.005, 0.0, 0.0, -0.07, 0.0]))  # camera above
     cameras = {"ev": PinholeCamera(K, np.eye(4)), "fr": PinholeCamera(K, T_body_frame)}
-    config = BackendConfig(smoother=smoother, lag_s=0.6)
+    config = BackendConfig(smoother=smoother, lag_s=0.6, range_model=range_model)
     odo = Odometry(cameras, config)
     T0 = _trajectory(1)[0][1]
     errors, sizes = [], []

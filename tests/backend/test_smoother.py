@@ -1,0 +1,49 @@
+"""The sliding window's factors."""
+
+import gtsam
+import numpy as np
+
+from evvo.backend.geometry import inverse_range_error, se3_exp, to_pose3
+
+
+def test_inverse_range_jacobians_match_finite_differences():
+    T = to_pose3(se3_exp(np.array([0.2, -0.1, 0.3, 0.5, -0.2, 1.0])))
+    p = np.array([1.5, -0.7, 6.0])
+    e, H_pose, H_point = inverse_range_error(T, p, 0.1)
+    assert abs(e - (1 / np.linalg.norm(p - T.translation()) - 0.1)) < 1e-12
+    eps = 1e-6
+    for k in range(6):
+        step = np.zeros(6)
+        step[k] = eps
+        e_k, _, _ = inverse_range_error(T.retract(step), p, 0.1)
+        assert abs((e_k - e) / eps - H_pose[0, k]) < 1e-5, k
+    for k in range(3):
+        e_k, _, _ = inverse_range_error(T, p + eps * np.eye(3)[k], 0.1)
+        assert abs((e_k - e) / eps - H_point[0, k]) < 1e-5, k
+
+
+def test_inverse_range_factor_pulls_the_point_to_its_measured_range():
+    """One pose fixed by a prior, one point with a bearing-free inverse-range factor: the
+    optimiser puts it at the measured range; the factor is what the window builds."""
+    from evvo.backend.smoother import L, SlidingWindow, X
+    from evvo.config import BackendConfig
+
+    window = SlidingWindow({}, BackendConfig(range_model="inverse_range", range_huber_k=0))
+    factor = window._range_factor(X(0), 0, 5.0, 0.5)
+    assert isinstance(factor, gtsam.CustomFactor)
+    graph = gtsam.NonlinearFactorGraph()
+    graph.add(factor)
+    graph.add(
+        gtsam.PriorFactorPose3(X(0), gtsam.Pose3(), gtsam.noiseModel.Isotropic.Sigma(6, 1e-4))
+    )
+    values = gtsam.Values()
+    values.insert(X(0), gtsam.Pose3())
+    values.insert(L(0), np.array([0.0, 0.0, 3.0]))
+    result = gtsam.LevenbergMarquardtOptimizer(graph, values).optimize()
+    np.testing.assert_allclose(result.atPoint3(L(0)), [0, 0, 5.0], atol=1e-4)
+    # its sigma is the range sigma mapped to 1 / range: 0.5 m / 25 m^2; at 4 m the error is
+    # 1/4 - 1/5 = 0.05 / m, 2.5 sigma
+    near = gtsam.Values()
+    near.insert(X(0), gtsam.Pose3())
+    near.insert(L(0), np.array([0.0, 0.0, 4.0]))
+    assert abs(factor.error(near) - 0.5 * 2.5**2) < 1e-9
