@@ -8,8 +8,8 @@ and landmarks ``l<j>`` (world points). Factors:
 - a range factor (``RangeFactor3D``, Huber kernel) when a landmark is created, from the depth
   the disparity module (or GT) gave, which fixes the scale; with ``backend.range_model:
   inverse_range`` the same measurement as a Gaussian in ``1 / range`` (a ``CustomFactor``),
-  which is how a disparity's error maps to depth: a disparity 1 px too large moves a far point
-  much nearer than one 1 px too small moves it farther; optionally
+  which is how a disparity's error maps to depth: a disparity 1 px too small pushes a far point
+  much farther than one 1 px too large pulls it nearer; optionally
   (``backend.range_every_keyframe``) one more at each later keyframe that measures the
   landmark's depth again (:class:`Ranges`), so a long track's depth is the average of its
   measurements, not its first one;

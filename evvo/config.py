@@ -163,7 +163,6 @@ class DisparityConfig(_Section):
     max_sigma_px: float | None = Field(
         None,
         gt=0,
-        strict=False,
         description="reject disparities whose sigma is above this, px (null: keep all)",
     )
     classical_sigma_px: float = Field(

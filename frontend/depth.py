@@ -177,7 +177,11 @@ class DisparityDepth:
             return
         if step.disparity_px is not None:  # the tracker measured them at these positions
             d = self._valid(np.asarray(step.disparity_px, np.float64))
-            sigma = np.asarray(step.disparity_sigma_px, np.float64)
+            sigma = (
+                np.full(len(d), np.nan)  # no sigma given: no depth
+                if step.disparity_sigma_px is None
+                else np.asarray(step.disparity_sigma_px, np.float64)
+            )
         else:
             d, sigma = self._measure(step, np.ones(len(step), bool))
         current = set(step.ids.tolist())

@@ -40,6 +40,7 @@ from torch import nn
 from evvo.frontend.nets.blocks import FPNEncoder, FrameAttention, conv_bn
 
 PATCH = 31
+LOG_SCALE_MIN = -2.3  # the uncertainty head's smallest scale: b >= 0.1 px
 STRIP = 2 * PATCH  # event rows along the epipolar axis: disparities [d_min, d_min + PATCH)
 
 
@@ -150,4 +151,7 @@ class DisparityNet(nn.Module):
             out = out + corr[:, 0].sum(-1) @ self.row_disparity
         if self.log_scale is None:
             return out, None
-        return out, torch.exp(self.log_scale(fused)[:, 0].clamp(-5.0, 5.0))
+        # the head reads a detached copy: it learns to judge the disparity, never to change it;
+        # b is kept within [0.1, 150] px (a smaller one would make a near-hard depth factor)
+        log_b = self.log_scale(fused.detach())[:, 0]
+        return out, torch.exp(log_b.clamp(LOG_SCALE_MIN, 5.0))

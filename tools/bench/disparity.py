@@ -97,8 +97,10 @@ def summarise(result: dict) -> list[dict]:
                 "num_points": int(weights.sum()),
             }
         )
+        # what the pipeline keeps (coverage: the share of the points with a prediction)
         kept = [r["kept_by_max_sigma"] for r in rows if r.get("kept_by_max_sigma")]
-        if kept and all(k["num_points"] for k in kept):  # what the pipeline keeps
+        kept = [k for k in kept if k["num_points"]]
+        if kept:
             n = np.array([k["num_points"] for k in kept], np.float64)
             out.append(
                 {

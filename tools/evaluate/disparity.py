@@ -43,15 +43,18 @@ def disparity_metrics(predicted: np.ndarray, gt: np.ndarray) -> dict:
     }
 
 
-def scale_metrics(scale_px: np.ndarray, abs_error_px: np.ndarray) -> dict:
-    """How a predicted error scale (N,) ranks absolute errors (N,): Spearman rank correlation,
-    mean scale against the MAE (a calibrated Laplace scale b is the expected |error|; a sigma is
-    sqrt(2) b), and the MAE / share above 2 px of the half and the 70 % with the smallest
-    scale."""
-    rank = lambda x: np.argsort(np.argsort(x))  # noqa: E731
+def scale_metrics(scale_px: np.ndarray, abs_error_px: np.ndarray, name: str = "scale") -> dict:
+    """How a predicted error scale or sigma (N,) ranks absolute errors (N,): Spearman rank
+    correlation (tied ranks averaged: NaN for a constant scale), its mean (``mean_<name>_px``)
+    against the MAE (a calibrated Laplace scale b is the expected |error|; a sigma is sqrt(2)
+    b), and the MAE / share above 2 px of the half and the 70 % with the smallest scale."""
+    from scipy.stats import rankdata
+
+    with np.errstate(invalid="ignore", divide="ignore"):
+        spearman = np.corrcoef(rankdata(scale_px), rankdata(abs_error_px))[0, 1]
     out = {
-        "spearman": float(np.corrcoef(rank(scale_px), rank(abs_error_px))[0, 1]),
-        "mean_scale_px": float(scale_px.mean()),
+        "spearman": float(spearman),
+        f"mean_{name}_px": float(scale_px.mean()),
         "mae_px": float(abs_error_px.mean()),
     }
     for share in (0.5, 0.7):
@@ -208,7 +211,7 @@ def evaluate_disparity(
     valid = np.isfinite(predicted) & np.isfinite(sigma)
     if valid.any() and np.ptp(sigma[valid]) > 0:  # a per-feature sigma (uncertainty head)
         result["uncertainty"] = scale_metrics(
-            sigma[valid], np.abs(predicted[valid] - reference[valid])
+            sigma[valid], np.abs(predicted[valid] - reference[valid]), name="sigma"
         )
     max_sigma = config.disparity.max_sigma_px
     if max_sigma is not None:  # what the pipeline keeps

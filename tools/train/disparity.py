@@ -315,11 +315,13 @@ def train_disparity(
     ctx = ctx or DistContext()
     device = training_device(cfg.device, ctx)  # before any work: a clear error
     if resume is not None:  # the same state-dict keys: a variant mismatch would load silently
-        trained = bool(read_checkpoint(resume, FORMAT, "disparity")["config"].get("peak_prior"))
-        if trained != cfg.peak_prior:
-            raise ConfigError(
-                f"{resume} was trained with peak_prior={trained}, the config says {cfg.peak_prior}"
-            )
+        was = read_checkpoint(resume, FORMAT, "disparity")["config"]
+        for key in ("peak_prior", "uncertainty"):
+            trained, wanted = bool(was.get(key)), bool(getattr(cfg, key))
+            if trained != wanted:
+                raise ConfigError(
+                    f"{resume} was trained with {key}={trained}, the config says {wanted}"
+                )
     init = _init_weights(cfg) if cfg.init_checkpoint is not None else None  # before the data
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)

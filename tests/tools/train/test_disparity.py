@@ -246,3 +246,19 @@ def test_committed_uncertainty_config_is_valid():
     assert committed["config"]["uncertainty"] and committed["config"]["data"]["seeds"] == (
         cfg.data.seeds
     )
+
+
+def test_uncertainty_head_never_changes_the_disparity():
+    """The head reads a detached copy of the fused vector: its loss moves no other weight, and
+    its scale stays within [0.1, 150] px."""
+    torch.manual_seed(0)
+    net = DisparityNet.from_preset("cpu", peak_prior=True, uncertainty=True).train()
+    torch.nn.init.normal_(net.log_scale[-1].weight, std=0.1)  # a head that reacts to its input
+    _, scale = net.predict(torch.rand(6, 3, 31, 31), torch.rand(6, 10, STRIP, 31))
+    torch.log(scale).sum().backward()
+    for name, param in net.named_parameters():
+        if name.startswith("log_scale."):
+            continue
+        assert param.grad is None or not param.grad.any(), name
+    assert net.log_scale[-1].weight.grad.abs().sum() > 0
+    assert (scale >= 0.1 - 1e-6).all() and (scale <= 150).all()
