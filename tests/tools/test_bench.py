@@ -113,6 +113,36 @@ def test_pipeline_benchmark_reports_every_mode(tmp_path):
     assert "| klt | gt |" in text and "| 300 | gt | gt |" in text
 
 
+def test_pipeline_benchmark_keeps_going_when_a_run_cannot_be_evaluated(tmp_path, monkeypatch):
+    """A run whose trajectory cannot be evaluated (one that never moved) gives a row with no
+    ATE and its reason; the other modes still run and the report is written."""
+    import math
+
+    import evvo.tools.bench.pipeline as bp
+    from evvo.tools.evaluate.trajectory import TrajectoryError
+
+    real = bp.evaluate_files
+
+    def evaluate(path, sequence):
+        if "klt-gt" in str(path):
+            raise TrajectoryError("degenerate trajectory (all positions on a line or a point)")
+        return real(path, sequence=sequence)
+
+    monkeypatch.setattr(bp, "evaluate_files", evaluate)
+    result = bp.run_pipeline_benchmark(
+        tmp_path / "work",
+        seeds=(300,),
+        modes=(("klt", "gt"), ("gt", "gt")),
+        preset="tiny",
+        duration_s=0.4,
+        cache_dir=tmp_path / "cache",
+    )
+    bad, good = result["rows"]
+    assert math.isnan(bad["ate_pct_of_path"]) and "degenerate" in bad["error"]
+    assert good["error"] is None and good["ate_trans_rmse_m"] >= 0
+    assert "(degenerate trajectory" in bp.format_pipeline_report(result)
+
+
 def test_disparity_benchmark_reports_every_figure(tmp_path):
     import torch
 

@@ -13,6 +13,7 @@ import statistics
 from pathlib import Path
 
 from evvo.config import load_config
+from evvo.errors import EvvoError
 from evvo.pipeline import run_pipeline
 from evvo.tools.evaluate.evaluate import evaluate_files
 from evvo.tools.simulate.config import build_config
@@ -49,12 +50,19 @@ def run_pipeline_benchmark(
             )
             run_dir = Path(work_dir) / f"s{seed}" / f"{tracks}-{disparity}"
             info = run_pipeline(str(data), cfg, run_dir)
-            ev = evaluate_files(run_dir / "trajectory.tum", sequence=str(data)).to_dict()
+            try:
+                ev = evaluate_files(run_dir / "trajectory.tum", sequence=str(data)).to_dict()
+                error = None
+            except EvvoError as err:  # e.g. a trajectory that never moved: no ATE, keep going
+                nan = float("nan")
+                ev = {"ate_trans_rmse_m": nan, "path_length_m": nan, "rpe_trans_rmse_m": nan}
+                error = str(err)
             rows.append(
                 {
                     "seed": seed,
                     "tracks": tracks,
                     "disparity": disparity,
+                    "error": error,
                     "ate_trans_rmse_m": ev["ate_trans_rmse_m"],
                     "ate_pct_of_path": 100 * ev["ate_trans_rmse_m"] / ev["path_length_m"],
                     "path_length_m": ev["path_length_m"],
@@ -117,9 +125,10 @@ def format_pipeline_report(result: dict) -> str:
     lines += ["", "| seed | tracks | disparity | ATE RMSE [m] | ATE [% path] | path [m] |"]
     lines.append("|---|---|---|---|---|---|")
     for r in result["rows"]:
+        note = f" ({r['error']})" if r.get("error") else ""
         lines.append(
             f"| {r['seed']} | {r['tracks']} | {r['disparity']} | {r['ate_trans_rmse_m']:.4f} | "
-            f"{r['ate_pct_of_path']:.2f} | {r['path_length_m']:.2f} |"
+            f"{r['ate_pct_of_path']:.2f}{note} | {r['path_length_m']:.2f} |"
         )
     return "\n".join(lines)
 
