@@ -94,17 +94,23 @@ def test_tracking_benchmark_reports_every_figure(tmp_path, monkeypatch):
     assert "| hybrid |" in tb.format_tracking_report(result)
 
 
-def test_pipeline_benchmark_reports_every_mode(tmp_path):
-    from evvo.tools.bench.pipeline import format_pipeline_report, run_pipeline_benchmark
+def _tiny_pipeline_benchmark(tmp_path, modes):
+    from evvo.tools.bench.pipeline import run_pipeline_benchmark
 
-    result = run_pipeline_benchmark(
+    return run_pipeline_benchmark(
         tmp_path / "work",
         seeds=(300,),
-        modes=(("gt", "gt"), ("klt", "gt")),
+        modes=modes,
         preset="tiny",
         duration_s=0.4,
         cache_dir=tmp_path / "cache",
     )
+
+
+def test_pipeline_benchmark_reports_every_mode(tmp_path):
+    from evvo.tools.bench.pipeline import format_pipeline_report
+
+    result = _tiny_pipeline_benchmark(tmp_path, (("gt", "gt"), ("klt", "gt")))
     assert [(r["tracks"], r["disparity"]) for r in result["rows"]] == [("gt", "gt"), ("klt", "gt")]
     for r in result["rows"]:
         assert r["ate_trans_rmse_m"] >= 0 and r["realtime_factor"] > 0
@@ -129,14 +135,7 @@ def test_pipeline_benchmark_keeps_going_when_a_run_cannot_be_evaluated(tmp_path,
         return real(path, sequence=sequence)
 
     monkeypatch.setattr(bp, "evaluate_files", evaluate)
-    result = bp.run_pipeline_benchmark(
-        tmp_path / "work",
-        seeds=(300,),
-        modes=(("klt", "gt"), ("gt", "gt")),
-        preset="tiny",
-        duration_s=0.4,
-        cache_dir=tmp_path / "cache",
-    )
+    result = _tiny_pipeline_benchmark(tmp_path, (("klt", "gt"), ("gt", "gt")))
     bad, good = result["rows"]
     assert math.isnan(bad["ate_pct_of_path"]) and "degenerate" in bad["error"]
     assert good["error"] is None and good["ate_trans_rmse_m"] >= 0

@@ -79,43 +79,34 @@ def format_latency(rows: list[dict]) -> str:
     return latency_table(rows, ("tracks", "ms", "forward ms"), ("16", PAPER_GPU_16_TRACKS_MS))
 
 
+def _pooled(parts: list[dict]) -> dict:
+    """Metrics of several sequences' points together: MAE, 1PE, 4PE weighted by their point
+    counts, RMSE from the pooled squared errors."""
+    n = np.array([p["num_points"] for p in parts], np.float64)
+    return {
+        **{
+            k: float(np.average([p[k] for p in parts], weights=n)) for k in ("mae_px", "pe1", "pe4")
+        },
+        "rmse_px": float(np.sqrt(np.average([p["rmse_px"] ** 2 for p in parts], weights=n))),
+        "num_points": int(n.sum()),
+    }
+
+
 def summarise(result: dict) -> list[dict]:
     out = []
     for method in ("learned", "classical"):
         rows = [r for r in result["rows"] if r["method"] == method and r["num_points"]]
-        weights = np.array([r["num_points"] for r in rows], np.float64)
-        out.append(
-            {
-                "method": method,
-                **{
-                    k: float(np.average([r[k] for r in rows], weights=weights))
-                    for k in ("mae_px", "pe1", "pe4", "coverage")
-                },
-                "rmse_px": float(
-                    np.sqrt(np.average([r["rmse_px"] ** 2 for r in rows], weights=weights))
-                ),
-                "num_points": int(weights.sum()),
-            }
-        )
+        pooled = _pooled(rows)
+        weights = [r["num_points"] for r in rows]
+        coverage = float(np.average([r["coverage"] for r in rows], weights=weights))
+        out.append({"method": method, **pooled, "coverage": coverage})
         # what the pipeline keeps (coverage: the share of the points with a prediction)
         kept = [r["kept_by_max_sigma"] for r in rows if r.get("kept_by_max_sigma")]
         kept = [k for k in kept if k["num_points"]]
         if kept:
-            n = np.array([k["num_points"] for k in kept], np.float64)
-            out.append(
-                {
-                    "method": f"{method}, sigma <= {kept[0]['max_sigma_px']:g} px",
-                    **{
-                        k: float(np.average([r[k] for r in kept], weights=n))
-                        for k in ("mae_px", "pe1", "pe4")
-                    },
-                    "coverage": float(n.sum() / weights.sum()),
-                    "rmse_px": float(
-                        np.sqrt(np.average([r["rmse_px"] ** 2 for r in kept], weights=n))
-                    ),
-                    "num_points": int(n.sum()),
-                }
-            )
+            row = _pooled(kept)
+            row["coverage"] = row["num_points"] / pooled["num_points"]
+            out.append({"method": f"{method}, sigma <= {kept[0]['max_sigma_px']:g} px", **row})
     return out
 
 
