@@ -17,9 +17,9 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
-from evvo.backend.geometry import extrapolate, transform_points
+from evvo.backend.geometry import extrapolate, project_pinhole, transform_points
 from evvo.backend.keyframes import KeyframeRef, keyframe_reason
-from evvo.backend.pnp import PnPResult, solve_pnp
+from evvo.backend.pnp import PnPResult, seed_ransac, solve_pnp
 from evvo.backend.smoother import (
     NewLandmarks,
     Observations,
@@ -71,6 +71,7 @@ class OdometryCounts:
     landmarks_created: int = 0
     landmarks_rejected: int = 0
     depth_rejected: int = 0
+    motion_rejected: int = 0
     resets: int = 0
 
 
@@ -133,6 +134,7 @@ class Odometry:
         self._ref: KeyframeRef | None = None
         self._history = _History()
         self._pnp_failures = 0
+        seed_ransac(config.ransac_seed)
 
     @property
     def landmarks(self) -> dict[int, np.ndarray]:
@@ -246,10 +248,43 @@ class Odometry:
         idx, z, sigma = _valid_depths(depth_fn, candidates)
         self.counts.depth_rejected += int(candidates.sum()) - len(idx)
         p_body, range_m, range_sigma = self._body_points(camera, uv_px[idx], z, sigma)
+        p_world = transform_points(T_world_body, p_body)
+        agree = self._agrees_with_last_keyframe(track_ids[idx], p_world)
+        self.counts.motion_rejected += int((~agree).sum())
+        idx, p_world, range_m, range_sigma = (
+            idx[agree],
+            p_world[agree],
+            range_m[agree],
+            range_sigma[agree],
+        )
         ids = np.arange(self._next_landmark, self._next_landmark + len(idx), dtype=np.int64)
         self._next_landmark += len(idx)
-        p_world = transform_points(T_world_body, p_body)
         return NewLandmarks(ids, p_world, range_m, range_sigma), idx
+
+    def _agrees_with_last_keyframe(self, track_ids: np.ndarray, p_world: np.ndarray) -> np.ndarray:
+        """(M,) bool: the would-be landmarks ``p_world`` (M, 3) of ``track_ids`` (M,) that
+        reproject within ``new_landmark_check_px`` where their track was at the last keyframe.
+
+        A depth from one frame's disparity is checked against the track's own motion between
+        the keyframes: a wrong depth (a match on the other side of a depth edge) moves the
+        point along the last keyframe's ray away from the pixel the track was at. Tracks the
+        last keyframe did not see, and far points with no parallax, pass.
+        """
+        agree = np.ones(len(track_ids), bool)
+        limit_px = self.config.new_landmark_check_px
+        ref = self._ref
+        if limit_px is None or ref is None or not self.keyframes or not len(track_ids):
+            return agree
+        T_world_body = self.window.state.poses.get(self.keyframes[-1][0])
+        if T_world_body is None:
+            return agree
+        _, i_ref, i_new = np.intersect1d(ref.track_ids, track_ids, return_indices=True)
+        cam = self.cameras[ref.camera]
+        T_cam_world = invert_se3(T_world_body @ cam.T_body_cam)
+        uv, in_front = project_pinhole(cam.K, transform_points(T_cam_world, p_world[i_new]))
+        err_px = np.linalg.norm(uv - ref.uv_px[i_ref], axis=1)
+        agree[i_new] = in_front & (err_px <= limit_px)
+        return agree
 
     def _ranges_again(self, camera, uv_px, lm, use, depth_fn) -> Ranges:
         """The depths this keyframe measures for landmarks it sees (``use``: (N,) bool)."""

@@ -37,7 +37,6 @@ disparity:
   method: classical
   preset: cpu
   checkpoint: null
-  template_size_px: 63
   min_disparity_px: 0.0
   max_disparity_px: 90.0
   max_track_std_px: 2.0
@@ -59,6 +58,7 @@ backend:
   pnp_reprojection_px: 2.0
   pnp_min_inliers: 10
   pnp_iterations: 100
+  ransac_seed: 0
   max_reprojection_px: 4.0
   keyframe_min_parallax_px: 8.0
   keyframe_min_tracked_fraction: 0.6
@@ -66,6 +66,7 @@ backend:
   range_every_keyframe: false
   range_huber_k: 1.345
   range_model: range
+  new_landmark_check_px: null
   min_landmarks: 12
   max_jump_m: 1.0
   max_jump_deg: 30.0

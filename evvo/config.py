@@ -139,7 +139,6 @@ class DisparityConfig(_Section):
     method: DisparityMethod = Field(DisparityMethod.classical, strict=False)
     preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
     checkpoint: Path | None = Field(None, strict=False, description="weights file")
-    template_size_px: int = Field(63, gt=4, le=255, description="frame template side, px")
     min_disparity_px: float = Field(0.0, ge=0, description="smallest accepted disparity, px")
     max_disparity_px: float = Field(90.0, gt=0, description="largest searched disparity, px")
     max_track_std_px: float = Field(
@@ -202,6 +201,12 @@ class BackendConfig(_Section):
     pnp_reprojection_px: float = Field(2.0, gt=0, description="PnP RANSAC inlier threshold, px")
     pnp_min_inliers: int = Field(10, ge=4, description="fewer inliers -> constant-velocity prior")
     pnp_iterations: int = Field(100, gt=0, description="PnP RANSAC iterations")
+    ransac_seed: int = Field(
+        0,
+        ge=0,
+        description="OpenCV's random seed, set when a run starts (PnP RANSAC): the same run "
+        "gives the same poses alone or after others in one process",
+    )
     max_reprojection_px: float = Field(4.0, gt=0, description="drop observations above this, px")
     keyframe_min_parallax_px: float = Field(8.0, ge=0, description="median parallax for a keyframe")
     keyframe_min_tracked_fraction: float = Field(0.6, gt=0, le=1, description="below -> keyframe")
@@ -219,6 +224,12 @@ class BackendConfig(_Section):
         strict=False,
         description="range: Gaussian in range; inverse_range: Gaussian in 1 / range (the "
         "disparity's own error model: lenient towards far, strict towards near)",
+    )
+    new_landmark_check_px: float | None = Field(
+        None,
+        gt=0,
+        description="a new landmark whose track was seen at the last keyframe must reproject "
+        "there within this many px (its depth must agree with the track's motion); null: off",
     )
     min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
     max_jump_m: float = Field(

@@ -13,7 +13,6 @@ import numpy as np
 import torch
 
 from evvo.frontend.events import patch_event_counts, sbt_max_patches
-from evvo.frontend.nets.disparity_net import PATCH, STRIP
 from evvo.sequence.rectify import DisparityAxis
 
 
@@ -27,14 +26,20 @@ def _canonical(a: np.ndarray, axis: DisparityAxis, sign: int) -> np.ndarray:
 
 
 def strip_geometry(
-    uv_frame_rect: np.ndarray, axis: DisparityAxis, sign: int, d_min: float, margin: int = 0
+    uv_frame_rect: np.ndarray,
+    axis: DisparityAxis,
+    sign: int,
+    d_min: float,
+    margin: int = 0,
+    patch: int = 31,
 ) -> tuple[np.ndarray, tuple[int, int]]:
-    """Centres (N, 2) of the event strips of features at rectified frame positions (N, 2), and
-    the strip's (rows, cols) in image orientation."""
+    """Centres (N, 2) of the event strips (2 ``patch`` + 2 ``margin`` rows along the axis, ``patch``
+    across) of features at rectified frame positions (N, 2), and the strip's (rows, cols) in
+    image orientation."""
     centre = np.asarray(uv_frame_rect, np.float64).reshape(-1, 2).copy()
-    centre[:, int(axis)] += sign * (d_min + PATCH / 2)
-    rows = STRIP + 2 * margin
-    return centre, ((rows, PATCH) if axis == DisparityAxis.v else (PATCH, rows))
+    centre[:, int(axis)] += sign * (d_min + patch / 2)
+    rows = 2 * patch + 2 * margin
+    return centre, ((rows, patch) if axis == DisparityAxis.v else (patch, rows))
 
 
 def disparity_inputs(
@@ -50,31 +55,33 @@ def disparity_inputs(
     d_min: float,
     num_bins: int = 5,
     margin: int = 0,
+    patch: int = 31,
 ) -> tuple[np.ndarray, np.ndarray]:
-    """Template (N, 3, 31, 31) and event strip (N, 2B, 62 + 2 margin, 31), float32, canonical.
+    """Template (N, 3, P, P) and event strip (N, 2B, 2P + 2 margin, P), float32, canonical, for
+    the network's template side P = ``patch`` (31 in the ``cpu`` preset, 63 in ``paper``).
 
     The strip covers event-image positions ``f + sign * (d_min + k)`` for the template's centre
-    ``f``, k in [-15.5 - margin, 46.5 + margin): every template-size window with disparity in
-    [d_min, d_min + 31), and ``margin`` rows more at each end (training crops them to shift the
-    disparity range).
+    ``f``, k in [-P / 2 - margin, 3P / 2 + margin) (P = 31: [-15.5, 46.5)): every template-size
+    window with disparity in [d_min, d_min + P), and ``margin`` rows more at each end (training
+    crops them to shift the disparity range).
     """
     uv = np.asarray(uv_frame_rect, np.float64).reshape(-1, 2)
     n = len(uv)
     h, w = frame_rect.shape
     patches = (
         np.stack(
-            [cv2.getRectSubPix(frame_rect, (PATCH, PATCH), (float(u), float(v))) for u, v in uv]
+            [cv2.getRectSubPix(frame_rect, (patch, patch), (float(u), float(v))) for u, v in uv]
         )
         if n
-        else np.zeros((0, PATCH, PATCH), np.uint8)
+        else np.zeros((0, patch, patch), np.uint8)
     )
-    offsets = np.arange(PATCH) - (PATCH - 1) / 2
+    offsets = np.arange(patch) - (patch - 1) / 2
     gx = (uv[:, 0, None, None] + offsets[None, None, :]) / w - 0.5
     gy = (uv[:, 1, None, None] + offsets[None, :, None]) / h - 0.5
     template = np.stack(
         [patches.astype(np.float32) / 255.0, *np.broadcast_arrays(gx, gy)], axis=1
     ).astype(np.float32)
-    centre, shape = strip_geometry(uv, axis, sign, d_min, margin)
+    centre, shape = strip_geometry(uv, axis, sign, d_min, margin, patch)
     x = events_xy_rect[:, 0] if len(events_xy_rect) else np.zeros(0)
     y = events_xy_rect[:, 1] if len(events_xy_rect) else np.zeros(0)
     strip = sbt_max_patches(x, y, t_us, p, t0_us, t1_us, centre, shape, num_bins)
@@ -136,6 +143,7 @@ class LearnedMatcher:
             self.rect.disparity_sign,
             self.d_min,
             self.net.num_bins,
+            patch=self.net.patch,
         )
         out, scale = self.net.predict(torch.from_numpy(template), torch.from_numpy(strip))
         d = self.d_min + out.numpy().astype(np.float64)
@@ -152,7 +160,11 @@ class LearnedMatcher:
         if c.min_strip_events == 0:  # the trained window: the cache holds just that
             return xy, t, p, max(t_us - window, 0)
         centre, shape = strip_geometry(
-            uv_frame_rect, self.rect.axis, self.rect.disparity_sign, self.d_min
+            uv_frame_rect,
+            self.rect.axis,
+            self.rect.disparity_sign,
+            self.d_min,
+            patch=self.net.patch,
         )
         while True:
             t0 = max(t_us - window, 0)

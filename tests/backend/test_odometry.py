@@ -179,3 +179,36 @@ def test_depth_measured_again_at_keyframes_averages_its_noise():
         map_errors[again] = float(np.median(err))
         assert odo.counts.keyframes >= 5 and odo.counts.resets == 0
     assert map_errors[True] < 0.8 * map_errors[False], map_errors
+
+
+def test_new_landmark_depth_is_checked_against_the_track_motion():
+    """Tracks seen since the start get their depth late; a third of those depths are wrong
+    (half the true one: a match across a depth edge). With the look-back check, a new landmark
+    must reproject where its track was at the last keyframe: the wrong depths are refused (and
+    counted), the right ones kept."""
+    points = _world_points(np.random.default_rng(6), 300)
+    late = np.arange(len(points)) % 2 == 1  # depth known only from step 25 on
+    wrong = late & (np.arange(len(points)) % 3 == 0)
+    kept_wrong = {}
+    for check_px in (None, 2.0):
+        rng = np.random.default_rng(7)
+        config = BackendConfig(new_landmark_check_px=check_px, keyframe_min_parallax_px=16.0)
+        odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, config)
+        created: set[int] = set()  # late tracks that got a landmark
+        for i, t_us, _, ids, uv, z in _event_camera_steps(points, 60, rng, 0.2):
+
+            def depth_fn(mask, ids=ids, z=z, i=i):
+                d = np.where(wrong[ids], 0.5 * z, z)
+                d = np.where(late[ids] & (i < 25), np.nan, d)[mask]
+                return d, 0.01 * d
+
+            odo.process(t_us, "ev", ids, uv, depth_fn)
+            created.update(t for t in odo._track_landmark if late[t])
+        created_late = sorted(created)
+        kept_wrong[check_px] = sum(bool(wrong[t]) for t in created_late)
+        assert odo.counts.resets == 0 and len(created_late) > 20
+        if check_px is None:
+            assert odo.counts.motion_rejected == 0
+        else:
+            assert odo.counts.motion_rejected >= 10
+    assert kept_wrong[None] >= 10 and kept_wrong[2.0] <= 0.2 * kept_wrong[None], kept_wrong

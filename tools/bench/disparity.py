@@ -16,7 +16,7 @@ import torch
 
 from evvo.config import EvvoConfig
 from evvo.frontend.nets.blocks import for_inference
-from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet
+from evvo.frontend.nets.disparity_net import DisparityNet
 from evvo.tools.bench.tracking import latency_table, median_ms
 from evvo.tools.evaluate.disparity import evaluate_disparity
 from evvo.tools.simulate.config import build_config
@@ -57,20 +57,25 @@ def run_disparity_benchmark(
 # the paper's GPU figure for the disparity module: 8.7 ms for 16 tracks
 PAPER_GPU_16_TRACKS_MS = 8.7
 
+LATENCY_BUDGET_S = 20.0  # per preset and size: the paper preset needs ~1 min per CPU call
+
 
 @torch.no_grad()
 def latency(
     tracks=(16, 64, 256), presets=("cpu", "paper"), repeats=5, device: str = "cpu"
 ) -> list[dict]:
-    """Median time of one batched forward for N tracks, 2 CPU threads or on ``device``."""
+    """Median time of one batched forward for N tracks, 2 CPU threads or on ``device``, with
+    each preset's input sizes (``paper``: 63x63 template, 126x63 strip)."""
     torch.set_num_threads(2)
     out = []
     for preset in presets:
         net = for_inference(DisparityNet.from_preset(preset)).to(device)
         for n in tracks:
-            template = torch.rand(n, 3, PATCH, PATCH, device=device)
-            strip = torch.rand(n, 10, STRIP, PATCH, device=device)
-            ms = median_ms(functools.partial(net, template, strip), repeats, device)
+            p = net.patch
+            template = torch.rand(n, 3, p, p, device=device)
+            strip = torch.rand(n, 2 * net.num_bins, 2 * p, p, device=device)
+            forward = functools.partial(net, template, strip)
+            ms = median_ms(forward, repeats, device, budget_s=LATENCY_BUDGET_S)
             out.append({"preset": preset, "tracks": n, "device": device, "ms": ms})
     return out
 

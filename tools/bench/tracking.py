@@ -111,8 +111,10 @@ def step_latency(
     return out
 
 
-def median_ms(fn, repeats: int, device: str = "cpu") -> float:
-    """Median wall time of ``fn()`` over ``repeats`` calls, ms (CUDA work synchronised)."""
+def median_ms(fn, repeats: int, device: str = "cpu", budget_s: float | None = None) -> float:
+    """Median wall time of ``fn()`` over ``repeats`` calls after a warm-up, ms (CUDA work
+    synchronised); with ``budget_s``, fewer calls (at least one) once they took that long (the
+    ``paper`` presets on a CPU: a minute per call)."""
     sync = torch.cuda.synchronize if device.startswith("cuda") else (lambda: None)
     fn()
     sync()
@@ -122,6 +124,8 @@ def median_ms(fn, repeats: int, device: str = "cpu") -> float:
         fn()
         sync()
         times.append(time.perf_counter() - start)
+        if budget_s is not None and sum(times) >= budget_s:
+            break
     return 1e3 * statistics.median(times)
 
 

@@ -31,7 +31,7 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs
-from evvo.frontend.nets.disparity_net import PATCH, STRIP, DisparityNet, DisparityPreset
+from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPreset
 from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
@@ -86,7 +86,7 @@ class TrainDisparityConfig(BaseModel):
         False, description="the head refines the soft-argmax of the correlation (DisparityNet)"
     )
     shift_px: int = Field(
-        8, ge=0, lt=PATCH, description="random shift of the strip along the axis, px"
+        8, ge=0, description="random shift of the strip along the axis, px (below the template)"
     )
     init_checkpoint: Path | None = Field(
         None, description="start from these weights (same preset and peak_prior)"
@@ -107,6 +107,17 @@ class TrainDisparityConfig(BaseModel):
     checkpoint_every: int = Field(250, gt=0)
     log_every: int = Field(25, gt=0)
 
+    @property
+    def patch(self) -> int:
+        """The preset's template side, px (the strip: twice that along the axis)."""
+        return PRESETS[self.preset].patch
+
+    @model_validator(mode="after")
+    def _shift_inside_the_range(self) -> TrainDisparityConfig:
+        if self.shift_px >= self.patch:
+            raise ValueError(f"shift_px must be below the template side ({self.patch} px)")
+        return self
+
     @model_validator(mode="after")
     def _head_only_needs_weights(self) -> TrainDisparityConfig:
         if self.train_only_uncertainty and not (self.uncertainty and self.init_checkpoint):
@@ -120,7 +131,7 @@ def load_train_config(path: Path) -> TrainDisparityConfig:
 
 @dataclass
 class DisparitySamples:
-    """``template`` (M, 3, 31, 31) and ``strip`` (M, 2B, 62, 31) float16, ``target`` (M,) px,
+    """``template`` (M, 3, P, P) and ``strip`` (M, 2B, 2P + 2 shift, P) float16, ``target`` (M,) px,
     ``frame`` (M,) int: samples of one frame share an id (frame attention)."""
 
     template: np.ndarray
@@ -146,7 +157,7 @@ def build_samples(
         corners = CornerDisparity(seq, rect) if cfg.data.corners_per_frame else None
         for k, t in enumerate(sorted(by_time)):
             uv, d = by_time[t]
-            keep = (d >= cfg.d_min) & (d < cfg.d_min + PATCH - 1)
+            keep = (d >= cfg.d_min) & (d < cfg.d_min + cfg.patch - 1)
             uv, d = uv[keep], d[keep]
             if t < cfg.window_us or len(d) < 2:
                 continue
@@ -155,7 +166,7 @@ def build_samples(
             image = rect.frame.rectify_image(frame_stream.at(t).image)
             if corners is not None:
                 uv_c, d_c = corners(image, t)
-                keep = (d_c >= cfg.d_min) & (d_c < cfg.d_min + PATCH - 1)
+                keep = (d_c >= cfg.d_min) & (d_c < cfg.d_min + cfg.patch - 1)
                 pick = rng.permutation(int(keep.sum()))[: cfg.data.corners_per_frame]
                 uv = np.concatenate([uv, uv_c[keep][pick]])
                 d = np.concatenate([d, d_c[keep][pick]])
@@ -174,6 +185,7 @@ def build_samples(
                 cfg.d_min,
                 cfg.num_bins,
                 cfg.shift_px,
+                cfg.patch,
             )
             templates.append(template.astype(np.float16))
             strips.append(strip.astype(np.float16))
@@ -220,20 +232,22 @@ def build_datasets(
 def _batch(
     samples: DisparitySamples, frames: np.ndarray, rng: np.random.Generator | None, margin: int
 ):
-    """Template, strip cropped to 62 rows, target offset from the crop's d_min, groups.
+    """Template, strip cropped to 2P rows (P: the template side), target offset from the crop's
+    d_min, groups.
 
     Training (``rng``): the crop starts ``k`` rows off centre (k in [-margin, margin], targets
     kept inside the range), so the disparity is not predictable from the position alone, and the
     patches are mirrored across the axis at random."""
     sel = np.flatnonzero(np.isin(samples.frame, frames))
+    patch = samples.template.shape[-1]
     template = samples.template[sel].astype(np.float32)
     target = samples.target[sel].copy()
     k = np.zeros(len(sel), np.int64)
     if rng is not None and margin:
-        lo = np.maximum(-margin, np.ceil(target - (PATCH - 1)).astype(np.int64))
+        lo = np.maximum(-margin, np.ceil(target - (patch - 1)).astype(np.int64))
         hi = np.minimum(margin, np.floor(target).astype(np.int64))
         k = np.where(hi >= lo, lo + (rng.random(len(sel)) * (hi - lo + 1)).astype(np.int64), 0)
-    rows = margin + k[:, None] + np.arange(STRIP)[None, :]
+    rows = margin + k[:, None] + np.arange(2 * patch)[None, :]
     strip = np.take_along_axis(samples.strip[sel], rows[:, None, :, None], axis=2).astype(
         np.float32
     )

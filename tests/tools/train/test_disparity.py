@@ -7,8 +7,10 @@ from typer.testing import CliRunner
 
 from evvo.cli import app
 from evvo.frontend.disparity_learned import disparity_inputs
-from evvo.frontend.nets.disparity_net import STRIP, DisparityNet
+from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPreset
 from evvo.sequence.rectify import DisparityAxis
+
+STRIP = 62  # the cpu preset's event rows: twice its 31 px template
 
 
 def test_network_shapes_and_determinism():
@@ -22,6 +24,23 @@ def test_network_shapes_and_determinism():
     s2 = s.clone()
     s2[3:] = 0
     np.testing.assert_allclose(net(t, s2, groups)[:3].detach(), a[:3].detach(), atol=1e-6)
+
+
+def test_paper_preset_takes_the_papers_63x63_template():
+    """The paper preset's inputs: a 63x63 template and a 126 x 63 event strip (the paper's
+    rectangle is 122 x 63); the disparity range is the template side."""
+    assert PRESETS[DisparityPreset.paper].patch == 63 and PRESETS[DisparityPreset.cpu].patch == 31
+    torch.manual_seed(0)
+    net = DisparityNet.from_preset("paper", peak_prior=True).eval()
+    out = net(torch.rand(2, 3, 63, 63), torch.rand(2, 10, 126, 63))
+    assert out.shape == (2,) and ((out > -30.5) & (out < 93.5)).all()
+    with pytest.raises(RuntimeError):  # the cpu preset's inputs do not fit
+        net(torch.rand(2, 3, 31, 31), torch.rand(2, 10, 62, 31))
+    from evvo.tools.train.disparity import TrainDisparityConfig
+
+    assert TrainDisparityConfig(preset="paper", shift_px=40).patch == 63
+    with pytest.raises(ValueError, match="template side"):
+        TrainDisparityConfig(preset="cpu", shift_px=31)
 
 
 def test_peak_prior_follows_the_correlation_and_is_kept_in_the_checkpoint(tmp_path):
@@ -54,11 +73,19 @@ def test_peak_prior_follows_the_correlation_and_is_kept_in_the_checkpoint(tmp_pa
 
 
 @pytest.mark.parametrize(
-    ("axis", "sign"),
-    [(DisparityAxis.v, 1), (DisparityAxis.v, -1), (DisparityAxis.u, 1), (DisparityAxis.u, -1)],
+    ("axis", "sign", "patch"),
+    [
+        (DisparityAxis.v, 1, 31),
+        (DisparityAxis.v, -1, 31),
+        (DisparityAxis.u, 1, 31),
+        (DisparityAxis.u, -1, 31),
+        (DisparityAxis.v, 1, 63),
+        (DisparityAxis.u, -1, 63),
+    ],
 )
-def test_strip_is_canonical(axis, sign):
-    """One event at disparity d lands in the strip row d - d_min + 15.5 (+-0.5) on every rig."""
+def test_strip_is_canonical(axis, sign, patch):
+    """One event at disparity d lands in the strip row d - d_min + P / 2 (+-0.5) on every rig,
+    for the template side P of both presets."""
     frame = np.zeros((120, 160), np.uint8)
     f = np.array([[80.0, 60.0]])
     d, d_min = 9.0, 2.0
@@ -66,12 +93,15 @@ def test_strip_is_canonical(axis, sign):
     e[0, int(axis)] += sign * d
     xy = e.astype(np.float32)
     template, strip = disparity_inputs(
-        frame, xy, np.array([5]), np.array([1]), 0, 10, f, axis, sign, d_min, 5
+        frame, xy, np.array([5]), np.array([1]), 0, 10, f, axis, sign, d_min, 5, patch=patch
     )
-    assert template.shape == (1, 3, 31, 31) and strip.shape == (1, 10, STRIP, 31)
+    assert template.shape == (1, 3, patch, patch) and strip.shape == (1, 10, 2 * patch, patch)
     rows, cols = np.nonzero(strip[0].max(axis=0))
-    assert len(rows) == 1 and abs(rows[0] - (d - d_min + 15.5)) <= 0.5 and cols[0] in (15, 16)
-    assert abs(template[0, 1, 15, 15] - (80.0 / 160 - 0.5)) < 1e-6  # x coordinate channel
+    c = patch // 2
+    assert (
+        len(rows) == 1 and abs(rows[0] - (d - d_min + patch / 2)) <= 0.5 and cols[0] in (c, c + 1)
+    )
+    assert abs(template[0, 1, c, c] - (80.0 / 160 - 0.5)) < 1e-6  # x coordinate channel
 
 
 def test_training_lowers_the_loss_and_the_checkpoint_loads(tmp_path):
