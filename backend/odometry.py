@@ -19,7 +19,7 @@ import numpy as np
 
 from evvo.backend.geometry import extrapolate, project_pinhole, transform_points
 from evvo.backend.keyframes import KeyframeRef, keyframe_reason
-from evvo.backend.pnp import PnPResult, seed_ransac, solve_pnp
+from evvo.backend.pnp import PnPResult, solve_pnp
 from evvo.backend.smoother import (
     NewLandmarks,
     Observations,
@@ -134,7 +134,6 @@ class Odometry:
         self._ref: KeyframeRef | None = None
         self._history = _History()
         self._pnp_failures = 0
-        seed_ransac(config.ransac_seed)
 
     @property
     def landmarks(self) -> dict[int, np.ndarray]:

@@ -31,13 +31,6 @@ class PnPResult:
         return int(self.inliers.sum())
 
 
-def seed_ransac(seed: int) -> None:
-    """Seed OpenCV's random generator, which solvePnPRansac draws its samples from. It is
-    process-wide (per thread) state: without a seed per run, a run's poses would depend on the
-    runs before it in the same process (``evvo bench --pipeline`` runs many)."""
-    cv2.setRNGSeed(int(seed))
-
-
 def solve_pnp(
     points_world: np.ndarray,
     uv_px: np.ndarray,

@@ -58,7 +58,6 @@ backend:
   pnp_reprojection_px: 2.0
   pnp_min_inliers: 10
   pnp_iterations: 100
-  ransac_seed: 0
   max_reprojection_px: 4.0
   keyframe_min_parallax_px: 8.0
   keyframe_min_tracked_fraction: 0.6

@@ -201,12 +201,6 @@ class BackendConfig(_Section):
     pnp_reprojection_px: float = Field(2.0, gt=0, description="PnP RANSAC inlier threshold, px")
     pnp_min_inliers: int = Field(10, ge=4, description="fewer inliers -> constant-velocity prior")
     pnp_iterations: int = Field(100, gt=0, description="PnP RANSAC iterations")
-    ransac_seed: int = Field(
-        0,
-        ge=0,
-        description="OpenCV's random seed, set when a run starts (PnP RANSAC): the same run "
-        "gives the same poses alone or after others in one process",
-    )
     max_reprojection_px: float = Field(4.0, gt=0, description="drop observations above this, px")
     keyframe_min_parallax_px: float = Field(8.0, ge=0, description="median parallax for a keyframe")
     keyframe_min_tracked_fraction: float = Field(0.6, gt=0, le=1, description="below -> keyframe")
