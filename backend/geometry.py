@@ -83,3 +83,39 @@ def inverse_range_error(
     H_pose[0, 3:] = d_dr * (-(delta @ R) / r)
     H_point = (d_dr * delta / r).reshape(1, 3)
     return 1.0 / r - inverse_range_m, H_pose, H_point
+
+
+def triangulate_midpoint(
+    K_a: np.ndarray,
+    T_world_cam_a: np.ndarray,
+    uv_a: np.ndarray,
+    K_b: np.ndarray,
+    T_world_cam_b: np.ndarray,
+    uv_b: np.ndarray,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Two-view triangulation of pixels (N, 2) seen by cameras a and b (midpoint of the closest
+    points of the two rays): world points (N, 3), depth along b's z (N,) (NaN where the rays
+    are parallel or the point is behind either camera) and the baseline across b's ray (N,) m,
+    which sets the depth's precision: sigma_range = range^2 * sigma_angle / baseline.
+    """
+
+    def rays(K, T, uv):
+        dirs = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
+        return np.column_stack([dirs, np.ones(len(uv))]) @ T[:3, :3].T  # z = 1 in the camera
+
+    d_a, d_b = rays(K_a, T_world_cam_a, uv_a), rays(K_b, T_world_cam_b, uv_b)
+    w = T_world_cam_a[:3, 3] - T_world_cam_b[:3, 3]
+    a, b, c = (d_a * d_a).sum(1), (d_a * d_b).sum(1), (d_b * d_b).sum(1)
+    d, e = d_a @ w, d_b @ w
+    denom = a * c - b * b
+    ok = denom > 1e-12 * a * c
+    denom = np.where(ok, denom, 1.0)
+    s = (b * e - c * d) / denom  # depth along a's z
+    t = (a * e - b * d) / denom  # depth along b's z
+    p_world = 0.5 * (
+        T_world_cam_a[:3, 3] + s[:, None] * d_a + T_world_cam_b[:3, 3] + t[:, None] * d_b
+    )
+    depth_b = np.where(ok & (s > 0) & (t > 0), t, np.nan)
+    r = d_b / np.linalg.norm(d_b, axis=1, keepdims=True)
+    baseline_across = np.linalg.norm(w - (r @ w)[:, None] * r, axis=1)
+    return p_world, depth_b, baseline_across

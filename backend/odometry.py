@@ -12,12 +12,18 @@ When too little is tracked, the window restarts at the predicted pose and the fa
 from __future__ import annotations
 
 import logging
+import re
 from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
 
-from evvo.backend.geometry import extrapolate, project_pinhole, transform_points
+from evvo.backend.geometry import (
+    extrapolate,
+    project_pinhole,
+    transform_points,
+    triangulate_midpoint,
+)
 from evvo.backend.keyframes import KeyframeRef, keyframe_reason
 from evvo.backend.pnp import PnPResult, solve_pnp
 from evvo.backend.smoother import (
@@ -73,6 +79,22 @@ class OdometryCounts:
     depth_rejected: int = 0
     motion_rejected: int = 0
     resets: int = 0
+    landmarks_triangulated: int = 0  # depth from the track's motion, not its disparity
+    landmarks_kept: int = 0  # carried into the window that replaced a failed one
+
+
+@dataclass(frozen=True)
+class _KeptMap:
+    """Landmarks carried over a window restart: step indices (K,), world points (K, 3), range
+    sigma / range (K,)."""
+
+    idx: np.ndarray
+    p_world: np.ndarray
+    range_rel_sigma: np.ndarray
+
+    @staticmethod
+    def empty() -> _KeptMap:
+        return _KeptMap(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
 
 
 @dataclass
@@ -129,6 +151,7 @@ class Odometry:
         self.failures: list[Failure] = []
         self.keyframes: list[tuple[int, int]] = []  # (keyframe index, t_us)
         self._track_landmark: dict[int, int] = {}
+        self._range_rel_sigma: dict[int, float] = {}  # landmark -> range sigma / range at creation
         self._retired_tracks: set[int] = set()
         self._next_landmark = 0
         self._ref: KeyframeRef | None = None
@@ -219,11 +242,17 @@ class Odometry:
             if jump:
                 raise BackendError(f"smoother pose {jump}")
         except BackendError as err:
+            kept = self._map_to_keep(str(err), track_ids, lm, use)
             self._restart(t_us, str(err))
-            fresh = np.full_like(lm, -1)
-            new, new_idx = self._new_landmarks(camera, track_ids, uv_px, fresh, T_guess, depth_fn)
-            obs = Observations(camera, new.ids, uv_px[new_idx])
-            T = self.window.update(k, t_s, T_guess, [obs], new)  # a fresh window cannot fail
+            try:
+                T, obs, new, new_idx = self._fresh_window(
+                    k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, kept
+                )
+            except BackendError as again:  # the kept map did not solve either
+                self._restart(t_us, str(again))
+                T, obs, new, new_idx = self._fresh_window(
+                    k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, _KeptMap.empty()
+                )
         for tid, j in zip(track_ids[new_idx].tolist(), new.ids.tolist(), strict=True):
             self._track_landmark[tid] = j
         self.counts.landmarks_created += len(new.ids)
@@ -234,18 +263,72 @@ class Odometry:
         self._track_landmark = {
             t: j for t, j in self._track_landmark.items() if t in current and j in self.landmarks
         }
+        self._range_rel_sigma = {
+            j: r for j, r in self._range_rel_sigma.items() if j in self.landmarks
+        }
         self.keyframes.append((k, t_us))
         self.counts.keyframes += 1
         n_lm = sum(1 for tid in track_ids.tolist() if self._landmark_of(tid) >= 0)
         self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm, camera)
         return T
 
+    def _fresh_window(self, k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, kept: _KeptMap):
+        """Keyframe ``k`` as the first of a new window: the kept landmarks, and new ones from
+        the other tracks with a depth. Without kept landmarks it cannot fail."""
+        fresh = np.full(len(track_ids), -1, np.int64)
+        fresh[kept.idx] = -2  # not a candidate for a new depth: it keeps its position
+        new, new_idx = self._new_landmarks(camera, track_ids, uv_px, fresh, T_guess, depth_fn)
+        new, new_idx = self._with_kept(new, new_idx, kept, T_guess)
+        obs = Observations(camera, new.ids, uv_px[new_idx])
+        T = self.window.update(k, t_s, T_guess, [obs], new)
+        if len(kept.idx):
+            self.counts.landmarks_kept += len(kept.idx)
+        return T, obs, new, new_idx
+
+    def _map_to_keep(self, error: str, track_ids, lm, use) -> _KeptMap:
+        """The live landmarks this keyframe sees, to carry into the window that replaces one
+        gtsam could not solve: all but the landmark its error names (a far point whose depth is
+        nearly unknown leaves an indeterminate system). Without them the new window would hold
+        only the tracks with a fresh depth, and the next steps too few landmarks for PnP."""
+        named = re.search(r"Symbol: l(\d+)", error)
+        if named is None:  # not a landmark's fault (a pose jump): keep nothing
+            return _KeptMap.empty()
+        bad = int(named.group(1))
+        idx = np.flatnonzero(use & (lm >= 0) & (lm != bad))
+        idx = np.array([i for i in idx.tolist() if lm[i] in self.landmarks], np.int64)
+        if not len(idx):
+            return _KeptMap.empty()
+        p_world = np.array([self.landmarks[lm[i]] for i in idx.tolist()]).reshape(-1, 3)
+        rel = np.array([self._range_rel_sigma.get(int(lm[i]), np.nan) for i in idx.tolist()])
+        ok = np.isfinite(rel)
+        return _KeptMap(idx[ok], p_world[ok], rel[ok])
+
+    def _with_kept(self, new: NewLandmarks, new_idx: np.ndarray, kept: _KeptMap, T_world_body):
+        """``new`` plus the kept landmarks as new ones at their estimated positions, each with a
+        range factor of the relative sigma it was created with."""
+        if not len(kept.idx):
+            return new, new_idx
+        ids = np.arange(self._next_landmark, self._next_landmark + len(kept.idx), dtype=np.int64)
+        self._next_landmark += len(ids)
+        range_m = np.linalg.norm(kept.p_world - T_world_body[:3, 3], axis=1)
+        self._range_rel_sigma.update(zip(ids.tolist(), kept.range_rel_sigma.tolist(), strict=True))
+        both = NewLandmarks(
+            np.concatenate([new.ids, ids]),
+            np.concatenate([new.p_world, kept.p_world]),
+            np.concatenate([new.range_m, range_m]),
+            np.concatenate([new.range_sigma_m, kept.range_rel_sigma * range_m]),
+        )
+        return both, np.concatenate([new_idx, kept.idx])
+
     def _new_landmarks(self, camera, track_ids, uv_px, lm, T_world_body, depth_fn):
-        candidates = (lm < 0) & ~np.isin(track_ids, list(self._retired_tracks))
+        candidates = (lm == -1) & ~np.isin(track_ids, list(self._retired_tracks))
         if not candidates.any():
             return NewLandmarks.empty(), np.zeros(0, np.int64)
         idx, z, sigma = _valid_depths(depth_fn, candidates)
         self.counts.depth_rejected += int(candidates.sum()) - len(idx)
+        idx, z, sigma = self._with_triangulated(
+            camera, track_ids, uv_px, candidates, T_world_body, idx, z, sigma
+        )
         p_body, range_m, range_sigma = self._body_points(camera, uv_px[idx], z, sigma)
         p_world = transform_points(T_world_body, p_body)
         agree = self._agrees_with_last_keyframe(track_ids[idx], p_world)
@@ -258,7 +341,67 @@ class Odometry:
         )
         ids = np.arange(self._next_landmark, self._next_landmark + len(idx), dtype=np.int64)
         self._next_landmark += len(idx)
+        self._range_rel_sigma.update(
+            zip(ids.tolist(), (range_sigma / range_m).tolist(), strict=True)
+        )
         return NewLandmarks(ids, p_world, range_m, range_sigma), idx
+
+    def _with_triangulated(self, camera, track_ids, uv_px, candidates, T_world_body, idx, z, sigma):
+        """The disparity depths (indices (M,), depth (M,), sigma (M,)) with triangulated ones
+        for the candidates that have none, and, with ``triangulate_when_better``, instead of
+        those whose relative sigma is larger."""
+        no_depth = candidates.copy()
+        if not self.config.triangulate_when_better:
+            no_depth[idx] = False
+        t_idx, t_z, t_sigma = self._triangulated(camera, track_ids, uv_px, no_depth, T_world_body)
+        if self.config.triangulate_when_better and len(t_idx):
+            stereo_rel = np.full(len(track_ids), np.inf)
+            stereo_rel[idx] = sigma / z
+            better = t_sigma / t_z < stereo_rel[t_idx]
+            t_idx, t_z, t_sigma = t_idx[better], t_z[better], t_sigma[better]
+            keep = ~np.isin(idx, t_idx)
+            idx, z, sigma = idx[keep], z[keep], sigma[keep]
+        self.counts.landmarks_triangulated += len(t_idx)
+        return (
+            np.concatenate([idx, t_idx]),
+            np.concatenate([z, t_z]),
+            np.concatenate([sigma, t_sigma]),
+        )
+
+    def _triangulated(self, camera, track_ids, uv_px, mask, T_world_body):
+        """(indices (M,), depth along ``camera``'s z (M,), its sigma (M,)) of the tracks ``mask``
+        selects that the last keyframe saw in the same camera, triangulated from their two
+        views: a depth from the track's own motion where the disparity gave none (off without
+        ``triangulate_max_rel_sigma``; kept where the relative sigma is at most that and both
+        views reproject within ``max_reprojection_px``)."""
+        none = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
+        limit = self.config.triangulate_max_rel_sigma
+        ref = self._ref
+        if limit is None or ref is None or not self.keyframes or not mask.any():
+            return none
+        if ref.camera != camera:  # across the rig that is a disparity: the depth source's job
+            return none
+        T_prev = self.window.state.poses.get(self.keyframes[-1][0])
+        if T_prev is None:
+            return none
+        _, i_ref, i_now = np.intersect1d(ref.track_ids, track_ids[mask], return_indices=True)
+        if not len(i_now):
+            return none
+        idx = np.flatnonzero(mask)[i_now]
+        cam_a, cam_b = self.cameras[ref.camera], self.cameras[camera]
+        T_a, T_b = T_prev @ cam_a.T_body_cam, T_world_body @ cam_b.T_body_cam
+        uv_a, uv_b = ref.uv_px[i_ref], uv_px[idx]
+        p_world, z, across = triangulate_midpoint(cam_a.K, T_a, uv_a, cam_b.K, T_b, uv_b)
+        good = np.isfinite(z) & (across > 0)
+        for K, T, uv in ((cam_a.K, T_a, uv_a), (cam_b.K, T_b, uv_b)):
+            proj, front = project_pinhole(K, transform_points(invert_se3(T), p_world))
+            good &= front & (np.linalg.norm(proj - uv, axis=1) <= self.config.max_reprojection_px)
+        # sigma_range / range = range * sigma_angle / baseline, the angle from both views' pixels
+        sigma_angle = np.sqrt(2.0) * self.config.pixel_sigma_px / cam_b.K[0, 0]
+        range_b = np.linalg.norm(p_world - T_b[:3, 3], axis=1)
+        rel = range_b * sigma_angle / np.where(across > 0, across, np.inf)
+        good &= rel <= limit
+        return idx[good], z[good], rel[good] * z[good]
 
     def _agrees_with_last_keyframe(self, track_ids: np.ndarray, p_world: np.ndarray) -> np.ndarray:
         """(M,) bool: the would-be landmarks ``p_world`` (M, 3) of ``track_ids`` (M,) that
@@ -303,7 +446,10 @@ class Odometry:
         )
         p_body = transform_points(self.cameras[camera].T_body_cam, rays * z[:, None])
         range_m = np.linalg.norm(p_body, axis=1)
-        return p_body, range_m, sigma * range_m / z
+        range_sigma = sigma * range_m / z
+        if self.config.max_range_sigma_fraction is not None:
+            range_sigma = np.minimum(range_sigma, self.config.max_range_sigma_fraction * range_m)
+        return p_body, range_m, range_sigma
 
     def _reject_outliers(self, k: int, obs: Observations) -> None:
         err = self.window.reprojection_errors(k, obs)

@@ -65,6 +65,10 @@ backend:
   range_every_keyframe: false
   range_huber_k: 1.345
   range_model: range
+  max_range_sigma_fraction: null
+  triangulate_max_rel_sigma: null
+  triangulate_when_better: false
+  keyframes_at_frames_only: null
   new_landmark_check_px: null
   min_landmarks: 12
   max_jump_m: 1.0

@@ -219,6 +219,29 @@ class BackendConfig(_Section):
         description="range: Gaussian in range; inverse_range: Gaussian in 1 / range (the "
         "disparity's own error model: lenient towards far, strict towards near)",
     )
+    max_range_sigma_fraction: float | None = Field(
+        None,
+        gt=0,
+        description="cap a new landmark's range sigma at this fraction of its range (far points "
+        "whose depth is nearly unknown otherwise leave gtsam an indeterminate system); null: off",
+    )
+    triangulate_max_rel_sigma: float | None = Field(
+        None,
+        gt=0,
+        description="a track with no usable depth, seen at the last keyframe, gets one from its "
+        "motion (two-view triangulation) when that depth's sigma is at most this fraction of "
+        "it; null: off",
+    )
+    triangulate_when_better: bool = Field(
+        False,
+        description="also replace a disparity depth by the triangulated one when that one's "
+        "relative sigma is smaller (the rig's baseline is short; the motion's often is not)",
+    )
+    keyframes_at_frames_only: bool | None = Field(
+        None,
+        description="keyframes (new landmarks) only at frames; null: with hybrid tracks (KLT "
+        "refines them at frames) or a disparity depth (measured at frames only)",
+    )
     new_landmark_check_px: float | None = Field(
         None,
         gt=0,

@@ -20,7 +20,7 @@ import numpy as np
 
 from evvo.backend.odometry import Odometry
 from evvo.backend.smoother import PinholeCamera
-from evvo.config import EvvoConfig, TrackMode, config_to_dict
+from evvo.config import DisparityMethod, EvvoConfig, TrackMode, config_to_dict
 from evvo.errors import ConfigError, EvvoError, SequenceError
 from evvo.frontend.depth import depth_source
 from evvo.frontend.track_sources import track_steps
@@ -76,6 +76,15 @@ def time_span_us(seq: Sequence, config: EvvoConfig) -> tuple[int, int]:
     return t0, t1
 
 
+def keyframes_at_frames_only(config: EvvoConfig) -> bool:
+    """Whether keyframes wait for a frame: ``backend.keyframes_at_frames_only``, or by default
+    with hybrid tracks (KLT refines them at frames) or a disparity depth (the matchers measure
+    at frames: a keyframe between them would get new landmarks only from triangulation)."""
+    if config.backend.keyframes_at_frames_only is not None:
+        return config.backend.keyframes_at_frames_only
+    return config.tracker.mode == TrackMode.hybrid or config.disparity.method != DisparityMethod.gt
+
+
 def run_pipeline(
     sequence: str,
     config: EvvoConfig,
@@ -109,6 +118,7 @@ def run_pipeline(
         calib = {name: seq.calibration(name) for name in cameras}
         odometry = Odometry(cameras, config.backend)
         depth = depth_source(seq, config)
+        keyframes_only_at_frames = keyframes_at_frames_only(config)
         steps = track_steps(seq, config, t0, t1)
         trajectory = TumWriter(out_dir / TRAJECTORY, "event camera pose: t tx ty tz qx qy qz qw")
         landmarks = LandmarkSink(out_dir / LANDMARKS)
@@ -137,8 +147,7 @@ def run_pipeline(
                     return timer.timed("depth_in_backend", depth, step, mask)
 
                 start = time.perf_counter()
-                # hybrid positions are best at frames (KLT-refined): keyframes only there
-                allowed = step.frame is not None or config.tracker.mode != TrackMode.hybrid
+                allowed = step.frame is not None or not keyframes_only_at_frames
                 pose = odometry.process(step.t_us, step.camera, step.ids, uv, depth_fn, allowed)
                 timer.seconds["backend"] += time.perf_counter() - start
                 start = time.perf_counter()

@@ -12,6 +12,7 @@
 from __future__ import annotations
 
 from collections.abc import Callable, Iterator
+from dataclasses import dataclass
 
 import numpy as np
 
@@ -24,6 +25,21 @@ from evvo.sequence.m3ed import Sequence
 # disparity(frame, uv_frame_rect (N, 2)) -> (disparity (N,) px at those rectified frame
 # positions, NaN where unknown; its sigma (N,) px)
 DisparityFn = Callable[[object, np.ndarray], tuple[np.ndarray, np.ndarray]]
+
+
+@dataclass(frozen=True)
+class NewCorners:
+    """Corners detected at a frame, away from the tracks: frame-plane positions (M, 2) and, on
+    the side-by-side rig, their disparity (M,) px and its sigma (M,) px, measured in the same
+    batched call as the tracks' refresh (one forward, frame attention over all the features)."""
+
+    uv: np.ndarray
+    disparity_px: np.ndarray | None = None
+    sigma_px: np.ndarray | None = None
+
+    @staticmethod
+    def empty() -> NewCorners:
+        return NewCorners(np.zeros((0, 2)))
 
 
 class RigTracker:
@@ -72,18 +88,44 @@ class RigTracker:
 
     # --- feeding ----------------------------------------------------------------------------
 
-    def frame(self, frame, image_plane: np.ndarray) -> None:
+    def frame(
+        self, frame, image_plane: np.ndarray, detect: FeatureConfig | None = None
+    ) -> NewCorners:
         """A frame (``image_plane``: its frame-plane image): KLT (hybrid), then every track's
-        disparity at its refined frame position."""
-        offset_fn = None
-        if not self.aligned:
+        disparity at its refined frame position. With ``detect``: new corners away from the
+        refined tracks (to be given to :meth:`start`), whose disparity is measured in the same
+        call as the tracks' one."""
+        if self.aligned:
+            self.tracker.frame(image_plane, frame.t_us)
+            return (
+                NewCorners.empty()
+                if detect is None
+                else NewCorners(self.detect(image_plane, detect))
+            )
+        measured: list[NewCorners] = []
 
-            def offset_fn(uv_frame: np.ndarray) -> np.ndarray:
-                d, sigma = self.disparity(frame, uv_frame)
-                self._remember(frame.t_us, self.tracker.tracks.ids, d, sigma)
-                return uv_frame - self.rect.frame_from_event(uv_frame, -d)  # frame - event
+        def offset_fn(uv_frame: np.ndarray) -> np.ndarray:
+            corners = self._corners_away_from(image_plane, detect, uv_frame)
+            d, sigma = self.disparity(frame, np.concatenate([uv_frame, corners]))
+            n = len(uv_frame)
+            self._remember(frame.t_us, self.tracker.tracks.ids, d[:n], sigma[:n])
+            measured.append(NewCorners(corners, d[n:], sigma[n:]))
+            return uv_frame - self.rect.frame_from_event(uv_frame, -d[:n])  # frame - event
 
         self.tracker.frame(image_plane, frame.t_us, offset_fn)
+        if measured:
+            return measured[0]
+        corners = self._corners_away_from(image_plane, detect, np.zeros((0, 2)))  # no track yet
+        if not len(corners):
+            return NewCorners(corners)
+        return NewCorners(corners, *self.disparity(frame, corners))
+
+    def _corners_away_from(
+        self, image_plane: np.ndarray, detect: FeatureConfig | None, uv_frame: np.ndarray
+    ) -> np.ndarray:
+        if detect is None:
+            return np.zeros((0, 2))
+        return features.detect(image_plane, detect, uv_frame).astype(np.float64).reshape(-1, 2)
 
     def start(
         self,
@@ -92,10 +134,11 @@ class RigTracker:
         image_plane: np.ndarray,
         frame,
         disparity_px: np.ndarray | None = None,
+        sigma_px: np.ndarray | None = None,
     ) -> np.ndarray:
         """Start tracks at frame-plane positions; returns the (N,) bool of those started (a
-        side-by-side track needs a valid disparity: given (sigma 0), or from the disparity
-        source)."""
+        side-by-side track needs a valid disparity: given, with its sigma (0 if not given), or
+        from the disparity source)."""
         uv_f = np.asarray(uv_frame_plane, np.float64).reshape(-1, 2)
         if self.aligned:
             self.tracker.add(ids, uv_f, image_plane, frame.t_us)
@@ -103,7 +146,8 @@ class RigTracker:
         if disparity_px is None:
             d, sigma = self.disparity(frame, uv_f)
         else:
-            d, sigma = disparity_px, np.zeros(len(uv_f))
+            d = disparity_px
+            sigma = np.zeros(len(uv_f)) if sigma_px is None else sigma_px
         self._remember(frame.t_us, ids, d, sigma)
         ok = np.isfinite(d) & (d > 0)
         uv_e = self.rect.frame_from_event(uv_f[ok], -np.asarray(d)[ok])  # event = frame + s d
@@ -113,7 +157,7 @@ class RigTracker:
     def detect(self, image_plane: np.ndarray, config: FeatureConfig) -> np.ndarray:
         """New corners in the frame plane away from the current tracks' frame positions."""
         tr = self.tracker.tracks
-        return features.detect(image_plane, config, tr.uv + tr.offset).astype(np.float64)
+        return self._corners_away_from(image_plane, config, tr.uv + tr.offset)
 
     def events(self, window: EventWindow) -> bool:
         """One event window; whether the tracks moved (see :meth:`HybridTracker.step`)."""
@@ -166,12 +210,14 @@ def drive(
     t0_us: int,
     t1_us: int,
     window_us: int,
-    on_frame: Callable[[object, np.ndarray], None],
+    on_frame: Callable[[object, np.ndarray, NewCorners], None],
+    detect: FeatureConfig | None = None,
 ) -> Iterator[tuple[int, object | None]]:
     """Feed frames and event windows in time order from the first frame at or after ``t0_us``.
 
-    At each frame: disparity refresh and KLT (:meth:`RigTracker.frame`), then
-    ``on_frame(frame, image_plane)`` (to start tracks), then ``(t, frame)`` is yielded. Windows
+    At each frame: disparity refresh and KLT (:meth:`RigTracker.frame`, which detects new
+    corners with ``detect``), then ``on_frame(frame, image_plane, corners)`` (to start tracks),
+    then ``(t, frame)`` is yielded. Windows
     are ``window_us`` long and end at the next frame at the latest; after a window that moved the
     tracks and does not end at a frame, ``(t, None)`` is yielded (a window held for a longer
     step yields nothing: the positions would be those of an earlier time). Events still held at
@@ -187,8 +233,8 @@ def drive(
             frame = frames[i]
             i += 1
             image = tracker.frame_plane(frame.image)
-            tracker.frame(frame, image)
-            on_frame(frame, image)
+            corners = tracker.frame(frame, image, detect)
+            on_frame(frame, image, corners)
             yield t, frame
         t_next = min(t + window_us, t1_us)
         if i < len(frames):

@@ -151,12 +151,14 @@ def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> 
     tracker = rig_tracker(seq, config, load_network(config))
     ids_gen = _Ids()
 
-    def start_new(frame, image):
-        new = tracker.detect(image, config.features)
-        tracker.start(ids_gen.take(len(new)), new, image, frame)
+    def start_new(frame, image, new):
+        ids = ids_gen.take(len(new.uv))
+        tracker.start(ids, new.uv, image, frame, new.disparity_px, new.sigma_px)
 
     frames, events = seq.frames(fr_cam), seq.events(ev_cam)
-    for t, frame in drive(tracker, frames, events, t0_us, t1_us, config.data.window_us, start_new):
+    window_us = config.data.window_us
+    steps = drive(tracker, frames, events, t0_us, t1_us, window_us, start_new, config.features)
+    for t, frame in steps:
         if frame is not None:  # at a frame the tracks are measured in the frame (KLT)
             ids, uv = tracker.frame_positions()
             d, sigma = tracker.frame_disparities(t, ids) or (None, None)

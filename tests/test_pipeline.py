@@ -216,3 +216,24 @@ def test_depth_weights_and_rejects_by_each_disparitys_sigma(sim_root):
             z, sigma = depth(step, np.ones(3, bool))
     assert np.isfinite(z[:2]).all() and np.isnan(z[2])
     np.testing.assert_allclose(sigma[:2] / z[:2], [0.5 / 5.0, 1.0 / 5.0])
+
+
+def test_keyframes_wait_for_frames_when_depth_or_tracks_are_best_there():
+    """A disparity depth is measured at frames only, and hybrid tracks are KLT-refined there:
+    then keyframes (which create landmarks) wait for a frame, unless the config says."""
+    from evvo.config import EvvoConfig
+    from evvo.pipeline import keyframes_at_frames_only
+
+    def config(tracks, disparity, override=None):
+        c = EvvoConfig()
+        c.tracker.mode, c.disparity.method = tracks, disparity
+        c.backend.keyframes_at_frames_only = override
+        return c
+
+    assert keyframes_at_frames_only(config("hybrid", "gt"))
+    assert keyframes_at_frames_only(config("gt", "learned"))
+    assert keyframes_at_frames_only(config("events", "classical"))
+    assert not keyframes_at_frames_only(config("gt", "gt"))
+    assert not keyframes_at_frames_only(config("events", "gt"))
+    assert not keyframes_at_frames_only(config("gt", "learned", override=False))
+    assert keyframes_at_frames_only(config("gt", "gt", override=True))

@@ -212,3 +212,72 @@ def test_new_landmark_depth_is_checked_against_the_track_motion():
         else:
             assert odo.counts.motion_rejected >= 10
     assert kept_wrong[None] >= 10 and kept_wrong[2.0] <= 0.2 * kept_wrong[None], kept_wrong
+
+
+def test_window_that_gtsam_cannot_solve_restarts_with_the_map_it_had():
+    """An indeterminate system (gtsam names the landmark) restarts the window at that keyframe
+    with the other landmarks it sees, at their estimated positions: the map survives, the
+    poses stay accurate, and the landmark named is dropped."""
+    from evvo.errors import BackendError
+
+    rng = np.random.default_rng(8)
+    points = _world_points(rng, 300)
+    results = {}
+    for fail in (False, True):
+        rng = np.random.default_rng(9)
+        odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+        update, failed = odo.window.update, []
+
+        def flaky(k, *args, update=update, failed=failed, fail=fail, **kwargs):
+            if fail and not failed and k == 3:
+                failed.append(k)
+                raise BackendError("Indeterminate linear system ... near variable (Symbol: l5)")
+            return update(k, *args, **kwargs)
+
+        odo.window.update = flaky
+        errors = []
+        for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 60, rng, 0.3):
+
+            def depth_fn(mask, z=z, i=i):
+                d = z[mask] if i < 20 else np.full(int(mask.sum()), np.nan)  # no new depths
+                return d, 0.01 * d
+
+            pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+            errors.append(np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]))
+        results[fail] = (odo, max(errors))
+    odo, worst = results[True]
+    assert odo.counts.resets == 1 and odo.counts.landmarks_kept > 20
+    assert odo.counts.pnp_failed == 0 and 5 not in odo.landmarks
+    assert worst < 0.05 and worst < 3 * results[False][1] + 0.01, (worst, results[False][1])
+
+
+def test_tracks_without_a_depth_are_triangulated_from_their_motion():
+    """Half the tracks never get a depth (no disparity). With ``triangulate_max_rel_sigma``
+    those seen at two keyframes become landmarks from their own motion, close to the truth."""
+    points = _world_points(np.random.default_rng(10), 300)
+    local = transform_points(invert_se3(_trajectory(1)[0][1]), points)
+    no_depth = np.arange(len(points)) % 2 == 1
+    for limit in (None, 0.3):
+        rng = np.random.default_rng(11)
+        config = BackendConfig(triangulate_max_rel_sigma=limit, keyframe_min_parallax_px=12.0)
+        odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, config)
+        errors = []
+        for _, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 60, rng, 0.2):
+
+            def depth_fn(mask, ids=ids, z=z):
+                d = np.where(no_depth[ids], np.nan, z)[mask]
+                return d, 0.01 * d
+
+            pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+            errors.append(np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]))
+        from_motion = {j: t for t, j in odo._track_landmark.items() if no_depth[t]}
+        if limit is None:
+            assert odo.counts.landmarks_triangulated == 0 and not from_motion
+            continue
+        assert odo.counts.landmarks_triangulated >= 20 and len(from_motion) >= 10
+        rel = [
+            np.linalg.norm(odo.landmarks[j] - local[t]) / local[t][2]
+            for j, t in from_motion.items()
+        ]
+        assert np.median(rel) < 0.05, np.median(rel)
+        assert odo.counts.resets == 0 and max(errors) < 0.05

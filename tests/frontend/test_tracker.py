@@ -186,3 +186,47 @@ def test_committed_checkpoint_loads_and_beats_zero_motion(tmp_path):
     result = simulate(cfg, tmp_path)
     m = evaluate_tracks(str(result.data_path), None, "events", TrackerConfig())
     assert m["expected_feature_age"] > m["zero_motion_expected_feature_age"] + 0.1
+
+
+def test_side_by_side_frame_measures_tracks_and_new_corners_in_one_call(side_by_side):
+    """At each frame the disparity source is called once, for the refreshed tracks and the new
+    corners together (one batched forward of the learned module, frame attention over all of
+    them); the new tracks start from those disparities."""
+    from evvo.config import EvvoConfig
+    from evvo.frontend.rig_tracker import drive
+    from evvo.frontend.track_sources import rig_tracker
+    from evvo.sequence.m3ed import Sequence
+
+    with Sequence.open(side_by_side) as seq:
+        config = EvvoConfig()
+        config.tracker.mode = TrackMode.hybrid
+        config.disparity.method = DisparityMethod.gt
+        config.features.max_features = 24
+        rt = rig_tracker(seq, config, TrackerNet.from_preset("cpu"))
+        calls, source = [], rt.disparity
+
+        def counted(frame, uv):
+            calls.append((frame.t_us, len(uv)))
+            return source(frame, uv)
+
+        rt.disparity = counted
+        started = {}
+
+        def start(frame, image, corners):
+            assert corners.disparity_px is not None and len(corners.disparity_px) == len(corners.uv)
+            ids = np.arange(len(corners.uv)) + 1000 * len(started)
+            ok = rt.start(ids, corners.uv, image, frame, corners.disparity_px, corners.sigma_px)
+            started[frame.t_us] = (len(rt.tracker.tracks), int(ok.sum()), len(corners.uv))
+
+        frames, events = seq.frames("ovc/left"), seq.events("prophesee/left")
+        t0, t1 = int(frames.ts_us[0]), int(frames.ts_us[5])
+        for _ in drive(rt, frames, events, t0, t1, 10_000, start, config.features):
+            pass
+    per_frame = {}
+    for t, n in calls:
+        per_frame.setdefault(t, []).append(n)
+    assert len(started) == 5 and all(len(v) == 1 for v in per_frame.values()), per_frame
+    assert started[t0][1] >= 4  # the first frame's corners started with their disparities
+    # later frames: one call covers the live tracks and the new corners
+    for t, (n_after, _, n_new) in list(started.items())[1:]:
+        assert per_frame[t][0] >= n_new and per_frame[t][0] <= n_after + n_new

@@ -29,7 +29,7 @@ def run_rig_tracker(
     tracker = rig_tracker(seq, config, net, record_history=True)
     first = {k: gt_tracks.track(k) for ids in starts.values() for k in ids}
 
-    def start_gt(frame, image):
+    def start_gt(frame, image, _corners):
         new = starts.get(int(frame.t_us), [])
         if not new:
             return
