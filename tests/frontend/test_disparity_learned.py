@@ -90,3 +90,40 @@ def test_event_window_grows_until_the_strips_hold_enough_events(held_out):
         assert window_of(int(at_20)) == 20_000  # enough events already
         assert window_of(int((at_20 + at_40) / 2)) == 40_000  # one doubling is enough
         assert window_of(10**9) == config.disparity.max_event_window_us  # never enough
+
+
+@pytest.mark.parametrize("method", ["learned", "classical"])
+def test_matchers_handle_border_features_and_empty_event_windows(held_out, method):
+    """Features on and beyond the image border and a window without events: the matchers
+    answer every feature (a disparity or NaN, a sigma), never raise, and say nothing they do
+    not measure (no events: no learned match inside the range is trusted over the rest, and
+    the classical matcher finds no texture to match)."""
+    import numpy as np
+
+    from evvo.config import DisparityMethod, EvvoConfig
+    from evvo.frontend.depth import matcher_class
+    from evvo.sequence.events import EventWindow
+    from evvo.sequence.m3ed import Sequence
+
+    with Sequence.open(held_out) as seq:
+        config = EvvoConfig()
+        rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
+        matcher = matcher_class(DisparityMethod(method))(seq, config, rect)
+        frame = seq.frames(config.data.frame_camera)[5]
+        w, h = rect.size
+        uv = np.array([[0.0, 0.0], [w - 1.0, h - 1.0], [-20.0, 5.0], [w / 2, h / 2]])
+        d, sigma = matcher(frame, uv)
+        assert d.shape == sigma.shape == (4,)
+        assert np.all(np.isnan(d) | np.isfinite(d)) and np.all(np.isfinite(sigma) | np.isnan(d))
+
+        def empty(t0_us, t1_us):
+            z = np.zeros(0)
+            xy, t, pol = z.astype(np.uint16), z.astype(np.int64), z.astype(np.int8)
+            return EventWindow(t0_us, t1_us, xy, xy.copy(), t, pol)
+
+        matcher.events.read = empty
+        matcher._cache = None
+        d_empty, _ = matcher(seq.frames(config.data.frame_camera)[6], uv)
+        assert d_empty.shape == (4,) and np.all(np.isnan(d_empty) | np.isfinite(d_empty))
+        if method == "classical":
+            assert np.all(np.isnan(d_empty))  # nothing to match against
