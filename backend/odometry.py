@@ -6,7 +6,9 @@ PnP fails). At keyframes the sliding window (:mod:`evvo.backend.smoother`) adds 
 all its observations and new landmarks (tracks without one that have a valid depth), and the
 optimised pose is the step's output; observations that reproject badly retire their landmark.
 When too little is tracked, the window restarts at the predicted pose and the failure is kept in
-``Odometry.failures``.
+``Odometry.failures``; when gtsam cannot solve the window and names a landmark, the new window
+keeps the other landmarks the keyframe sees. Tracks without a depth can get one from their own
+motion between keyframes (``backend.triangulate_max_rel_sigma``, off by default).
 """
 
 from __future__ import annotations
@@ -80,7 +82,7 @@ class OdometryCounts:
     motion_rejected: int = 0
     resets: int = 0
     landmarks_triangulated: int = 0  # depth from the track's motion, not its disparity
-    landmarks_kept: int = 0  # carried into the window that replaced a failed one
+    landmarks_kept: int = 0  # carried into the window that replaced a failed one (not created)
 
 
 @dataclass(frozen=True)
@@ -175,7 +177,8 @@ class Odometry:
         """One step: track ids (N,) seen by ``camera`` at undistorted pixels (N, 2).
 
         ``keyframe_allowed``: False defers a wanted keyframe to a later step (the hybrid
-        tracker's positions are best at frames, after the KLT refinement).
+        tracker's positions are best at frames, after the KLT refinement; a disparity depth is
+        measured at frames only).
         """
         self.counts.steps += 1
         track_ids = np.asarray(track_ids, np.int64)
@@ -242,20 +245,18 @@ class Odometry:
             if jump:
                 raise BackendError(f"smoother pose {jump}")
         except BackendError as err:
-            kept = self._map_to_keep(str(err), track_ids, lm, use)
+            kept, bad_idx = self._map_to_keep(str(err), track_ids, lm, use, new, new_idx)
+            kept_before = self.counts.landmarks_kept
             self._restart(t_us, str(err))
-            try:
-                T, obs, new, new_idx = self._fresh_window(
-                    k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, kept
-                )
-            except BackendError as again:  # the kept map did not solve either
-                self._restart(t_us, str(again))
-                T, obs, new, new_idx = self._fresh_window(
-                    k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, _KeptMap.empty()
-                )
+            T, obs, new, new_idx = self._restarted_window(
+                k, t_us, camera, track_ids, uv_px, T_guess, depth_fn, kept, bad_idx
+            )
+            n_kept = self.counts.landmarks_kept - kept_before
+        else:
+            n_kept = 0
         for tid, j in zip(track_ids[new_idx].tolist(), new.ids.tolist(), strict=True):
             self._track_landmark[tid] = j
-        self.counts.landmarks_created += len(new.ids)
+        self.counts.landmarks_created += len(new.ids) - n_kept
         self._reject_outliers(k, obs)
         # ended tracks never come back: keep the maps as small as the current tracks
         current = set(track_ids.tolist())
@@ -272,36 +273,63 @@ class Odometry:
         self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm, camera)
         return T
 
-    def _fresh_window(self, k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, kept: _KeptMap):
-        """Keyframe ``k`` as the first of a new window: the kept landmarks, and new ones from
-        the other tracks with a depth. Without kept landmarks it cannot fail."""
+    def _restarted_window(
+        self, k, t_us, camera, track_ids, uv_px, T_guess, depth_fn, kept: _KeptMap, bad_idx
+    ):
+        """Keyframe ``k`` as the first of a new window (the old one is reset): with the kept
+        landmarks and new ones from the other tracks with a depth; if gtsam fails again,
+        without the kept ones; at last the pose alone (a prior: it cannot fail). The track of
+        the landmark gtsam named (``bad_idx``, -1: none) gets no landmark here."""
+        t_s = t_us * 1e-6
+        attempts = [kept] + ([_KeptMap.empty()] if len(kept.idx) else [])
+        for attempt in attempts:
+            try:
+                return self._fresh_window(
+                    k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, attempt, bad_idx
+                )
+            except BackendError as again:
+                log.warning("t=%.3f s: the new window failed too (%s)", t_s, again)
+                self._fail(t_us, "restart", str(again))
+                self.window.reset()
+        T = self.window.update(k, t_s, T_guess, [], NewLandmarks.empty())
+        none = np.zeros(0, np.int64)
+        return T, Observations(camera, none, np.zeros((0, 2))), NewLandmarks.empty(), none
+
+    def _fresh_window(
+        self, k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, kept: _KeptMap, bad_idx=-1
+    ):
+        """One attempt of :meth:`_restarted_window`."""
         fresh = np.full(len(track_ids), -1, np.int64)
         fresh[kept.idx] = -2  # not a candidate for a new depth: it keeps its position
+        if bad_idx >= 0:
+            fresh[bad_idx] = -2
         new, new_idx = self._new_landmarks(camera, track_ids, uv_px, fresh, T_guess, depth_fn)
         new, new_idx = self._with_kept(new, new_idx, kept, T_guess)
         obs = Observations(camera, new.ids, uv_px[new_idx])
         T = self.window.update(k, t_s, T_guess, [obs], new)
-        if len(kept.idx):
-            self.counts.landmarks_kept += len(kept.idx)
+        self.counts.landmarks_kept += len(kept.idx)
         return T, obs, new, new_idx
 
-    def _map_to_keep(self, error: str, track_ids, lm, use) -> _KeptMap:
-        """The live landmarks this keyframe sees, to carry into the window that replaces one
-        gtsam could not solve: all but the landmark its error names (a far point whose depth is
-        nearly unknown leaves an indeterminate system). Without them the new window would hold
-        only the tracks with a fresh depth, and the next steps too few landmarks for PnP."""
+    def _map_to_keep(self, error: str, track_ids, lm, use, new, new_idx) -> tuple[_KeptMap, int]:
+        """The live landmarks this keyframe sees as PnP inliers, to carry into the window that
+        replaces one gtsam could not solve, and the step index of the track whose landmark the
+        error names (-1 if none: then nothing is kept). Typically that landmark is a far point
+        whose depth is nearly unknown; without the others the new window would hold only the
+        tracks with a fresh depth, and the next steps too few landmarks for PnP."""
         named = re.search(r"Symbol: l(\d+)", error)
         if named is None:  # not a landmark's fault (a pose jump): keep nothing
-            return _KeptMap.empty()
+            return _KeptMap.empty(), -1
         bad = int(named.group(1))
+        bad_idx = np.concatenate([np.flatnonzero(lm == bad), new_idx[new.ids == bad]])
+        bad_idx = int(bad_idx[0]) if len(bad_idx) else -1
         idx = np.flatnonzero(use & (lm >= 0) & (lm != bad))
         idx = np.array([i for i in idx.tolist() if lm[i] in self.landmarks], np.int64)
         if not len(idx):
-            return _KeptMap.empty()
+            return _KeptMap.empty(), bad_idx
         p_world = np.array([self.landmarks[lm[i]] for i in idx.tolist()]).reshape(-1, 3)
         rel = np.array([self._range_rel_sigma.get(int(lm[i]), np.nan) for i in idx.tolist()])
         ok = np.isfinite(rel)
-        return _KeptMap(idx[ok], p_world[ok], rel[ok])
+        return _KeptMap(idx[ok], p_world[ok], rel[ok]), bad_idx
 
     def _with_kept(self, new: NewLandmarks, new_idx: np.ndarray, kept: _KeptMap, T_world_body):
         """``new`` plus the kept landmarks as new ones at their estimated positions, each with a

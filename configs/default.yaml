@@ -39,6 +39,7 @@ disparity:
   checkpoint: null
   min_disparity_px: 0.0
   max_disparity_px: 90.0
+  min_track_frames: 2
   max_track_std_px: 2.0
   gt_relative_sigma: 0.01
   learned_sigma_px: 1.5

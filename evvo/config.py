@@ -141,6 +141,12 @@ class DisparityConfig(_Section):
     checkpoint: Path | None = Field(None, strict=False, description="weights file")
     min_disparity_px: float = Field(0.0, ge=0, description="smallest accepted disparity, px")
     max_disparity_px: float = Field(90.0, gt=0, description="largest searched disparity, px")
+    min_track_frames: int = Field(
+        2,
+        ge=2,
+        le=4,
+        description="frames of a track's disparity the consistency check needs (at most 4 kept)",
+    )
     max_track_std_px: float = Field(
         2.0, gt=0, description="reject tracks whose disparity varies more"
     )
@@ -222,20 +228,21 @@ class BackendConfig(_Section):
     max_range_sigma_fraction: float | None = Field(
         None,
         gt=0,
-        description="cap a new landmark's range sigma at this fraction of its range (far points "
-        "whose depth is nearly unknown otherwise leave gtsam an indeterminate system); null: off",
+        description="cap a range factor's sigma (new landmarks, and re-measured ranges) at this "
+        "fraction of the range (far points whose depth is nearly unknown can leave gtsam an "
+        "indeterminate system); null: off",
     )
     triangulate_max_rel_sigma: float | None = Field(
         None,
         gt=0,
-        description="a track with no usable depth, seen at the last keyframe, gets one from its "
-        "motion (two-view triangulation) when that depth's sigma is at most this fraction of "
-        "it; null: off",
+        description="a track with no usable depth, seen at the last keyframe in the same "
+        "camera, gets one from its motion (two-view triangulation) when that depth's sigma is at "
+        "most this fraction of it; null: off",
     )
     triangulate_when_better: bool = Field(
         False,
-        description="also replace a disparity depth by the triangulated one when that one's "
-        "relative sigma is smaller (the rig's baseline is short; the motion's often is not)",
+        description="with triangulate_max_rel_sigma: also replace a disparity depth by the "
+        "triangulated one when that one's relative sigma is smaller",
     )
     keyframes_at_frames_only: bool | None = Field(
         None,

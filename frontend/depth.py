@@ -224,7 +224,7 @@ class DisparityDepth:
 
     def _consistent(self, hist: list[tuple[int, float, float]]) -> float:
         values = np.array([d for _, d, _ in hist])
-        if len(values) < 2 or not np.isfinite(values[-1]):
+        if len(values) < self.config.min_track_frames or not np.isfinite(values[-1]):
             return np.nan
         earlier = values[:-1][np.isfinite(values[:-1])]
         if len(earlier) == 0 or abs(values[-1] - np.median(earlier)) > self.config.max_track_std_px:

@@ -152,6 +152,12 @@ class DisparityNet(nn.Module):
     ) -> tuple[torch.Tensor, torch.Tensor | None]:
         """As :meth:`forward`, with the Laplace scale of its error (N,) px (None without the
         ``uncertainty`` head)."""
+        P = self.patch
+        if template.shape[-2:] != (P, P) or strip.shape[-2:] != (2 * P, P):
+            raise ValueError(
+                f"this network takes {P}x{P} templates and {2 * P}x{P} strips, got "
+                f"{tuple(template.shape[-2:])} and {tuple(strip.shape[-2:])}"
+            )
         t_map, bottleneck = self.template_encoder(template)
         e_map, _ = self.event_encoder(self.squash(strip))
         key = self.key(bottleneck)

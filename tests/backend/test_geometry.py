@@ -24,6 +24,14 @@ def test_midpoint_triangulation_recovers_points_and_reports_the_baseline():
     # no baseline: the rays are parallel or meet at the centre, no depth
     _, z_same, across_same = triangulate_midpoint(K, T_a, uv_a, K, T_a, uv_a)
     assert np.all(np.isnan(z_same)) and np.allclose(across_same, 0)
-    # a point behind camera b (pixels swapped between tracks) gives no depth, never a negative
-    _, z_bad, _ = triangulate_midpoint(K, T_a, uv_a, K, T_b, uv_b[::-1])
-    assert np.all(np.isnan(z_bad) | (z_bad > 0))
+    # rays that meet behind camera b: no depth, never a negative one. a looks down +z from the
+    # origin (centre pixel); b sits at (1, 0, 10) looking at direction (0.2, 0, 1): the rays
+    # meet at (0, 0, 5), 5 m in front of a and behind b
+    T_behind = np.eye(4)
+    T_behind[:3, 3] = [1.0, 0.0, 10.0]
+    centre = np.array([[160.0, 90.0]])
+    _, z_bad, _ = triangulate_midpoint(K, T_a, centre, K, T_behind, np.array([[210.0, 90.0]]))
+    assert np.isnan(z_bad).all()
+    p_ok, z_ok, _ = triangulate_midpoint(K, T_a, centre, K, T_behind, np.array([[110.0, 90.0]]))
+    np.testing.assert_allclose(p_ok[0], [0.0, 0.0, 15.0], atol=1e-9)  # in front of both
+    np.testing.assert_allclose(z_ok, [5.0])

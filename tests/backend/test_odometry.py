@@ -235,6 +235,17 @@ def test_window_that_gtsam_cannot_solve_restarts_with_the_map_it_had():
             return update(k, *args, **kwargs)
 
         odo.window.update = flaky
+        map_to_keep, kept_tracks = odo._map_to_keep, []
+
+        def spy(
+            error, track_ids, lm, use, new, new_idx, map_to_keep=map_to_keep, store=kept_tracks
+        ):
+            kept, bad_idx = map_to_keep(error, track_ids, lm, use, new, new_idx)
+            seen = set(track_ids[use & (lm >= 0)].tolist())
+            store.append((seen, set(track_ids[kept.idx].tolist()), int(track_ids[bad_idx])))
+            return kept, bad_idx
+
+        odo._map_to_keep = spy
         errors = []
         for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 60, rng, 0.3):
 
@@ -247,7 +258,9 @@ def test_window_that_gtsam_cannot_solve_restarts_with_the_map_it_had():
         results[fail] = (odo, max(errors))
     odo, worst = results[True]
     assert odo.counts.resets == 1 and odo.counts.landmarks_kept > 20
-    assert odo.counts.pnp_failed == 0 and 5 not in odo.landmarks
+    assert odo.counts.pnp_failed == 0
+    ((seen, kept, bad_track),) = kept_tracks  # the one failure, with landmark 5's track
+    assert bad_track in seen and kept == seen - {bad_track}  # all but the named one
     assert worst < 0.05 and worst < 3 * results[False][1] + 0.01, (worst, results[False][1])
 
 

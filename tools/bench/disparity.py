@@ -57,7 +57,7 @@ def run_disparity_benchmark(
 # the paper's GPU figure for the disparity module: 8.7 ms for 16 tracks
 PAPER_GPU_16_TRACKS_MS = 8.7
 
-LATENCY_BUDGET_S = 20.0  # per preset and size: the paper preset needs ~1 min per CPU call
+LATENCY_BUDGET_S = 20.0  # per preset and size: a paper-preset CPU call takes 7-115 s
 
 
 @torch.no_grad()

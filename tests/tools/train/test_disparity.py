@@ -34,7 +34,7 @@ def test_paper_preset_takes_the_papers_63x63_template():
     net = DisparityNet.from_preset("paper", peak_prior=True).eval()
     out = net(torch.rand(2, 3, 63, 63), torch.rand(2, 10, 126, 63))
     assert out.shape == (2,) and ((out > -30.5) & (out < 93.5)).all()
-    with pytest.raises(RuntimeError):  # the cpu preset's inputs do not fit
+    with pytest.raises(ValueError, match="63x63 templates"):  # the cpu preset's inputs
         net(torch.rand(2, 3, 31, 31), torch.rand(2, 10, 62, 31))
     from evvo.tools.train.disparity import TrainDisparityConfig
 
