@@ -294,3 +294,32 @@ def test_tracks_without_a_depth_are_triangulated_from_their_motion():
         ]
         assert np.median(rel) < 0.05, np.median(rel)
         assert odo.counts.resets == 0 and max(errors) < 0.05
+
+
+def test_window_failing_again_falls_back_to_the_pose_alone():
+    """If the replacement windows fail too (with the kept map, then without), the keyframe
+    keeps its predicted pose in a window of its own, and the run goes on."""
+    from evvo.errors import BackendError
+
+    rng = np.random.default_rng(12)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    update, calls = odo.window.update, []
+
+    def failing(k, t_s, T, observations, new, *args, **kwargs):
+        if k == 3 and observations:  # every attempt at keyframe 3 but the pose alone
+            calls.append(k)
+            raise BackendError("Indeterminate linear system ... near variable (Symbol: l5)")
+        return update(k, t_s, T, observations, new, *args, **kwargs)
+
+    odo.window.update = failing
+    for _, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 60, rng, 0.3):  # noqa: B007 (T_rel: the last one is checked below)
+
+        def depth_fn(mask, z=z):
+            return z[mask], 0.01 * z[mask]
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+        assert np.all(np.isfinite(pose.T_world_body))
+    assert len(calls) == 3  # the keyframe, then with the kept map, then with fresh depths
+    assert odo.counts.resets == 1 and sum(f.kind == "restart" for f in odo.failures) == 3
+    assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.2
