@@ -57,6 +57,15 @@ def project_pinhole(K: np.ndarray, p_cam: np.ndarray) -> tuple[np.ndarray, np.nd
     return uv, in_front
 
 
+def reprojection_error_px(
+    K: np.ndarray, T_world_cam: np.ndarray, p_world: np.ndarray, uv_px: np.ndarray
+) -> np.ndarray:
+    """(N,) pixel distance between world points (N, 3) projected into a camera and the pixels
+    (N, 2) it saw them at; inf for points behind the camera."""
+    uv, in_front = project_pinhole(K, transform_points(invert_se3(T_world_cam), p_world))
+    return np.where(in_front, np.linalg.norm(uv - uv_px, axis=1), np.inf)
+
+
 def pose_is_sane(T: np.ndarray, max_translation_m: float = 1e4) -> bool:
     """Finite, rigid and not absurdly far: guards against exploding estimates."""
     if not np.all(np.isfinite(T)):

@@ -22,7 +22,7 @@ import numpy as np
 
 from evvo.backend.geometry import (
     extrapolate,
-    project_pinhole,
+    reprojection_error_px,
     transform_points,
     triangulate_midpoint,
 )
@@ -422,8 +422,7 @@ class Odometry:
         p_world, z, across = triangulate_midpoint(cam_a.K, T_a, uv_a, cam_b.K, T_b, uv_b)
         good = np.isfinite(z) & (across > 0)
         for K, T, uv in ((cam_a.K, T_a, uv_a), (cam_b.K, T_b, uv_b)):
-            proj, front = project_pinhole(K, transform_points(invert_se3(T), p_world))
-            good &= front & (np.linalg.norm(proj - uv, axis=1) <= self.config.max_reprojection_px)
+            good &= reprojection_error_px(K, T, p_world, uv) <= self.config.max_reprojection_px
         # sigma_range / range = range * sigma_angle / baseline, the angle from both views' pixels
         sigma_angle = np.sqrt(2.0) * self.config.pixel_sigma_px / cam_b.K[0, 0]
         range_b = np.linalg.norm(p_world - T_b[:3, 3], axis=1)
@@ -450,10 +449,9 @@ class Odometry:
             return agree
         _, i_ref, i_new = np.intersect1d(ref.track_ids, track_ids, return_indices=True)
         cam = self.cameras[ref.camera]
-        T_cam_world = invert_se3(T_world_body @ cam.T_body_cam)
-        uv, in_front = project_pinhole(cam.K, transform_points(T_cam_world, p_world[i_new]))
-        err_px = np.linalg.norm(uv - ref.uv_px[i_ref], axis=1)
-        agree[i_new] = in_front & (err_px <= limit_px)
+        T_world_cam = T_world_body @ cam.T_body_cam
+        err_px = reprojection_error_px(cam.K, T_world_cam, p_world[i_new], ref.uv_px[i_ref])
+        agree[i_new] = err_px <= limit_px
         return agree
 
     def _ranges_again(self, camera, uv_px, lm, use, depth_fn) -> Ranges:

@@ -29,7 +29,13 @@ from dataclasses import dataclass, field
 import gtsam
 import numpy as np
 
-from evvo.backend.geometry import from_pose3, inverse_range_error, pose_is_sane, to_pose3
+from evvo.backend.geometry import (
+    from_pose3,
+    inverse_range_error,
+    pose_is_sane,
+    reprojection_error_px,
+    to_pose3,
+)
 from evvo.config import BackendConfig, RangeModel, SmootherKind
 from evvo.errors import BackendError
 from evvo.sequence.calib import invert_se3
@@ -246,18 +252,12 @@ class SlidingWindow:
     def reprojection_errors(self, keyframe: int, obs: Observations) -> np.ndarray:
         """(N,) px error of each observation against the current estimates (inf if unknown)."""
         cam = self.cameras[obs.camera]
-        T_world_body = self.state.poses[keyframe]
-        T_cam_world = invert_se3(T_world_body @ cam.T_body_cam)
+        T_world_cam = self.state.poses[keyframe] @ cam.T_body_cam
+        known = np.array([j in self.state.landmarks for j in obs.ids.tolist()], bool)
         err = np.full(len(obs.ids), np.inf)
-        for i, j in enumerate(obs.ids.tolist()):
-            p = self.state.landmarks.get(j)
-            if p is None:
-                continue
-            q = T_cam_world[:3, :3] @ p + T_cam_world[:3, 3]
-            if q[2] <= 1e-6:
-                continue
-            uv = cam.K[:2, :2] @ (q[:2] / q[2]) + cam.K[:2, 2]
-            err[i] = float(np.linalg.norm(uv - obs.uv_px[i]))
+        if known.any():
+            p_world = np.array([self.state.landmarks[j] for j in obs.ids[known].tolist()])
+            err[known] = reprojection_error_px(cam.K, T_world_cam, p_world, obs.uv_px[known])
         return err
 
     def discard(self, ids: np.ndarray) -> None:
