@@ -99,6 +99,17 @@ class _KeptMap:
         return _KeptMap(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
 
 
+@dataclass(frozen=True)
+class _KeyframeView:
+    """The last keyframe's view of some tracks: its camera and ``T_world_cam`` (4, 4), the
+    pixels (K, 2) where it saw them, and their indices (K,) in the queried track ids."""
+
+    camera: str
+    T_world_cam: np.ndarray
+    uv_px: np.ndarray
+    seen: np.ndarray
+
+
 @dataclass
 class _History:
     """Recent poses; the velocity is taken over ``baseline_us`` (about 100 ms), not over the
@@ -404,21 +415,16 @@ class Odometry:
         views reproject within ``max_reprojection_px``)."""
         none = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
         limit = self.config.triangulate_max_rel_sigma
-        ref = self._ref
-        if limit is None or ref is None or not self.keyframes or not mask.any():
+        if limit is None or not mask.any():
             return none
-        if ref.camera != camera:  # across the rig that is a disparity: the depth source's job
+        view = self._last_keyframe_view(track_ids[mask])
+        # across the rig that is a disparity: the depth source's job
+        if view is None or view.camera != camera or not len(view.seen):
             return none
-        T_prev = self.window.state.poses.get(self.keyframes[-1][0])
-        if T_prev is None:
-            return none
-        _, i_ref, i_now = np.intersect1d(ref.track_ids, track_ids[mask], return_indices=True)
-        if not len(i_now):
-            return none
-        idx = np.flatnonzero(mask)[i_now]
-        cam_a, cam_b = self.cameras[ref.camera], self.cameras[camera]
-        T_a, T_b = T_prev @ cam_a.T_body_cam, T_world_body @ cam_b.T_body_cam
-        uv_a, uv_b = ref.uv_px[i_ref], uv_px[idx]
+        idx = np.flatnonzero(mask)[view.seen]
+        cam_a, cam_b = self.cameras[view.camera], self.cameras[camera]
+        T_a, T_b = view.T_world_cam, T_world_body @ cam_b.T_body_cam
+        uv_a, uv_b = view.uv_px, uv_px[idx]
         p_world, z, across = triangulate_midpoint(cam_a.K, T_a, uv_a, cam_b.K, T_b, uv_b)
         good = np.isfinite(z) & (across > 0)
         for K, T, uv in ((cam_a.K, T_a, uv_a), (cam_b.K, T_b, uv_b)):
@@ -441,18 +447,28 @@ class Odometry:
         """
         agree = np.ones(len(track_ids), bool)
         limit_px = self.config.new_landmark_check_px
-        ref = self._ref
-        if limit_px is None or ref is None or not self.keyframes or not len(track_ids):
+        if limit_px is None or not len(track_ids):
             return agree
+        view = self._last_keyframe_view(track_ids)
+        if view is None:
+            return agree
+        K = self.cameras[view.camera].K
+        err_px = reprojection_error_px(K, view.T_world_cam, p_world[view.seen], view.uv_px)
+        agree[view.seen] = err_px <= limit_px
+        return agree
+
+    def _last_keyframe_view(self, track_ids: np.ndarray) -> _KeyframeView | None:
+        """How the last keyframe saw the tracks ``track_ids`` (M,) among its own; None before
+        the first keyframe or once its pose has left the window."""
+        ref = self._ref
+        if ref is None or not self.keyframes:
+            return None
         T_world_body = self.window.state.poses.get(self.keyframes[-1][0])
         if T_world_body is None:
-            return agree
-        _, i_ref, i_new = np.intersect1d(ref.track_ids, track_ids, return_indices=True)
-        cam = self.cameras[ref.camera]
-        T_world_cam = T_world_body @ cam.T_body_cam
-        err_px = reprojection_error_px(cam.K, T_world_cam, p_world[i_new], ref.uv_px[i_ref])
-        agree[i_new] = err_px <= limit_px
-        return agree
+            return None
+        _, i_ref, seen = np.intersect1d(ref.track_ids, track_ids, return_indices=True)
+        T_world_cam = T_world_body @ self.cameras[ref.camera].T_body_cam
+        return _KeyframeView(ref.camera, T_world_cam, ref.uv_px[i_ref], seen)
 
     def _ranges_again(self, camera, uv_px, lm, use, depth_fn) -> Ranges:
         """The depths this keyframe measures for landmarks it sees (``use``: (N,) bool)."""
