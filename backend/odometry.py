@@ -27,7 +27,7 @@ from evvo.backend.geometry import (
     triangulate_midpoint,
 )
 from evvo.backend.keyframes import KeyframeRef, keyframe_reason
-from evvo.backend.pnp import PnPResult, solve_pnp
+from evvo.backend.pnp import PnPResult, fuse_with_prior, solve_pnp
 from evvo.backend.smoother import (
     NewLandmarks,
     Observations,
@@ -46,6 +46,11 @@ log = logging.getLogger(__name__)
 DepthFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 MAX_CONSECUTIVE_PNP_FAILURES = 5
+# floors of the motion prediction's sigmas, per second since the pose it extrapolates from (a
+# pose that barely moves is still uncertain)
+PRIOR_FLOOR_M_PER_S = 0.05
+PRIOR_FLOOR_DEG_PER_S = 2.0
+PRIOR_MIN_SIGMA = 1e-4  # m and rad: a step at the time of that pose
 
 
 @dataclass(frozen=True)
@@ -83,6 +88,7 @@ class OdometryCounts:
     resets: int = 0
     landmarks_triangulated: int = 0  # depth from the track's motion, not its disparity
     landmarks_kept: int = 0  # carried into the window that replaced a failed one (not created)
+    poses_fused: int = 0  # steps tracked by events alone: PnP fused with the motion prediction
 
 
 @dataclass(frozen=True)
@@ -142,12 +148,17 @@ def _valid_depths(depth_fn: DepthFn, mask: np.ndarray):
     return np.flatnonzero(mask)[valid], z[valid], sigma[valid]
 
 
+def _motion(delta: np.ndarray) -> tuple[float, float]:
+    """(metres, radians) of a relative pose (4, 4)."""
+    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))
+    return float(np.linalg.norm(delta[:3, 3])), float(angle)
+
+
 def _jump(T: np.ndarray, T_predicted: np.ndarray, config: BackendConfig) -> str:
     """Why ``T`` is too far from the motion prediction ('' when it is not): guards against
     poses that explode on bad correspondences."""
-    delta = invert_se3(T_predicted) @ T
-    metres = float(np.linalg.norm(delta[:3, 3]))
-    degrees = float(np.degrees(np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))))
+    metres, radians = _motion(invert_se3(T_predicted) @ T)
+    degrees = float(np.degrees(radians))
     if metres > config.max_jump_m or degrees > config.max_jump_deg:
         return f"{metres:.2f} m / {degrees:.1f} deg from the motion prediction"
     return ""
@@ -184,12 +195,18 @@ class Odometry:
         uv_px: np.ndarray,
         depth_fn: DepthFn,
         keyframe_allowed: bool = True,
+        pixel_sigma_px: float | None = None,
     ) -> StepPose:
         """One step: track ids (N,) seen by ``camera`` at undistorted pixels (N, 2).
 
         ``keyframe_allowed``: False defers a wanted keyframe to a later step (the hybrid
         tracker's positions are best at frames, after the KLT refinement; a disparity depth is
         measured at frames only).
+
+        ``pixel_sigma_px``: given for positions the event network tracked alone (between
+        frames). Such a step's PnP pose is fused with the constant-velocity prediction from the
+        earlier steps without it (:meth:`_fused_with_prediction`), and, unless it becomes a
+        keyframe, it is not one those predictions extrapolate from.
         """
         self.counts.steps += 1
         track_ids = np.asarray(track_ids, np.int64)
@@ -215,6 +232,16 @@ class Odometry:
                 result = PnPResult(False, None, result.inliers, f"PnP pose {jump}")
             if result.ok:
                 T, source = result.T_world_body, "pnp"
+                if pixel_sigma_px is not None:
+                    T = self._fused_with_prediction(
+                        t_us,
+                        T,
+                        guess,
+                        points[result.inliers],
+                        uv_px[seen][result.inliers],
+                        camera,
+                        pixel_sigma_px,
+                    )
                 inliers[np.flatnonzero(seen)] = result.inliers
                 self.counts.pnp_ok += 1
                 self._pnp_failures = 0
@@ -237,8 +264,41 @@ class Odometry:
             if source == "pnp":  # landmarks PnP rejected at a keyframe: their tracks drifted
                 self._retire(lm[seen & ~inliers])
             source = "keyframe"
-        self._history.add(t_us, T)
+        if is_keyframe or pixel_sigma_px is None:
+            self._history.add(t_us, T)
         return StepPose(t_us, T, source, int(inliers.sum()), int(seen.sum()), is_keyframe)
+
+    def _fused_with_prediction(
+        self, t_us, T_pnp, T_predicted, points_world, uv_px, camera, pixel_sigma_px
+    ) -> np.ndarray:
+        """The PnP pose of a step tracked by events alone, fused with the motion prediction.
+
+        Between frames the network's positions are noisier than KLT's at frames, while the
+        constant-velocity prediction from the last frame pose is good for a short time. Its
+        sigmas are ``motion_prior_fraction`` of the motion it extrapolates since that pose (the
+        velocity's error makes the prediction's error grow with the motion; tuned on demo
+        sequences at 1x and 4x motion speed, docs/benchmarks.md), plus a floor per second; the
+        observations' sigma is ``pixel_sigma_px``; :func:`fuse_with_prior` weighs the two.
+        """
+        fraction = self.config.motion_prior_fraction
+        if fraction is None or not self._history.poses:
+            return T_pnp
+        t_last, T_last = self._history.poses[-1]
+        dt_s = max(t_us - t_last, 0) * 1e-6
+        moved_m, moved_rad = _motion(invert_se3(T_last) @ T_predicted)
+        cam = self.cameras[camera]
+        self.counts.poses_fused += 1
+        return fuse_with_prior(
+            T_pnp,
+            T_predicted,
+            points_world,
+            uv_px,
+            cam.K,
+            cam.T_body_cam,
+            pixel_sigma_px,
+            fraction * moved_rad + np.radians(PRIOR_FLOOR_DEG_PER_S) * dt_s + PRIOR_MIN_SIGMA,
+            fraction * moved_m + PRIOR_FLOOR_M_PER_S * dt_s + PRIOR_MIN_SIGMA,
+        )
 
     # --- keyframes ----------------------------------------------------------------------------
 

@@ -1,4 +1,5 @@
-"""Camera pose from 2D-3D correspondences: OpenCV RANSAC PnP, then Levenberg-Marquardt refinement.
+"""Camera pose from 2D-3D correspondences: OpenCV RANSAC PnP, then Levenberg-Marquardt refinement;
+:func:`fuse_with_prior` combines such a pose with a pose prior (the motion prediction).
 
 Observations are undistorted pixels of a pinhole camera ``K`` (see
 :func:`evvo.sequence.calib.undistort_points`); the camera sits at ``T_body_cam`` on the rig
@@ -12,7 +13,13 @@ from dataclasses import dataclass
 import cv2
 import numpy as np
 
-from evvo.backend.geometry import pose_is_sane, project_pinhole, transform_points
+from evvo.backend.geometry import (
+    pose_is_sane,
+    project_pinhole,
+    se3_exp,
+    se3_log,
+    transform_points,
+)
 from evvo.config import BackendConfig
 from evvo.sequence.calib import invert_se3
 
@@ -87,3 +94,50 @@ def solve_pnp(
     if not pose_is_sane(T_world_body):
         return PnPResult(False, None, none, "PnP pose not finite or not rigid")
     return PnPResult(True, T_world_body, inliers)
+
+
+def fuse_with_prior(
+    T_world_body: np.ndarray,
+    T_prior: np.ndarray,
+    points_world: np.ndarray,
+    uv_px: np.ndarray,
+    K: np.ndarray,
+    T_body_cam: np.ndarray,
+    pixel_sigma_px: float,
+    prior_sigma_rad: float,
+    prior_sigma_m: float,
+    iterations: int = 2,
+) -> np.ndarray:
+    """The body pose (4, 4) that best explains both the observations and a pose prior.
+
+    Minimises the reprojection errors of world points (N, 3) seen at undistorted pixels (N, 2)
+    (each with sigma ``pixel_sigma_px``) plus a Gaussian prior centred on ``T_prior`` (isotropic
+    sigmas, rotation in rad and translation in m, in the body frame), by Gauss-Newton from
+    ``T_world_body`` (a PnP pose) in the chart ``T @ se3_exp(xi)``. With few or noisy
+    observations the result moves towards the prior, with many precise ones it stays at PnP.
+    """
+    T = np.asarray(T_world_body, np.float64)
+    if not len(points_world):
+        return np.asarray(T_prior, np.float64).copy()
+    H_prior = np.diag([prior_sigma_rad**-2] * 3 + [prior_sigma_m**-2] * 3)
+    for _ in range(iterations):
+        uv = _project_body(T, T_body_cam, K, points_world)
+        J = np.empty((uv.size, 6))
+        for i in range(6):
+            xi = np.zeros(6)
+            xi[i] = _JACOBIAN_STEP
+            J[:, i] = (_project_body(T @ se3_exp(xi), T_body_cam, K, points_world) - uv).ravel()
+        J /= _JACOBIAN_STEP
+        residual = (uv - uv_px).ravel()
+        H = J.T @ J / pixel_sigma_px**2 + H_prior
+        g = -J.T @ residual / pixel_sigma_px**2 + H_prior @ se3_log(invert_se3(T) @ T_prior)
+        T = T @ se3_exp(np.linalg.solve(H, g))
+    return T
+
+
+_JACOBIAN_STEP = 1e-6
+
+
+def _project_body(T_world_body, T_body_cam, K, points_world) -> np.ndarray:
+    T_cam_world = invert_se3(T_world_body @ T_body_cam)
+    return project_pinhole(K, transform_points(T_cam_world, points_world))[0]

@@ -29,6 +29,7 @@ tracker:
   klt_fb_threshold_px: 1.0
   refresh_template: true
   max_step_px: 15.0
+  event_pixel_sigma_px: 1.5
   min_patch_events: 100
   max_window_us: 40000
   device: cpu
@@ -71,6 +72,7 @@ backend:
   triangulate_when_better: false
   keyframes_at_frames_only: null
   new_landmark_check_px: null
+  motion_prior_fraction: 0.6
   min_landmarks: 12
   max_jump_m: 1.0
   max_jump_deg: 30.0

@@ -115,6 +115,12 @@ class TrackerConfig(_Section):
     )
     refresh_template: bool = Field(True, description="refresh templates from new frames")
     max_step_px: float = Field(15.0, gt=0, description="a step larger than this ends the track, px")
+    event_pixel_sigma_px: float = Field(
+        1.5,
+        gt=0,
+        description="position sigma of the network's tracks between frames, px (weighs their PnP "
+        "pose against the motion prediction: backend.motion_prior_fraction)",
+    )
     min_patch_events: int = Field(
         100,
         ge=0,
@@ -254,6 +260,14 @@ class BackendConfig(_Section):
         gt=0,
         description="a new landmark whose track was seen at the last keyframe must reproject "
         "there within this many px (its depth must agree with the track's motion); null: off",
+    )
+    motion_prior_fraction: float | None = Field(
+        0.6,
+        gt=0,
+        description="steps tracked by the event network alone (between frames) fuse their PnP "
+        "pose with the constant-velocity prediction from the last frame or keyframe poses, "
+        "whose position and rotation sigmas are this fraction of the motion it extrapolates "
+        "(plus a small floor per second); null: PnP alone",
     )
     min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
     max_jump_m: float = Field(

@@ -85,6 +85,16 @@ def keyframes_at_frames_only(config: EvvoConfig) -> bool:
     return config.tracker.mode == TrackMode.hybrid or config.disparity.method != DisparityMethod.gt
 
 
+def network_pixel_sigma_px(config: EvvoConfig, at_frame: bool) -> float | None:
+    """The position sigma of a step the event network tracked alone (``events`` tracks, or
+    ``hybrid`` between frames: no KLT refined them), for the backend's fusion with the motion
+    prediction; None for the other steps (KLT, GT, hybrid at frames)."""
+    mode = config.tracker.mode
+    if mode == TrackMode.events or (mode == TrackMode.hybrid and not at_frame):
+        return config.tracker.event_pixel_sigma_px
+    return None
+
+
 def run_pipeline(
     sequence: str,
     config: EvvoConfig,
@@ -148,7 +158,10 @@ def run_pipeline(
 
                 start = time.perf_counter()
                 allowed = step.frame is not None or not keyframes_only_at_frames
-                pose = odometry.process(step.t_us, step.camera, step.ids, uv, depth_fn, allowed)
+                sigma_px = network_pixel_sigma_px(config, step.frame is not None)
+                pose = odometry.process(
+                    step.t_us, step.camera, step.ids, uv, depth_fn, allowed, sigma_px
+                )
                 timer.seconds["backend"] += time.perf_counter() - start
                 start = time.perf_counter()
                 trajectory.write(step.t_us * 1e-6, pose.T_world_body)

@@ -323,3 +323,36 @@ def test_window_failing_again_falls_back_to_the_pose_alone():
     assert len(calls) == 3  # the keyframe, then with the kept map, then with fresh depths
     assert odo.counts.resets == 1 and sum(f.kind == "restart" for f in odo.failures) == 3
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.2
+
+
+def _run_with_noisy_event_steps(config: BackendConfig):
+    """Frames (every third step, 0.3 px noise) and event-network steps between them (2 px,
+    given as ``pixel_sigma_px``): (odometry, position errors at the event steps (M,))."""
+    rng = np.random.default_rng(4)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, config)
+    errors = []
+    for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 90, rng, 0.3):
+        at_frame = i % 3 == 0
+        if not at_frame:
+            uv = uv + rng.normal(0, 2.0, uv.shape)
+
+        def depth_fn(mask, z=z):
+            return z[mask], 0.01 * z[mask]
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn, at_frame, None if at_frame else 2.0)
+        assert np.all(np.isfinite(pose.T_world_body))
+        if not at_frame and i > 10:
+            errors.append(np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]))
+        # the prediction extrapolates from frame (and keyframe) poses only
+        assert all(t % 60_000 == 0 for t, _ in odo._history.poses), i
+    return odo, np.array(errors)
+
+
+def test_event_steps_are_fused_with_the_motion_prediction():
+    fused, err_fused = _run_with_noisy_event_steps(BackendConfig())
+    alone, err_alone = _run_with_noisy_event_steps(BackendConfig(motion_prior_fraction=None))
+    assert fused.counts.poses_fused > 40 and alone.counts.poses_fused == 0
+    assert fused.counts.pnp_failed == 0 and not fused.failures
+    rmse = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
+    assert rmse(err_fused) < 0.7 * rmse(err_alone), (rmse(err_fused), rmse(err_alone))
