@@ -77,6 +77,14 @@ def bench(
             "default the paper's table)",
         ),
     ] = None,
+    speed: Annotated[
+        float | None,
+        typer.Option(
+            "--speed",
+            min=0.01,
+            help="--pipeline: motion speed of the simulated sequences (default the preset's, 1)",
+        ),
+    ] = None,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -126,6 +134,8 @@ def bench(
             chosen["seeds"] = tuple(seeds)
         if modes:
             chosen["modes"] = tuple(_mode(m) for m in modes)
+        if speed is not None:
+            chosen["speed"] = speed
         result = run_pipeline_benchmark(work, **chosen)
         text = format_pipeline_report(result)
     elif tracking:

@@ -188,13 +188,14 @@ def test_pipeline_bench_takes_seeds_and_modes(monkeypatch, tmp_path):
     monkeypatch.setattr(tp, "run_pipeline_benchmark", fake)
     monkeypatch.setattr(tp, "format_pipeline_report", lambda result: "report")
     args = ["bench", "--pipeline", "--workdir", str(tmp_path), "--seed", "305", "--seed", "306"]
-    args += ["--mode", "hybrid/learned", "--set", "disparity.learned_sigma_px=2"]
+    args += ["--mode", "hybrid/learned", "--set", "disparity.learned_sigma_px=2", "--speed", "4"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert seen == {
         "seeds": (305, 306),
         "modes": (("hybrid", "learned"),),
         "overrides": ("disparity.learned_sigma_px=2",),
+        "speed": 4.0,
     }
     bad = CliRunner().invoke(app, ["bench", "--pipeline", "--mode", "hybrid"])
     assert bad.exit_code == 2 and "TRACKS/DISPARITY" in bad.output

@@ -39,10 +39,14 @@ def run_pipeline_benchmark(
     preset: str = "demo",
     cache_dir: Path | None = None,
     overrides: tuple[str, ...] = (),
+    speed: float | None = None,
 ) -> dict:
+    """``speed``: the simulated motion's speed factor (None: the preset's, 1)."""
     rows = []
     for seed in seeds:
-        sim = build_config(preset, name=f"vo_heldout_s{seed}", seed=seed, duration_s=duration_s)
+        sim = build_config(
+            preset, name=f"vo_heldout_s{seed}", seed=seed, duration_s=duration_s, speed=speed
+        )
         data = cached_sequence(sim, cache_dir)
         for tracks, disparity in modes:
             cfg = load_config(
@@ -76,7 +80,13 @@ def run_pipeline_benchmark(
                     "peak_rss_mb": info["peak_rss_mb"],
                 }
             )
-    return {"preset": preset, "seeds": list(seeds), "duration_s": duration_s, "rows": rows}
+    return {
+        "preset": preset,
+        "seeds": list(seeds),
+        "duration_s": duration_s,
+        "speed": speed,
+        "rows": rows,
+    }
 
 
 def summarise(result: dict) -> list[dict]:
@@ -108,7 +118,9 @@ def summarise(result: dict) -> list[dict]:
 def format_pipeline_report(result: dict) -> str:
     lines = [
         f"Visual odometry on held-out `{result['preset']}` sequences (seeds "
-        f"{', '.join(map(str, result['seeds']))}, {result['duration_s']:g} s each); means over "
+        f"{', '.join(map(str, result['seeds']))}, {result['duration_s']:g} s each"
+        + (f", motion speed {result['speed']:g}" if result.get("speed") else "")
+        + "); means over "
         "the seeds; ATE after SE3 alignment at the GT stamps:",
         "",
         "| tracks | disparity | ATE RMSE [m] | ATE [% path] | real-time factor | per-stage s/s "
