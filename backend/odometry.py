@@ -23,6 +23,7 @@ import numpy as np
 from evvo.backend.geometry import (
     extrapolate,
     reprojection_error_px,
+    se3_log,
     transform_points,
     triangulate_midpoint,
 )
@@ -50,7 +51,7 @@ MAX_CONSECUTIVE_PNP_FAILURES = 5
 # pose that barely moves is still uncertain)
 PRIOR_FLOOR_M_PER_S = 0.05
 PRIOR_FLOOR_DEG_PER_S = 2.0
-PRIOR_MIN_SIGMA = 1e-4  # m and rad: a step at the time of that pose
+PRIOR_MIN_SIGMA = 1e-4  # m and rad: keeps the prior's information finite
 
 
 @dataclass(frozen=True)
@@ -150,8 +151,8 @@ def _valid_depths(depth_fn: DepthFn, mask: np.ndarray):
 
 def _motion(delta: np.ndarray) -> tuple[float, float]:
     """(metres, radians) of a relative pose (4, 4)."""
-    angle = np.arccos(np.clip((np.trace(delta[:3, :3]) - 1) / 2, -1, 1))
-    return float(np.linalg.norm(delta[:3, 3])), float(angle)
+    xi = se3_log(delta)
+    return float(np.linalg.norm(xi[3:])), float(np.linalg.norm(xi[:3]))
 
 
 def _jump(T: np.ndarray, T_predicted: np.ndarray, config: BackendConfig) -> str:
@@ -277,11 +278,12 @@ class Odometry:
         constant-velocity prediction from the last frame pose is good for a short time. Its
         sigmas are ``motion_prior_fraction`` of the motion it extrapolates since that pose (the
         velocity's error makes the prediction's error grow with the motion; tuned on demo
-        sequences at 1x and 4x motion speed, docs/benchmarks.md), plus a floor per second; the
-        observations' sigma is ``pixel_sigma_px``; :func:`fuse_with_prior` weighs the two.
+        sequences at 1x, 4x and 8x motion speed, docs/benchmarks.md), plus a floor per second;
+        the observations' sigma is ``pixel_sigma_px``; :func:`fuse_with_prior` weighs the two.
+        With fewer than two poses to extrapolate from there is no velocity, and PnP stands.
         """
         fraction = self.config.motion_prior_fraction
-        if fraction is None or not self._history.poses:
+        if fraction is None or len(self._history.poses) < 2:
             return T_pnp
         t_last, T_last = self._history.poses[-1]
         dt_s = max(t_us - t_last, 0) * 1e-6
@@ -295,9 +297,11 @@ class Odometry:
             uv_px,
             cam.K,
             cam.T_body_cam,
-            pixel_sigma_px,
-            fraction * moved_rad + np.radians(PRIOR_FLOOR_DEG_PER_S) * dt_s + PRIOR_MIN_SIGMA,
-            fraction * moved_m + PRIOR_FLOOR_M_PER_S * dt_s + PRIOR_MIN_SIGMA,
+            pixel_sigma_px=pixel_sigma_px,
+            prior_sigma_rad=fraction * moved_rad
+            + np.radians(PRIOR_FLOOR_DEG_PER_S) * dt_s
+            + PRIOR_MIN_SIGMA,
+            prior_sigma_m=fraction * moved_m + PRIOR_FLOOR_M_PER_S * dt_s + PRIOR_MIN_SIGMA,
         )
 
     # --- keyframes ----------------------------------------------------------------------------

@@ -103,6 +103,7 @@ def fuse_with_prior(
     uv_px: np.ndarray,
     K: np.ndarray,
     T_body_cam: np.ndarray,
+    *,
     pixel_sigma_px: float,
     prior_sigma_rad: float,
     prior_sigma_m: float,

@@ -264,10 +264,10 @@ class BackendConfig(_Section):
     motion_prior_fraction: float | None = Field(
         0.6,
         gt=0,
-        description="steps tracked by the event network alone (between frames) fuse their PnP "
-        "pose with the constant-velocity prediction from the last frame or keyframe poses, "
-        "whose position and rotation sigmas are this fraction of the motion it extrapolates "
-        "(plus a small floor per second); null: PnP alone",
+        description="hybrid tracks: the steps between frames (the event network's positions "
+        "alone) fuse their PnP pose with the constant-velocity prediction from the frame and "
+        "keyframe poses, whose position and rotation sigmas are this fraction of the motion it "
+        "extrapolates (plus 0.05 m and 2 deg per second); null: PnP alone",
     )
     min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
     max_jump_m: float = Field(

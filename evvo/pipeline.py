@@ -86,11 +86,11 @@ def keyframes_at_frames_only(config: EvvoConfig) -> bool:
 
 
 def network_pixel_sigma_px(config: EvvoConfig, at_frame: bool) -> float | None:
-    """The position sigma of a step the event network tracked alone (``events`` tracks, or
-    ``hybrid`` between frames: no KLT refined them), for the backend's fusion with the motion
-    prediction; None for the other steps (KLT, GT, hybrid at frames)."""
-    mode = config.tracker.mode
-    if mode == TrackMode.events or (mode == TrackMode.hybrid and not at_frame):
+    """The position sigma of a step the event network tracked alone between frames (``hybrid``
+    tracks; at frames KLT refines them), for the backend's fusion with the motion prediction;
+    None for every other step. ``events`` tracks are left to PnP: there every step is the
+    network's, the prediction would extrapolate from keyframes only, and it was not tuned."""
+    if config.tracker.mode == TrackMode.hybrid and not at_frame:
         return config.tracker.event_pixel_sigma_px
     return None
 

@@ -64,8 +64,8 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     points = read_ply_points(out / "landmarks.ply")
     assert len(points) == info["num_landmarks"] > 10 and np.isfinite(points).all()
     assert info["realtime_factor"] > 0  # measured, not asserted: no timed tests
-    if tracks != "hybrid":  # only the event network's steps between frames are fused
-        assert info["counts"]["poses_fused"] == 0
+    # only the event network's steps between frames are fused with the motion prediction
+    assert (info["counts"]["poses_fused"] > 0) == (tracks == "hybrid"), info["counts"]
     ev = runner.invoke(
         app,
         [
@@ -241,8 +241,9 @@ def test_keyframes_wait_for_frames_when_depth_or_tracks_are_best_there():
     assert keyframes_at_frames_only(config("gt", "gt", override=True))
 
 
-def test_only_steps_the_event_network_tracked_alone_carry_a_pixel_sigma():
-    """Those steps' PnP poses are fused with the motion prediction (backend)."""
+def test_only_hybrid_steps_between_frames_carry_a_pixel_sigma():
+    """Those steps' PnP poses are fused with the motion prediction (backend): hybrid tracks
+    between frames."""
     from evvo.config import EvvoConfig
     from evvo.pipeline import network_pixel_sigma_px
 
@@ -251,8 +252,8 @@ def test_only_steps_the_event_network_tracked_alone_carry_a_pixel_sigma():
     expected = {
         ("hybrid", False): 2.5,
         ("hybrid", True): None,  # KLT refined them at the frame
-        ("events", False): 2.5,
-        ("events", True): 2.5,
+        ("events", False): None,  # not tuned: left to PnP
+        ("events", True): None,
         ("klt", True): None,
         ("gt", False): None,
     }

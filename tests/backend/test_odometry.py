@@ -356,3 +356,21 @@ def test_event_steps_are_fused_with_the_motion_prediction():
     assert fused.counts.pnp_failed == 0 and not fused.failures
     rmse = lambda e: float(np.sqrt(np.mean(e**2)))  # noqa: E731
     assert rmse(err_fused) < 0.7 * rmse(err_alone), (rmse(err_fused), rmse(err_alone))
+
+
+def test_without_a_velocity_the_event_steps_keep_their_pnp_pose():
+    """One pose to extrapolate from gives no velocity: the prediction would pin a moving
+    camera to that pose, so PnP stands (the review's case: a run's first steps)."""
+    rng = np.random.default_rng(6)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    steps = list(_event_camera_steps(points, 9, rng, 0.3))[::4]  # 80 ms apart: 4 cm
+    for i, t_us, T_rel, ids, uv, z in steps:
+
+        def depth_fn(mask, z=z):
+            return z[mask], 0.01 * z[mask]
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn, i == 0, None if i == 0 else 1.0)
+        moved = np.linalg.norm(T_rel[:3, 3])  # from the first pose
+        assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.25 * moved or i == 0
+    assert odo.counts.poses_fused == 0 and odo.counts.pnp_ok == 2

@@ -52,7 +52,8 @@ def run_pipeline_benchmark(
             cfg = load_config(
                 None, [f"tracker.mode={tracks}", f"disparity.method={disparity}", *overrides]
             )
-            run_dir = Path(work_dir) / f"s{seed}" / f"{tracks}-{disparity}"
+            seq_dir = f"s{seed}" + (f"-speed{speed:g}" if speed is not None else "")
+            run_dir = Path(work_dir) / seq_dir / f"{tracks}-{disparity}"
             info = run_pipeline(str(data), cfg, run_dir)
             try:
                 ev = evaluate_files(run_dir / "trajectory.tum", sequence=str(data)).to_dict()
