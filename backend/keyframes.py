@@ -1,4 +1,5 @@
-"""When a tracker step becomes a keyframe: parallax, tracked fraction, time, landmark count."""
+"""When a tracker step becomes a keyframe: parallax, tracked fraction, time, landmark count, new
+tracks."""
 
 from __future__ import annotations
 
@@ -46,4 +47,10 @@ def keyframe_reason(
         parallax = np.median(np.linalg.norm(uv_px[b] - ref.uv_px[a], axis=1))
         if parallax >= config.keyframe_min_parallax_px:
             return "parallax"
+    fraction = config.keyframe_new_track_fraction
+    if fraction is not None:
+        # tracks started since the last keyframe have had no chance of a landmark yet
+        new = int((~np.isin(track_ids, ref.track_ids)).sum())
+        if new and new >= fraction * num_landmarks_seen:
+            return "new tracks"
     return ""

@@ -64,6 +64,7 @@ backend:
   keyframe_min_parallax_px: 8.0
   keyframe_min_tracked_fraction: 0.6
   keyframe_max_interval_s: 0.5
+  keyframe_new_track_fraction: null
   range_every_keyframe: false
   range_huber_k: 1.345
   range_model: range

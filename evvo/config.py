@@ -219,6 +219,13 @@ class BackendConfig(_Section):
     keyframe_max_interval_s: float = Field(
         0.5, gt=0, description="longest gap between keyframes, s"
     )
+    keyframe_new_track_fraction: float | None = Field(
+        None,
+        gt=0,
+        description="a keyframe when the tracks started since the last one number at least "
+        "this fraction of the landmarks seen (new texture gets landmarks before the map thins "
+        "out); null: off",
+    )
     range_every_keyframe: bool = Field(
         False, description="each keyframe measures its landmarks' depths again (range factors)"
     )
