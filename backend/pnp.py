@@ -96,6 +96,9 @@ def solve_pnp(
     return PnPResult(True, T_world_body, inliers)
 
 
+_JACOBIAN_STEP = 1e-6  # of the numerical Jacobian, in the chart (rad, m)
+
+
 def fuse_with_prior(
     T_world_body: np.ndarray,
     T_prior: np.ndarray,
@@ -134,9 +137,6 @@ def fuse_with_prior(
         g = -J.T @ residual / pixel_sigma_px**2 + H_prior @ se3_log(invert_se3(T) @ T_prior)
         T = T @ se3_exp(np.linalg.solve(H, g))
     return T
-
-
-_JACOBIAN_STEP = 1e-6
 
 
 def _project_body(T_world_body, T_body_cam, K, points_world) -> np.ndarray:
