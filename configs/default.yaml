@@ -58,7 +58,7 @@ backend:
   pixel_sigma_px: 1.0
   huber_k: 1.345
   pnp_reprojection_px: 2.0
-  pnp_min_inliers: 10
+  pnp_min_inliers: 6
   pnp_iterations: 100
   max_reprojection_px: 4.0
   keyframe_min_parallax_px: 8.0

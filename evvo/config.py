@@ -211,7 +211,7 @@ class BackendConfig(_Section):
     pixel_sigma_px: float = Field(1.0, gt=0, description="projection factor noise, px")
     huber_k: float = Field(1.345, gt=0, description="Huber kernel threshold, in sigmas")
     pnp_reprojection_px: float = Field(2.0, gt=0, description="PnP RANSAC inlier threshold, px")
-    pnp_min_inliers: int = Field(10, ge=4, description="fewer inliers -> constant-velocity prior")
+    pnp_min_inliers: int = Field(6, ge=4, description="fewer inliers -> constant-velocity prior")
     pnp_iterations: int = Field(100, gt=0, description="PnP RANSAC iterations")
     max_reprojection_px: float = Field(4.0, gt=0, description="drop observations above this, px")
     keyframe_min_parallax_px: float = Field(8.0, ge=0, description="median parallax for a keyframe")
