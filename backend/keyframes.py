@@ -51,6 +51,6 @@ def keyframe_reason(
     if fraction is not None:
         # tracks started since the last keyframe have had no chance of a landmark yet
         new = int((~np.isin(track_ids, ref.track_ids)).sum())
-        if new and new >= fraction * num_landmarks_seen:
+        if new >= fraction * num_landmarks_seen:  # "few landmarks" caught an empty map
             return "new tracks"
     return ""

@@ -30,12 +30,13 @@ def test_keyframe_reasons():
 
 
 def test_new_tracks_make_a_keyframe_when_asked():
-    """Texture entering the view: 20 landmarks seen, and tracks started since the last keyframe
-    that have no landmark yet; with the fraction at 0.5, ten of them call a keyframe."""
+    """Texture entering the view: 16 of the last keyframe's 20 landmarks seen, and tracks
+    started since that keyframe with no landmark yet; at a fraction of 0.5 of the landmarks
+    seen now (not of the keyframe's), eight of them call a keyframe."""
     on = BackendConfig(keyframe_new_track_fraction=0.5)
     off = BackendConfig(keyframe_new_track_fraction=None)
-    nine_new = np.concatenate([np.arange(20), np.arange(100, 109)])
-    ten_new = np.concatenate([np.arange(20), np.arange(100, 110)])
-    assert _reason(on, nine_new, 20) == ""
-    assert _reason(on, ten_new, 20) == "new tracks"
-    assert _reason(off, ten_new, 20) == ""
+    seven_new = np.concatenate([np.arange(20), np.arange(100, 107)])
+    eight_new = np.concatenate([np.arange(20), np.arange(100, 108)])
+    assert _reason(on, seven_new, 16) == ""
+    assert _reason(on, eight_new, 16) == "new tracks"
+    assert _reason(off, eight_new, 16) == ""
