@@ -57,12 +57,27 @@ def project_pinhole(K: np.ndarray, p_cam: np.ndarray) -> tuple[np.ndarray, np.nd
     return uv, in_front
 
 
+def project_world(
+    K: np.ndarray, T_world_cam: np.ndarray, p_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray]:
+    """World points (N, 3) projected into a camera at ``T_world_cam``: (N, 2) pixels and (N,)
+    in-front flags."""
+    return project_pinhole(K, transform_points(invert_se3(T_world_cam), p_world))
+
+
+def pixel_rays(K: np.ndarray, uv_px: np.ndarray) -> np.ndarray:
+    """(N, 3) camera rays with z = 1 through undistorted pixels (N, 2)."""
+    x = (uv_px[:, 0] - K[0, 2]) / K[0, 0]
+    y = (uv_px[:, 1] - K[1, 2]) / K[1, 1]
+    return np.column_stack([x, y, np.ones(len(uv_px))])
+
+
 def reprojection_error_px(
     K: np.ndarray, T_world_cam: np.ndarray, p_world: np.ndarray, uv_px: np.ndarray
 ) -> np.ndarray:
     """(N,) pixel distance between world points (N, 3) projected into a camera and the pixels
     (N, 2) it saw them at; inf for points behind the camera."""
-    uv, in_front = project_pinhole(K, transform_points(invert_se3(T_world_cam), p_world))
+    uv, in_front = project_world(K, T_world_cam, p_world)
     return np.where(in_front, np.linalg.norm(uv - uv_px, axis=1), np.inf)
 
 
@@ -108,11 +123,8 @@ def triangulate_midpoint(
     which sets the depth's precision: sigma_range = range^2 * sigma_angle / baseline.
     """
 
-    def rays(K, T, uv):
-        dirs = np.column_stack([(uv[:, 0] - K[0, 2]) / K[0, 0], (uv[:, 1] - K[1, 2]) / K[1, 1]])
-        return np.column_stack([dirs, np.ones(len(uv))]) @ T[:3, :3].T  # z = 1 in the camera
-
-    d_a, d_b = rays(K_a, T_world_cam_a, uv_a), rays(K_b, T_world_cam_b, uv_b)
+    d_a = pixel_rays(K_a, uv_a) @ T_world_cam_a[:3, :3].T  # world directions, z = 1 in the camera
+    d_b = pixel_rays(K_b, uv_b) @ T_world_cam_b[:3, :3].T
     w = T_world_cam_a[:3, 3] - T_world_cam_b[:3, 3]
     a, b, c = (d_a * d_a).sum(1), (d_a * d_b).sum(1), (d_b * d_b).sum(1)
     d, e = d_a @ w, d_b @ w

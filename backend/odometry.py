@@ -22,6 +22,7 @@ import numpy as np
 
 from evvo.backend.geometry import (
     extrapolate,
+    pixel_rays,
     reprojection_error_px,
     se3_log,
     transform_points,
@@ -546,10 +547,7 @@ class Odometry:
     def _body_points(self, camera, uv_px, z, sigma):
         """Points (M, 3) in the body frame of pixels (M, 2) at depths ``z`` (M,) along
         ``camera``'s axis, with their range from the body origin (M,) and its sigma (M,), m."""
-        K = self.cameras[camera].K
-        rays = np.column_stack(
-            [(uv_px[:, 0] - K[0, 2]) / K[0, 0], (uv_px[:, 1] - K[1, 2]) / K[1, 1], np.ones(len(z))]
-        )
+        rays = pixel_rays(self.cameras[camera].K, uv_px)
         p_body = transform_points(self.cameras[camera].T_body_cam, rays * z[:, None])
         range_m = np.linalg.norm(p_body, axis=1)
         range_sigma = sigma * range_m / z

@@ -16,6 +16,7 @@ import numpy as np
 from evvo.backend.geometry import (
     pose_is_sane,
     project_pinhole,
+    project_world,
     se3_exp,
     se3_log,
     transform_points,
@@ -140,5 +141,4 @@ def fuse_with_prior(
 
 
 def _project_body(T_world_body, T_body_cam, K, points_world) -> np.ndarray:
-    T_cam_world = invert_se3(T_world_body @ T_body_cam)
-    return project_pinhole(K, transform_points(T_cam_world, points_world))[0]
+    return project_world(K, T_world_body @ T_body_cam, points_world)[0]
