@@ -133,8 +133,14 @@ class TrackerConfig(_Section):
         description="longest event window of one network step, us (whole data windows: "
         "the step comes at the first window end at or past it)",
     )
-    device: str = Field("cpu", description="torch device for the network")
-    num_threads: int = Field(2, gt=0, le=256, description="torch CPU threads")
+    device: str = Field(
+        "cpu",
+        description="torch device of both networks (tracker and learned disparity): cpu, "
+        "cuda, cuda:N, mps",
+    )
+    num_threads: int = Field(
+        2, gt=0, le=256, description="torch CPU threads, set when a network is loaded"
+    )
 
 
 class DisparityConfig(_Section):

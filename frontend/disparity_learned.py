@@ -100,11 +100,12 @@ class LearnedMatcher:
     """
 
     def __init__(self, seq, config, rect):
-        from evvo.frontend.weights import load_disparity_weights
+        from evvo.frontend.weights import inference_device, load_disparity_weights
 
         self.rect = rect
         self.config = config.disparity
-        self.net = load_disparity_weights(config.disparity)
+        self.device = inference_device(config.tracker)
+        self.net = load_disparity_weights(config.disparity, self.device)
         self.window_us = getattr(self.net, "trained_window_us", self.config.event_window_us)
         self.d_min = getattr(self.net, "trained_d_min", self.config.min_disparity_px)
         self.events = seq.events(config.data.event_camera)
@@ -145,11 +146,14 @@ class LearnedMatcher:
             self.net.num_bins,
             patch=self.net.patch,
         )
-        out, scale = self.net.predict(torch.from_numpy(template), torch.from_numpy(strip))
-        d = self.d_min + out.numpy().astype(np.float64)
+        out, scale = self.net.predict(
+            torch.from_numpy(template).to(self.device), torch.from_numpy(strip).to(self.device)
+        )
+        d = self.d_min + out.cpu().numpy().astype(np.float64)
         if scale is None:
             return d, np.full(n, self.config.learned_sigma_px)
-        return d, self.config.learned_sigma_scale * np.sqrt(2.0) * scale.numpy().astype(np.float64)
+        scale_px = scale.cpu().numpy().astype(np.float64)
+        return d, self.config.learned_sigma_scale * np.sqrt(2.0) * scale_px
 
     def _window(self, t_us: int, uv_frame_rect: np.ndarray, xy, t, p) -> tuple:
         """The events (rectified xy (M, 2), t (M,), p (M,)) of the window before ``t_us`` for

@@ -91,6 +91,7 @@ class HybridTracker:
                 f"{config.num_bins}"
             )
         self.net = net.eval()
+        self.device = next(net.parameters()).device
         self.config = config
         self.width, self.height = image_size
         self.tracks = TrackSet()
@@ -116,7 +117,7 @@ class HybridTracker:
         self.flush()  # the new tracks' first step starts at their birth
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         offset = np.zeros_like(uv) if offset is None else np.asarray(offset, np.float64)
-        enc = self.net.encode_template(templates_from_frame(frame, uv + offset))
+        enc = self.net.encode_template(templates_from_frame(frame, uv + offset).to(self.device))
         t = self.tracks
         if t.template is None:
             t.template = enc
@@ -167,8 +168,8 @@ class HybridTracker:
         patches = sbt_max_from_cells(
             cells, t_us_events, p, t0_us, t1_us, len(t), (PATCH, PATCH), self.config.num_bins
         )
-        delta, t.state = self.net(t.template, torch.from_numpy(patches), t.state)
-        delta = delta.numpy().astype(np.float64)
+        delta, t.state = self.net(t.template, torch.from_numpy(patches).to(self.device), t.state)
+        delta = delta.cpu().numpy().astype(np.float64)
         new = t.uv + delta
         ok = (np.linalg.norm(delta, axis=1) <= self.config.max_step_px) & self._inside(new)
         t.uv = new
@@ -229,7 +230,7 @@ class HybridTracker:
         t = self.tracks
         if ok.all():
             return
-        keep = torch.from_numpy(ok)
+        keep = torch.from_numpy(ok).to(self.device)
         t.ids, t.uv, t.offset = t.ids[ok], t.uv[ok], t.offset[ok]
         t.template = tuple(a[keep] for a in t.template)
         if t.state is not None:

@@ -12,6 +12,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import torch
+
 from evvo.config import DisparityConfig, NetworkPreset, TrackerConfig
 from evvo.errors import ConfigError
 
@@ -20,21 +22,50 @@ DEFAULT_TRACKER = {NetworkPreset.cpu: WEIGHTS_DIR / "tracker_cpu.pt"}
 DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
 
 
+def inference_device(config: TrackerConfig) -> torch.device:
+    """The torch device both networks run on (``tracker.device``), after setting torch's CPU
+    threads to ``tracker.num_threads``; a device this torch cannot use is a :class:`ConfigError`
+    here, not a failure at the first forward."""
+    torch.set_num_threads(config.num_threads)
+    try:
+        device = torch.device(config.device)
+    except (RuntimeError, ValueError) as err:
+        raise ConfigError(f"tracker.device: '{config.device}' is not a torch device") from err
+    available = {
+        "cpu": lambda: True,
+        "cuda": torch.cuda.is_available,
+        "mps": torch.backends.mps.is_available,
+    }.get(device.type)
+    if available is None or not available():
+        raise ConfigError(
+            f"tracker.device={config.device}: this torch build has no such device "
+            f"(CUDA available: {torch.cuda.is_available()}); use tracker.device=cpu"
+        )
+    if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
+        raise ConfigError(
+            f"tracker.device={config.device}: only {torch.cuda.device_count()} CUDA device(s)"
+        )
+    return device
+
+
 def load_tracker_weights(config: TrackerConfig):
-    """The tracker network of ``config.checkpoint``, else the committed weights of its preset."""
+    """The tracker network of ``config.checkpoint``, else the committed weights of its preset,
+    on :func:`inference_device`."""
     from evvo.frontend.nets.blocks import for_inference
     from evvo.tools.train.tracker import load_tracker
 
-    return for_inference(load_tracker(_weights_path(config, DEFAULT_TRACKER, "tracker")))
+    net = load_tracker(_weights_path(config, DEFAULT_TRACKER, "tracker"))
+    return for_inference(net).to(inference_device(config))
 
 
-def load_disparity_weights(config: DisparityConfig):
+def load_disparity_weights(config: DisparityConfig, device: torch.device | str = "cpu"):
     """The disparity network of ``config.checkpoint``, else the committed weights of its
-    preset."""
+    preset, on ``device``."""
     from evvo.frontend.nets.blocks import for_inference
     from evvo.tools.train.disparity import load_disparity
 
-    return for_inference(load_disparity(_weights_path(config, DEFAULT_DISPARITY, "disparity")))
+    net = load_disparity(_weights_path(config, DEFAULT_DISPARITY, "disparity"))
+    return for_inference(net).to(device)
 
 
 def _weights_path(config, defaults: dict, what: str) -> Path:
