@@ -129,7 +129,25 @@ class FrameAttention(nn.Module):
 
 
 def for_inference(net: nn.Module) -> nn.Module:
-    """Eval mode with the weights in channels-last layout: oneDNN's convolutions on 31x31
-    patches run about 25 % faster on this CPU in that layout (same outputs to 1e-8;
-    ``evvo bench --only latency``). Inputs may stay contiguous."""
-    return net.eval().to(memory_format=torch.channels_last)
+    """Eval mode, each convolution's batch norm folded into its weights and bias (about 7 %
+    faster per forward on this CPU; outputs equal to about 1e-6), and the weights in
+    channels-last layout: oneDNN's convolutions on 31x31 patches run about 25 % faster on this
+    CPU in that layout (``evvo bench --only latency``). Inputs may stay contiguous. For
+    inference only: the folded network no longer trains like the original."""
+    net = net.eval()
+    for module in net.modules():
+        if isinstance(module, nn.Sequential):
+            _fold_batch_norms(module)
+    return net.to(memory_format=torch.channels_last)
+
+
+def _fold_batch_norms(block: nn.Sequential) -> None:
+    """Replace each (Conv2d, BatchNorm2d) pair of ``block`` by the equivalent Conv2d and an
+    Identity, in place (names and indices stay, so state-dict keys of the convolutions do)."""
+    from torch.nn.utils.fusion import fuse_conv_bn_eval
+
+    for i in range(len(block) - 1):
+        conv, bn = block[i], block[i + 1]
+        if isinstance(conv, nn.Conv2d) and isinstance(bn, nn.BatchNorm2d):
+            block[i] = fuse_conv_bn_eval(conv, bn)
+            block[i + 1] = nn.Identity()
