@@ -217,7 +217,9 @@ class SlidingWindow:
             self._smoother.update(graph, values, stamps)
             estimate = self._smoother.calculateEstimate()
         except RuntimeError as err:
-            raise BackendError(f"smoother update at t={t_s:.3f} s failed: {err}") from None
+            raise BackendError(
+                f"smoother update at t={t_s:.3f} s failed: {gtsam_error_summary(err)}"
+            ) from None
         self.num_updates += 1
         self._read(estimate)
         pose = self.state.poses.get(keyframe)
@@ -292,3 +294,11 @@ class SlidingWindow:
                     landmarks[j] = np.asarray(estimate.atPoint3(key), np.float64)
         self.state.poses = poses
         self.state.landmarks = landmarks
+
+
+def gtsam_error_summary(err: BaseException) -> str:
+    """The first paragraph of a gtsam exception's text on one line: for an
+    ``IndeterminateSystemException``, "Indeterminate linear system detected while working near
+    variable ... (Symbol: l12)." without the paragraphs of advice that follow it."""
+    paragraphs = [" ".join(p.split()) for p in str(err).strip().split("\n\n")]
+    return next((p for p in paragraphs if p), type(err).__name__)

@@ -2,6 +2,7 @@
 
 import gtsam
 import numpy as np
+import pytest
 
 from evvo.backend.geometry import inverse_range_error, se3_exp, to_pose3
 
@@ -47,3 +48,26 @@ def test_inverse_range_factor_pulls_the_point_to_its_measured_range():
     near.insert(X(0), gtsam.Pose3())
     near.insert(L(0), np.array([0.0, 0.0, 4.0]))
     assert abs(factor.error(near) - 0.5 * 2.5**2) < 1e-9
+
+
+def test_an_indeterminate_window_is_a_one_line_error_naming_the_landmark():
+    """A landmark seen once whose range is unknown (sigma 1e9 m) leaves gtsam an
+    indeterminate system; the error keeps gtsam's first sentence (the odometry reads the
+    landmark from it) and drops its paragraphs of advice."""
+    from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
+    from evvo.config import BackendConfig
+    from evvo.errors import BackendError
+
+    K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
+    window = SlidingWindow({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    p_world = np.array([[0.0, 0.0, 5.0], [1.0, 0.0, 5.0]])
+    new = NewLandmarks(
+        np.array([0, 1]), p_world, np.linalg.norm(p_world, axis=1), np.array([0.05, 1e9])
+    )
+    obs = Observations("ev", np.array([0, 1]), np.array([[160.0, 90.0], [211.2, 90.0]]))
+    with pytest.raises(BackendError) as caught:
+        window.update(0, 0.0, np.eye(4), [obs], new)
+    message = str(caught.value)
+    assert "\n" not in message
+    assert "Indeterminate linear system" in message and "(Symbol: l1)" in message
+    assert "Thrown when" not in message
