@@ -33,7 +33,7 @@ tracker:
   min_patch_events: 100
   max_window_us: 40000
   device: cpu
-  num_threads: 2
+  num_threads: null
 disparity:
   method: classical
   preset: cpu

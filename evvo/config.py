@@ -136,10 +136,14 @@ class TrackerConfig(_Section):
     device: str = Field(
         "cpu",
         description="torch device of both networks (tracker and learned disparity): cpu, "
-        "cuda, cuda:N, mps",
+        "cuda, cuda:N, mps; checked when a network loads",
     )
-    num_threads: int = Field(
-        2, gt=0, le=256, description="torch CPU threads, set when a network is loaded"
+    num_threads: int | None = Field(
+        None,
+        gt=0,
+        le=256,
+        description="torch CPU threads of both networks, set when one loads; null keeps "
+        "torch's own (one per core, or the share a batch worker was given)",
     )
 
 

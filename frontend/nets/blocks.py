@@ -129,8 +129,9 @@ class FrameAttention(nn.Module):
 
 
 def for_inference(net: nn.Module) -> nn.Module:
-    """Eval mode, each convolution's batch norm folded into its weights and bias (about 7 %
-    faster per forward on this CPU; outputs equal to about 1e-6), and the weights in
+    """Eval mode, each convolution's batch norm folded into its weights and bias (64
+    features on this CPU: tracker step 8.7 % and disparity forward 10.8 % faster, outputs
+    equal to about 6e-6 px with the committed weights), and the weights in
     channels-last layout: oneDNN's convolutions on 31x31 patches run about 25 % faster on this
     CPU in that layout (``evvo bench --only latency``). Inputs may stay contiguous. For
     inference only: the folded network no longer trains like the original."""

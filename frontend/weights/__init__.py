@@ -24,26 +24,33 @@ DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
 
 def inference_device(config: TrackerConfig) -> torch.device:
     """The torch device both networks run on (``tracker.device``), after setting torch's CPU
-    threads to ``tracker.num_threads``; a device this torch cannot use is a :class:`ConfigError`
-    here, not a failure at the first forward."""
-    torch.set_num_threads(config.num_threads)
+    threads to ``tracker.num_threads`` when it is given (None keeps torch's own: one per core,
+    or the share a batch worker was given). A device this torch cannot use is a one-line
+    :class:`ConfigError` here, before any weights load, not a failure at the first forward."""
+    if config.num_threads is not None:
+        torch.set_num_threads(config.num_threads)
+    supported = "evvo takes cpu, cuda, cuda:N, mps"
     try:
         device = torch.device(config.device)
     except (RuntimeError, ValueError) as err:
-        raise ConfigError(f"tracker.device: '{config.device}' is not a torch device") from err
-    available = {
+        raise ConfigError(
+            f"tracker.device={config.device}: not a torch device; {supported}"
+        ) from err
+    checks = {
         "cpu": lambda: True,
         "cuda": torch.cuda.is_available,
         "mps": torch.backends.mps.is_available,
-    }.get(device.type)
-    if available is None or not available():
+    }
+    if device.type not in checks:
+        raise ConfigError(f"tracker.device={config.device}: {supported}")
+    if not checks[device.type]():
         raise ConfigError(
-            f"tracker.device={config.device}: this torch build has no such device "
-            f"(CUDA available: {torch.cuda.is_available()}); use tracker.device=cpu"
+            f"tracker.device={config.device}: torch cannot use it here ({device.type} "
+            f"available: False); {supported}"
         )
     if device.type == "cuda" and (device.index or 0) >= torch.cuda.device_count():
         raise ConfigError(
-            f"tracker.device={config.device}: only {torch.cuda.device_count()} CUDA device(s)"
+            f"tracker.device={config.device}: torch sees {torch.cuda.device_count()} CUDA device(s)"
         )
     return device
 
@@ -54,8 +61,9 @@ def load_tracker_weights(config: TrackerConfig):
     from evvo.frontend.nets.blocks import for_inference
     from evvo.tools.train.tracker import load_tracker
 
+    device = inference_device(config)
     net = load_tracker(_weights_path(config, DEFAULT_TRACKER, "tracker"))
-    return for_inference(net).to(inference_device(config))
+    return for_inference(net).to(device)
 
 
 def load_disparity_weights(config: DisparityConfig, device: torch.device | str = "cpu"):

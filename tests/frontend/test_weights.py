@@ -1,9 +1,10 @@
 """Loading the committed networks: device and CPU threads come from the tracker config."""
 
+import numpy as np
 import pytest
 import torch
 
-from evvo.config import EvvoConfig
+from evvo.config import EvvoConfig, TrackMode
 from evvo.errors import ConfigError
 from evvo.frontend.weights import inference_device, load_disparity_weights, load_tracker_weights
 
@@ -18,9 +19,16 @@ def restore_threads():
 def test_num_threads_is_applied_when_the_tracker_loads(restore_threads):
     config = EvvoConfig().tracker
     config.num_threads = 1 if torch.get_num_threads() != 1 else 2
-    net = load_tracker_weights(config)
+    load_tracker_weights(config)
     assert torch.get_num_threads() == config.num_threads
-    assert next(net.parameters()).device == torch.device("cpu")
+
+
+def test_no_num_threads_keeps_what_a_batch_worker_set(restore_threads):
+    torch.set_num_threads(1)  # as tools/distributed/executors.py gives a worker its share
+    config = EvvoConfig().tracker
+    assert config.num_threads is None
+    load_tracker_weights(config)
+    assert torch.get_num_threads() == 1
 
 
 def test_disparity_weights_go_to_the_given_device():
@@ -28,11 +36,50 @@ def test_disparity_weights_go_to_the_given_device():
     assert {p.device.type for p in net.parameters()} == {"cpu"}
 
 
-@pytest.mark.parametrize("device", ["not-a-device", "cuda:99", "mps"])
-def test_an_unusable_device_is_a_config_error(device, restore_threads):
+@pytest.mark.parametrize("device", ["not-a-device", "cuda:99", "mps", "meta"])
+def test_an_unusable_device_is_a_one_line_config_error(device):
     if device == "mps" and torch.backends.mps.is_available():
         pytest.skip("this machine has MPS")
     config = EvvoConfig().tracker
     config.device = device
-    with pytest.raises(ConfigError, match="tracker.device"):
+    with pytest.raises(ConfigError, match=f"tracker.device={device}") as caught:
         inference_device(config)
+    assert "\n" not in str(caught.value)
+
+
+def test_the_learned_matcher_puts_its_network_on_the_tracker_device(monkeypatch):
+    import evvo.frontend.weights as weights
+    from evvo.frontend.disparity_learned import LearnedMatcher
+
+    asked = {}
+    real = weights.load_disparity_weights
+
+    def spy(config, device="cpu"):
+        asked["device"] = device
+        return real(config, device)
+
+    monkeypatch.setattr(weights, "load_disparity_weights", spy)
+
+    class Seq:
+        def events(self, camera):
+            return None
+
+    LearnedMatcher(Seq(), EvvoConfig(), rect=None)
+    assert asked["device"] == torch.device("cpu")
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
+def test_the_tracker_runs_on_cuda():
+    from evvo.frontend.tracker import HybridTracker
+
+    config = EvvoConfig().tracker
+    config.device, config.mode = "cuda", TrackMode.events
+    net = load_tracker_weights(config)
+    tracker = HybridTracker(net, config, (64, 64))
+    frame = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
+    tracker.add(np.array([0, 1]), np.array([[20.0, 20.0], [40.0, 40.0]]), frame, 0)
+    rng = np.random.default_rng(1)
+    x, y = rng.integers(0, 64, 2000), rng.integers(0, 64, 2000)
+    t, p = np.sort(rng.integers(0, 10_000, 2000)), rng.integers(0, 2, 2000)
+    tracker.step(x, y, t, p, 0, 10_000)
+    assert np.isfinite(tracker.tracks.uv).all()
