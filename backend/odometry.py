@@ -249,7 +249,10 @@ class Odometry:
                 self._pnp_failures = 0
             else:
                 self.counts.pnp_failed += 1
-                self._pnp_failures += 1
+                # a step between frames (event positions alone) does not count towards a
+                # restart: the next frame's KLT-refined step decides
+                if pixel_sigma_px is None:
+                    self._pnp_failures += 1
                 self._fail(t_us, "pnp", result.reason)
         reason = keyframe_reason(
             self._ref, t_us, track_ids, uv_px, int(seen.sum()), self.config, camera

@@ -374,3 +374,31 @@ def test_without_a_velocity_the_event_steps_keep_their_pnp_pose():
         moved = np.linalg.norm(T_rel[:3, 3])  # from the first pose
         assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.25 * moved or i == 0
     assert odo.counts.poses_fused == 0 and odo.counts.pnp_ok == 2
+
+
+def test_failed_steps_between_frames_do_not_restart_the_window():
+    """Frames every sixth step; between them the event positions are garbage (PnP fails five
+    times in a row) for one second: no restart, as the frames' PnP holds. When the frames
+    fail too, the window restarts as before."""
+
+    def run(frames_fail: bool) -> Odometry:
+        rng = np.random.default_rng(7)
+        points = _world_points(rng, 300)
+        odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+        for i, t_us, _T, ids, uv, z in _event_camera_steps(points, 120, rng, 0.3):
+            at_frame = i % 6 == 0
+            if 30 <= i < 80 and (not at_frame or frames_fail):
+                uv = rng.uniform(0, SIZE[0], uv.shape)  # nothing PnP can use
+
+            def depth_fn(mask, z=z):
+                return z[mask], 0.01 * z[mask]
+
+            pose = odo.process(t_us, "ev", ids, uv, depth_fn, at_frame, None if at_frame else 1.5)
+            assert np.all(np.isfinite(pose.T_world_body))
+        return odo
+
+    frames_hold = run(frames_fail=False)
+    assert frames_hold.counts.pnp_failed >= 20  # the steps between frames did fail
+    assert frames_hold.counts.resets == 0
+    assert not any(f.kind == "restart" for f in frames_hold.failures)
+    assert run(frames_fail=True).counts.resets >= 1

@@ -104,7 +104,7 @@ class Evaluation:
     align: AlignMode
     max_diff_s: float
     num_pairs: int
-    path_length_m: float
+    path_length_m: float  # the reference's path between the first and last pair, all its stamps
     ate_trans: Stats
     ate_rot: Stats
     rpe_delta: float
@@ -162,7 +162,10 @@ def evaluate(
     aligned, alignment = align(est_a, ref_a, align_mode)
     t_err, r_err = ate_errors(ref_a, aligned)
     rpe_t, rpe_r = rpe_errors(ref_a, aligned, rpe_delta, rpe_unit)
-    path = ref_a.path_length_m
+    # the reference's whole path over the span the pairs cover, at all its own stamps: the
+    # pairs alone (an estimate at 25 Hz matches every other 10 Hz GT stamp) cut corners
+    span = (ref.t_s >= ref_a.t_s[0] - 1e-9) & (ref.t_s <= ref_a.t_s[-1] + 1e-9)
+    path = ref.subset(np.flatnonzero(span)).path_length_m
     drift = None
     if path > 0:
         origin, _ = align(est_a, ref_a, AlignMode.origin)

@@ -158,3 +158,21 @@ def test_tum_round_trip(tmp_path):
     back = read_tum(write_tum(tmp_path / "t.tum", ref))
     np.testing.assert_allclose(back.t_s, ref.t_s, atol=1e-6)
     np.testing.assert_allclose(back.T_world_cam, ref.T_world_cam, atol=1e-8)
+
+
+def test_path_is_the_references_whole_path_over_the_matched_span():
+    """A zig-zag reference at 10 Hz and an estimate matching only every other stamp (as a
+    25 Hz estimate against 10 Hz GT): the path is the reference's, not the pairs' chords,
+    and it stops at the last pair."""
+    t = np.arange(11) * 0.1
+    T = np.tile(np.eye(4), (11, 1, 1))
+    T[:, 0, 3] = t  # 1 m along x ...
+    T[1::2, 1, 3] = 0.1  # ... with a 10 cm step sideways at every odd stamp
+    ref = Trajectory(t, T)
+    est = ref.subset(np.arange(0, 9, 2))  # stamps 0.0, 0.2, ..., 0.8
+    result = evaluate(ref, est, AlignMode.none)
+    assert result.num_pairs == 5
+    assert result.ate_trans.rmse == pytest.approx(0.0, abs=1e-12)
+    zigzag = 8 * np.hypot(0.1, 0.1)  # the 8 segments from 0.0 to 0.8 s
+    assert result.path_length_m == pytest.approx(zigzag)
+    assert result.path_length_m > 1.3 * est.path_length_m  # the chords: 0.8 m
