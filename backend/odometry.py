@@ -47,7 +47,10 @@ log = logging.getLogger(__name__)
 # NaN where there is no valid depth
 DepthFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
-MAX_CONSECUTIVE_PNP_FAILURES = 5
+MAX_CONSECUTIVE_PNP_FAILURES = 5  # at frames (or every step without event-only steps)
+# PnP failures in a row, between frames included, that restart the window all the same (the
+# frames may have stopped while the events go on: the prediction must not extrapolate a loss)
+MAX_CONSECUTIVE_STEP_FAILURES = 20
 # floors of the motion prediction's sigmas, per second since the pose it extrapolates from (a
 # pose that barely moves is still uncertain)
 PRIOR_FLOOR_M_PER_S = 0.05
@@ -182,7 +185,8 @@ class Odometry:
         self._next_landmark = 0
         self._ref: KeyframeRef | None = None
         self._history = _History()
-        self._pnp_failures = 0
+        self._pnp_failures = 0  # consecutive, at steps with frame (or KLT / GT) positions
+        self._step_failures = 0  # consecutive, at every step
 
     @property
     def landmarks(self) -> dict[int, np.ndarray]:
@@ -246,11 +250,12 @@ class Odometry:
                     )
                 inliers[np.flatnonzero(seen)] = result.inliers
                 self.counts.pnp_ok += 1
-                self._pnp_failures = 0
+                self._pnp_failures = self._step_failures = 0
             else:
                 self.counts.pnp_failed += 1
-                # a step between frames (event positions alone) does not count towards a
-                # restart: the next frame's KLT-refined step decides
+                self._step_failures += 1
+                # a step between frames (event positions alone) counts only towards the longer
+                # limit: the frame steps decide (any success resets both counts)
                 if pixel_sigma_px is None:
                     self._pnp_failures += 1
                 self._fail(t_us, "pnp", result.reason)
@@ -262,6 +267,9 @@ class Odometry:
         use = inliers if source == "pnp" else seen
         if self._pnp_failures >= MAX_CONSECUTIVE_PNP_FAILURES:
             self._restart(t_us, f"{self._pnp_failures} PnP failures in a row")
+            reason, lm, use = "restart", np.full_like(lm, -1), np.zeros(len(lm), bool)
+        elif self._step_failures >= MAX_CONSECUTIVE_STEP_FAILURES:
+            self._restart(t_us, f"{self._step_failures} PnP failures in a row, between frames too")
             reason, lm, use = "restart", np.full_like(lm, -1), np.zeros(len(lm), bool)
         is_keyframe = bool(reason)
         if is_keyframe:
@@ -586,7 +594,7 @@ class Odometry:
         self._history.poses = self._history.poses[-1:]  # no velocity: do not extrapolate a loss
         self._track_landmark.clear()
         self._ref = None
-        self._pnp_failures = 0
+        self._pnp_failures = self._step_failures = 0
         self.counts.resets += 1
 
     def _fail(self, t_us: int, kind: str, detail: str) -> None:

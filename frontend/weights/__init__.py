@@ -23,12 +23,10 @@ DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
 
 
 def inference_device(config: TrackerConfig) -> torch.device:
-    """The torch device both networks run on (``tracker.device``), after setting torch's CPU
-    threads to ``tracker.num_threads`` when it is given (None keeps torch's own: one per core,
+    """The torch device both networks run on (``tracker.device``); then torch's CPU threads
+    are set to ``tracker.num_threads`` when it is given (None keeps torch's own: one per core,
     or the share a batch worker was given). A device this torch cannot use is a one-line
     :class:`ConfigError` here, before any weights load, not a failure at the first forward."""
-    if config.num_threads is not None:
-        torch.set_num_threads(config.num_threads)
     supported = "evvo takes cpu, cuda, cuda:N, mps"
     try:
         device = torch.device(config.device)
@@ -52,6 +50,8 @@ def inference_device(config: TrackerConfig) -> torch.device:
         raise ConfigError(
             f"tracker.device={config.device}: torch sees {torch.cuda.device_count()} CUDA device(s)"
         )
+    if config.num_threads is not None:  # only once the device is known to be usable
+        torch.set_num_threads(config.num_threads)
     return device
 
 

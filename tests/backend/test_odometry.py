@@ -377,28 +377,33 @@ def test_without_a_velocity_the_event_steps_keep_their_pnp_pose():
 
 
 def test_failed_steps_between_frames_do_not_restart_the_window():
-    """Frames every sixth step; between them the event positions are garbage (PnP fails five
-    times in a row) for one second: no restart, as the frames' PnP holds. When the frames
-    fail too, the window restarts as before."""
+    """Frames every fourth step, three event steps between them (as the pipeline at 25 Hz
+    frames and 10 ms windows). Lost for three frames (12 steps, PnP failing at every one):
+    no restart, where counting every step restarted after five. Lost for longer: five failed
+    frames in a row restart the window; with no frames at all, twenty failed steps do."""
 
-    def run(frames_fail: bool) -> Odometry:
+    def run(lost_steps: int, frames: bool = True) -> Odometry:
         rng = np.random.default_rng(7)
         points = _world_points(rng, 300)
         odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
-        for i, t_us, _T, ids, uv, z in _event_camera_steps(points, 120, rng, 0.3):
-            at_frame = i % 6 == 0
-            if 30 <= i < 80 and (not at_frame or frames_fail):
+        for i, t_us, _T, ids, uv, z in _event_camera_steps(points, 100, rng, 0.3):
+            lost = 30 <= i < 30 + lost_steps
+            at_frame = i % 4 == 0 and not (lost and not frames)
+            if lost:
                 uv = rng.uniform(0, SIZE[0], uv.shape)  # nothing PnP can use
 
             def depth_fn(mask, z=z):
                 return z[mask], 0.01 * z[mask]
 
-            pose = odo.process(t_us, "ev", ids, uv, depth_fn, at_frame, None if at_frame else 1.5)
+            allowed = at_frame and not lost  # no keyframe on garbage
+            pose = odo.process(t_us, "ev", ids, uv, depth_fn, allowed, None if at_frame else 1.5)
             assert np.all(np.isfinite(pose.T_world_body))
         return odo
 
-    frames_hold = run(frames_fail=False)
-    assert frames_hold.counts.pnp_failed >= 20  # the steps between frames did fail
-    assert frames_hold.counts.resets == 0
-    assert not any(f.kind == "restart" for f in frames_hold.failures)
-    assert run(frames_fail=True).counts.resets >= 1
+    def restarts(odo: Odometry) -> list[str]:
+        return [f.detail for f in odo.failures if f.kind == "restart"]
+
+    brief = run(12)
+    assert brief.counts.pnp_failed >= 12 and not restarts(brief)
+    assert "5 PnP failures in a row" in restarts(run(40))
+    assert "20 PnP failures in a row, between frames too" in restarts(run(40, frames=False))

@@ -19,8 +19,18 @@ def restore_threads():
 def test_num_threads_is_applied_when_the_tracker_loads(restore_threads):
     config = EvvoConfig().tracker
     config.num_threads = 1 if torch.get_num_threads() != 1 else 2
-    load_tracker_weights(config)
+    net = load_tracker_weights(config)
     assert torch.get_num_threads() == config.num_threads
+    assert {p.device.type for p in net.parameters()} == {"cpu"}
+
+
+def test_a_bad_device_leaves_the_threads_alone(restore_threads):
+    before = torch.get_num_threads()
+    config = EvvoConfig().tracker
+    config.device, config.num_threads = "cuda:99", before + 1
+    with pytest.raises(ConfigError):
+        inference_device(config)
+    assert torch.get_num_threads() == before
 
 
 def test_no_num_threads_keeps_what_a_batch_worker_set(restore_threads):

@@ -21,6 +21,9 @@ log = logging.getLogger(__name__)
 
 RUN_TRAJECTORY = "trajectory.tum"
 RUN_INFO = "run.json"
+# part of a saved result's resume key: 2 = path_length_m over the reference's whole path
+# between the first and last pair (before: through the paired stamps only)
+RESULT_VERSION = 2
 
 
 def reference_from_sequence(sequence: str, data_root: Path | None, est: Trajectory) -> Trajectory:
@@ -145,6 +148,7 @@ def _resume_key(run_dir: Path, options: dict) -> dict:
     }
     return {
         "run": str(run_dir),
+        "version": RESULT_VERSION,
         "files": stamps,
         "options": {k: str(v) for k, v in options.items()},
     }

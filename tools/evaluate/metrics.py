@@ -5,7 +5,9 @@
 - RPE (evo_rpe): pairs (i, j) picked on the estimate (evo's default) by frames, metres of path
   (evo's consecutive, non-overlapping pairs) or seconds (not in evo: the same rule on time);
   ``E = inv(inv(Q_i) Q_j) @ inv(P_i) P_j`` with Q the reference, P the aligned estimate.
-- Drift: end-point position error after aligning the first poses, in % of the GT path length.
+- Path length: the reference's whole path between the first and last matched stamps, at all
+  its own stamps (not only the matched ones, whose chords cut corners).
+- Drift: end-point position error after aligning the first poses, in % of that path length.
 """
 
 from __future__ import annotations
