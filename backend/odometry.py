@@ -265,11 +265,13 @@ class Odometry:
         if not keyframe_allowed and not self.window.is_empty:
             reason = ""
         use = inliers if source == "pnp" else seen
+        lost = ""
         if self._pnp_failures >= MAX_CONSECUTIVE_PNP_FAILURES:
-            self._restart(t_us, f"{self._pnp_failures} PnP failures in a row")
-            reason, lm, use = "restart", np.full_like(lm, -1), np.zeros(len(lm), bool)
+            lost = f"{self._pnp_failures} PnP failures in a row"
         elif self._step_failures >= MAX_CONSECUTIVE_STEP_FAILURES:
-            self._restart(t_us, f"{self._step_failures} PnP failures in a row, between frames too")
+            lost = f"{self._step_failures} PnP failures in a row, between frames too"
+        if lost:
+            self._restart(t_us, lost)
             reason, lm, use = "restart", np.full_like(lm, -1), np.zeros(len(lm), bool)
         is_keyframe = bool(reason)
         if is_keyframe:

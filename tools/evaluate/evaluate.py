@@ -33,13 +33,13 @@ def reference_from_sequence(sequence: str, data_root: Path | None, est: Trajecto
         if gt is None:
             raise TrajectoryError(f"sequence '{sequence}': no pose ground truth (a test sequence?)")
     t_gt = gt.t_us / 1e6
-    inside = (t_gt >= est.t_s[0] - 1e-9) & (t_gt <= est.t_s[-1] + 1e-9)
-    if not inside.any():
+    ref = Trajectory(t_gt, gt.T_world_cam, name=f"{sequence} GT").within(est.t_s[0], est.t_s[-1])
+    if not len(ref):
         raise TrajectoryError(
             f"{est.name}: no stamp inside the GT range [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s of "
             f"'{sequence}'"
         )
-    return Trajectory(t_gt[inside], gt.T_world_cam[inside], name=f"{sequence} GT")
+    return ref
 
 
 def estimate_at(est: Trajectory, t_s: np.ndarray, max_diff_s: float) -> Trajectory:

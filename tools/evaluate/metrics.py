@@ -166,8 +166,7 @@ def evaluate(
     rpe_t, rpe_r = rpe_errors(ref_a, aligned, rpe_delta, rpe_unit)
     # the reference's whole path over the span the pairs cover, at all its own stamps: the
     # pairs alone (an estimate at 25 Hz matches every other 10 Hz GT stamp) cut corners
-    span = (ref.t_s >= ref_a.t_s[0] - 1e-9) & (ref.t_s <= ref_a.t_s[-1] + 1e-9)
-    path = ref.subset(np.flatnonzero(span)).path_length_m
+    path = ref.within(ref_a.t_s[0], ref_a.t_s[-1]).path_length_m
     drift = None
     if path > 0:
         origin, _ = align(est_a, ref_a, AlignMode.origin)

@@ -51,6 +51,11 @@ class Trajectory:
     def subset(self, indices: np.ndarray) -> Trajectory:
         return Trajectory(self.t_s[indices], self.T_world_cam[indices], self.name)
 
+    def within(self, t0_s: float, t1_s: float) -> Trajectory:
+        """The poses stamped in [t0_s, t1_s] (1 ns of slack at both ends)."""
+        inside = (self.t_s >= t0_s - 1e-9) & (self.t_s <= t1_s + 1e-9)
+        return self.subset(np.flatnonzero(inside))
+
     def transformed(self, T_new_world: np.ndarray, scale: float = 1.0) -> Trajectory:
         """Poses ``T_new_world @ S(scale) @ T`` (positions scaled first, as evo does)."""
         T = self.T_world_cam.copy()
