@@ -43,6 +43,7 @@ disparity:
   min_track_frames: 2
   max_track_std_px: 2.0
   gt_relative_sigma: 0.01
+  gt_noise_px: 0.0
   learned_sigma_px: 1.5
   learned_sigma_scale: 1.0
   max_sigma_px: null

@@ -169,6 +169,13 @@ class DisparityConfig(_Section):
     gt_relative_sigma: float = Field(
         0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
     )
+    gt_noise_px: float = Field(
+        0.0,
+        ge=0,
+        description="--disparity gt: zero-mean Gaussian noise of this sigma added to each GT "
+        "disparity (seeded by track and time), a study of how the odometry degrades with the "
+        "disparity's precision; the depth sigma follows it; 0: exact GT, px",
+    )
     learned_sigma_px: float = Field(
         1.5,
         gt=0,

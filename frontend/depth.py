@@ -232,11 +232,44 @@ class DisparityDepth:
         return float(values[-1])
 
 
+class NoisyGTDepth:
+    """GT depth through a disparity with zero-mean Gaussian noise of ``disparity.gt_noise_px``:
+    ``d = f b / Z + n``, ``Z' = f b / d`` with the rectified pair's focal length and baseline
+    (``Z`` along the feature's camera stands for the rectified depth: the two cameras are
+    nearly parallel), sigma ``Z' sigma_d / d``. The noise of a track at a time is drawn from a
+    generator seeded by both, so a run is repeatable and a feature measured twice at one time
+    gets the same value. Disparities at most 0.5 px give no depth (as a matcher's would)."""
+
+    def __init__(self, seq: Sequence, config: EvvoConfig):
+        ev, fr = config.data.event_camera, config.data.frame_camera
+        if seq.is_aligned_rig(ev, fr):
+            raise ConfigError(
+                f"{seq.name}: disparity.gt_noise_px needs a side-by-side rig (an aligned rig has "
+                "no baseline)"
+            )
+        rect = seq.rectification(ev, fr, config.data.rectify_alpha)
+        self.focal_baseline_px_m = rect.focal_px * rect.baseline_m
+        self.noise_px = config.disparity.gt_noise_px
+        self.gt = GTDepth(seq, config)
+
+    def __call__(self, step: TrackStep, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        z, _ = self.gt(step, mask)
+        noise = np.array(
+            [np.random.default_rng([k, step.t_us]).normal() for k in step.ids[mask].tolist()]
+        ).reshape(-1)
+        with np.errstate(divide="ignore", invalid="ignore"):
+            d = self.focal_baseline_px_m / z + self.noise_px * noise
+            z_noisy = np.where(d > 0.5, self.focal_baseline_px_m / d, np.nan)
+        return z_noisy, z_noisy * self.noise_px / d
+
+
 def depth_source(seq: Sequence, config: EvvoConfig):
     """The callable ``(step, mask) -> (depth_m, sigma_m)`` for ``disparity.method``."""
     method = config.disparity.method
     if method == DisparityMethod.gt:
-        return GTDepth(seq, config)
+        return (
+            NoisyGTDepth(seq, config) if config.disparity.gt_noise_px > 0 else GTDepth(seq, config)
+        )
     return DisparityDepth(seq, config, matcher_class(method))
 
 

@@ -220,6 +220,39 @@ def test_depth_weights_and_rejects_by_each_disparitys_sigma(sim_root):
     np.testing.assert_allclose(sigma[:2] / z[:2], [0.5 / 5.0, 1.0 / 5.0])
 
 
+def test_gt_depth_with_disparity_noise_is_repeatable_and_has_the_asked_spread(sim_root):
+    """disparity.gt_noise_px: the GT disparity (f b / Z) plus zero-mean noise of that sigma,
+    the same for a track at a time however often it is asked, its sigma consistent with it."""
+    from evvo.config import load_config
+    from evvo.errors import ConfigError
+    from evvo.frontend.depth import GTDepth, NoisyGTDepth, depth_source
+    from evvo.frontend.track_sources import TrackStep
+    from evvo.sequence.m3ed import Sequence
+
+    with Sequence.open("m3ed/side", sim_root) as seq:
+        cfg = load_config(None, ["disparity.method=gt"])
+        assert isinstance(depth_source(seq, cfg), GTDepth)
+        noisy_cfg = load_config(None, ["disparity.method=gt", "disparity.gt_noise_px=0.5"])
+        noisy = depth_source(seq, noisy_cfg)
+        assert isinstance(noisy, NoisyGTDepth)
+        fb = noisy.focal_baseline_px_m
+        n = 4000
+        ids = np.arange(n)
+        z_true = np.full(n, fb / 6.0)  # 6 px of disparity
+        step = TrackStep(10_000, "ovc/left", ids, np.zeros((n, 2)), None, depth_m=z_true)
+        z, sigma = noisy(step, np.ones(n, bool))
+        z2, _ = noisy(step, np.ones(n, bool))
+        np.testing.assert_array_equal(z, z2)
+        err_px = fb / z - 6.0
+        assert abs(err_px.mean()) < 0.03 and abs(err_px.std() - 0.5) < 0.03
+        np.testing.assert_allclose(sigma, z * 0.5 / (fb / z))
+        later = TrackStep(20_000, "ovc/left", ids, np.zeros((n, 2)), None, depth_m=z_true)
+        assert abs(np.corrcoef(fb / noisy(later, np.ones(n, bool))[0] - 6.0, err_px)[0, 1]) < 0.1
+    with Sequence.open("m3ed/aligned", sim_root) as seq:
+        with pytest.raises(ConfigError, match="side-by-side"):
+            depth_source(seq, noisy_cfg)
+
+
 def test_keyframes_wait_for_frames_when_depth_or_tracks_are_best_there():
     """A disparity depth is measured at frames only, and hybrid tracks are KLT-refined there:
     then keyframes (which create landmarks) wait for a frame, unless the config says."""
