@@ -56,3 +56,15 @@ def test_generic_names_are_not_installed(tmp_path):
         "frontend": False,
         "backend": False,
     }
+
+
+def test_openmp_threads_wait_passively_unless_the_user_chose():
+    """Importing evvo makes torch's OpenMP threads sleep instead of spin while they wait (two
+    runs at once each ran 5.4x slower with spinning threads); a user's own setting stays."""
+    code = "import os, evvo; print(os.environ['OMP_WAIT_POLICY'])"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == "PASSIVE"
+    env["OMP_WAIT_POLICY"] = "ACTIVE"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert out.stdout.strip() == "ACTIVE"
