@@ -172,9 +172,10 @@ class DisparityConfig(_Section):
     gt_noise_px: float = Field(
         0.0,
         ge=0,
-        description="--disparity gt: zero-mean Gaussian noise of this sigma added to each GT "
-        "disparity (seeded by track and time), a study of how the odometry degrades with the "
-        "disparity's precision; the depth sigma follows it; 0: exact GT, px",
+        description="--disparity gt: the depth of new landmarks through its GT disparity plus "
+        "zero-mean Gaussian noise of this sigma (seeded by track and time), a study of how the "
+        "odometry degrades with the disparity's precision; the depth sigma follows it; 0: "
+        "exact GT, px",
     )
     learned_sigma_px: float = Field(
         1.5,
@@ -217,6 +218,8 @@ class DisparityConfig(_Section):
     def _check_range(self) -> DisparityConfig:
         if self.max_disparity_px <= self.min_disparity_px:
             raise ValueError("max_disparity_px must be greater than min_disparity_px")
+        if self.gt_noise_px > 0 and self.method != DisparityMethod.gt:
+            raise ValueError(f"gt_noise_px needs method gt (not {self.method.value})")
         return self
 
 

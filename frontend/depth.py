@@ -233,12 +233,15 @@ class DisparityDepth:
 
 
 class NoisyGTDepth:
-    """GT depth through a disparity with zero-mean Gaussian noise of ``disparity.gt_noise_px``:
-    ``d = f b / Z + n``, ``Z' = f b / d`` with the rectified pair's focal length and baseline
-    (``Z`` along the feature's camera stands for the rectified depth: the two cameras are
-    nearly parallel), sigma ``Z' sigma_d / d``. The noise of a track at a time is drawn from a
-    generator seeded by both, so a run is repeatable and a feature measured twice at one time
-    gets the same value. Disparities at most 0.5 px give no depth (as a matcher's would)."""
+    """GT depth of new landmarks through a disparity with zero-mean Gaussian noise of
+    ``disparity.gt_noise_px``: ``d = f b / Z + n``, ``Z' = f b / d`` with the rectified pair's
+    focal length and baseline (``Z`` along the feature's camera stands for the rectified depth:
+    the two cameras are nearly parallel), sigma ``Z' sigma_d / d``. The noise of a track at a
+    time is drawn from a generator seeded by both, so a run is repeatable and a feature
+    measured twice at one time gets the same value. Disparities at most 0.5 px give no depth;
+    the matchers' disparity range is not applied. Only the landmarks' depth is noisy: on a
+    side-by-side rig the network tracker still places new event tracks with the exact GT
+    disparity (:func:`disparity_source`)."""
 
     def __init__(self, seq: Sequence, config: EvvoConfig):
         ev, fr = config.data.event_camera, config.data.frame_camera

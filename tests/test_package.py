@@ -6,6 +6,7 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import tomllib
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -68,3 +69,15 @@ def test_openmp_threads_wait_passively_unless_the_user_chose():
     env["OMP_WAIT_POLICY"] = "ACTIVE"
     out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert out.stdout.strip() == "ACTIVE"
+
+
+def test_torch_openmp_threads_spin_no_more_when_evvo_comes_first():
+    """The setting reaches torch's OpenMP runtime (GNU libgomp: a spin count of 0)."""
+    code = "import evvo, torch; torch.set_num_threads(2); torch.ones(4).sum()"
+    env = {k: v for k, v in os.environ.items() if k != "OMP_WAIT_POLICY"}
+    env["OMP_DISPLAY_ENV"] = "VERBOSE"
+    out = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    if "GOMP_SPINCOUNT" not in out.stderr + out.stdout:
+        pytest.skip("torch's OpenMP runtime is not GNU libgomp")
+    assert "OMP_WAIT_POLICY = 'PASSIVE'" in out.stderr + out.stdout
+    assert "GOMP_SPINCOUNT = '0'" in out.stderr + out.stdout

@@ -248,6 +248,33 @@ def test_gt_depth_with_disparity_noise_is_repeatable_and_has_the_asked_spread(si
         np.testing.assert_allclose(sigma, z * 0.5 / (fb / z))
         later = TrackStep(20_000, "ovc/left", ids, np.zeros((n, 2)), None, depth_m=z_true)
         assert abs(np.corrcoef(fb / noisy(later, np.ones(n, bool))[0] - 6.0, err_px)[0, 1]) < 0.1
+        # a track's value does not depend on which others are asked with it
+        some = ids % 3 == 0
+        np.testing.assert_array_equal(noisy(step, some)[0], z[some])
+        # no depth in, or a disparity <= 0.5 px after the noise: no depth out
+        odd = TrackStep(
+            10_000,
+            "ovc/left",
+            np.arange(3),
+            np.zeros((3, 2)),
+            None,
+            depth_m=np.array([np.nan, -fb / 5.0, fb / 6.0]),  # none, d = -5 px, d = 6 px
+        )
+        z_odd, _ = noisy(odd, np.ones(3, bool))
+        assert np.isnan(z_odd[:2]).all() and np.isfinite(z_odd[2])
+        # the tracker's disparity (placing event tracks on the rig) stays exact
+        from evvo.frontend.depth import disparity_source
+
+        exact = disparity_source(seq, noisy_cfg, seq.rectification())
+        frame = seq.frames("ovc/left").at(int(seq.frames("ovc/left").ts_us[2]))
+        uv = np.array([[40.0, 40.0], [60.0, 50.0]])
+        d, sigma = exact(frame, uv)
+        np.testing.assert_array_equal(sigma, 0.0)
+        np.testing.assert_array_equal(
+            d, disparity_source(seq, cfg, seq.rectification())(frame, uv)[0]
+        )
+    with pytest.raises(ConfigError, match="gt_noise_px needs method gt"):
+        load_config(None, ["disparity.method=learned", "disparity.gt_noise_px=0.5"])
     with Sequence.open("m3ed/aligned", sim_root) as seq:
         with pytest.raises(ConfigError, match="side-by-side"):
             depth_source(seq, noisy_cfg)
