@@ -31,6 +31,7 @@ tracker:
   max_step_px: 15.0
   event_pixel_sigma_px: 1.5
   min_patch_events: 100
+  max_step_motion_px: null
   max_window_us: 40000
   device: cpu
   num_threads: null

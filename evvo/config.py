@@ -127,6 +127,13 @@ class TrackerConfig(_Section):
         description="a network step waits for this many events in the median feature patch "
         "(slow motion: longer windows, up to max_window_us); 0: step at every window",
     )
+    max_step_motion_px: float | None = Field(
+        None,
+        gt=0,
+        description="fast motion: split an event window into up to 4 network steps so that "
+        "each moves the tracks at most this far at the last step's median speed, px (null: "
+        "one step per window)",
+    )
     max_window_us: int = Field(
         40_000,
         gt=0,

@@ -17,6 +17,11 @@ events (or ``max_window_us`` have passed, or a frame or new tracks arrive), so a
 about as much motion as the network saw in training instead of a near-empty 10 ms patch
 (docs/benchmarks.md, "Feature tracking").
 
+Fast motion: with ``max_step_motion_px`` set, a window in which the tracks would move more than
+that (at the median speed of the last step) is split into up to ``MAX_SUBSTEPS`` equal network
+steps, so a step sees no more motion than the network saw in training; each keeps at least
+``min_patch_events`` events in the median patch (fast motion brings many events).
+
 Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
 """
 
@@ -33,6 +38,8 @@ from evvo.errors import TrackingError
 from evvo.frontend import klt
 from evvo.frontend.events import patch_cells, sbt_max_from_cells
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
+
+MAX_SUBSTEPS = 4  # network steps one event window may be split into at fast motion
 
 
 @dataclass
@@ -100,6 +107,7 @@ class HybridTracker:
         self._frame: np.ndarray | None = None
         self._frame_positions: dict[int, np.ndarray] = {}
         self._pending = _PendingEvents()
+        self._speed_px_per_us = 0.0  # median image speed of the tracks at the last step
 
     @torch.no_grad()
     def add(
@@ -148,7 +156,7 @@ class HybridTracker:
             if np.median(counts) < c.min_patch_events:
                 self._pending.hold(x, y, t_us_events, p, t0_us, t1_us)
                 return False
-        self._advance(t_us_events, p, t0_us, t1_us, cells)
+        self._advance_split(x, y, t_us_events, p, t0_us, t1_us, cells)
         return True
 
     def flush(self) -> int | None:
@@ -158,8 +166,43 @@ class HybridTracker:
         if held is None or len(held[2]) == 0 or not len(self.tracks):
             return None
         x, y, ts, p = held
-        self._advance(ts, p, t0_us, t1_us, patch_cells(x, y, self.tracks.uv, PATCH, PATCH))
+        cells = patch_cells(x, y, self.tracks.uv, PATCH, PATCH)
+        self._advance_split(x, y, ts, p, t0_us, t1_us, cells)
         return t1_us
+
+    def _substeps(self, window_us: int, t_us_events: np.ndarray, cells) -> int:
+        """Network steps for a window: enough that each sees at most ``max_step_motion_px`` of
+        image motion at the speed of the last step, at most ``MAX_SUBSTEPS``, and no more than
+        leave ``min_patch_events`` events in the median patch of each (slow motion lengthens
+        windows for those events; splitting must not undo it). 1 when off, before any step,
+        or when the events are not in time order."""
+        c = self.config
+        if c.max_step_motion_px is None or self._speed_px_per_us <= 0 or window_us <= 1:
+            return 1
+        n = int(np.ceil(self._speed_px_per_us * window_us / c.max_step_motion_px))
+        if c.min_patch_events and n > 1:
+            median = float(np.median(np.bincount(cells[0], minlength=len(self.tracks))))
+            n = min(n, int(median // c.min_patch_events))
+        if n <= 1 or np.any(np.diff(t_us_events) < 0):
+            return 1
+        return min(n, MAX_SUBSTEPS)
+
+    def _advance_split(self, x, y, t_us_events, p, t0_us: int, t1_us: int, cells) -> None:
+        """Advance through [t0_us, t1_us) in one network step, or, at fast motion, in equal
+        shorter ones (:meth:`_substeps`), each on its own events and patches."""
+        n = self._substeps(t1_us - t0_us, t_us_events, cells)
+        if n == 1:
+            self._advance(t_us_events, p, t0_us, t1_us, cells)
+            return
+        bounds = np.linspace(t0_us, t1_us, n + 1).round().astype(np.int64)
+        cut = np.searchsorted(t_us_events, bounds[1:-1])
+        starts, ends = np.concatenate([[0], cut]), np.concatenate([cut, [len(t_us_events)]])
+        for a, b, ta, tb in zip(starts, ends, bounds[:-1], bounds[1:], strict=True):
+            if not len(self.tracks):
+                return
+            sub = slice(int(a), int(b))
+            sub_cells = patch_cells(x[sub], y[sub], self.tracks.uv, PATCH, PATCH)
+            self._advance(t_us_events[sub], p[sub], int(ta), int(tb), sub_cells)
 
     @torch.no_grad()
     def _advance(self, t_us_events, p, t0_us: int, t1_us: int, cells) -> None:
@@ -171,7 +214,10 @@ class HybridTracker:
         delta, t.state = self.net(t.template, torch.from_numpy(patches).to(self.device), t.state)
         delta = delta.cpu().numpy().astype(np.float64)
         new = t.uv + delta
-        ok = (np.linalg.norm(delta, axis=1) <= self.config.max_step_px) & self._inside(new)
+        moved = np.linalg.norm(delta, axis=1)
+        ok = (moved <= self.config.max_step_px) & self._inside(new)
+        if ok.any():
+            self._speed_px_per_us = float(np.median(moved[ok])) / max(t1_us - t0_us, 1)
         t.uv = new
         self._keep(ok)  # a rejected step (too large, off the image) is not recorded
         self._record(t1_us)

@@ -99,6 +99,65 @@ def test_every_window_steps_without_the_event_threshold():
     assert [t for t, _ in tracker.history[0]] == [0, 10_000, 20_000, 30_000]
 
 
+def test_fast_motion_splits_a_window_into_shorter_network_steps(monkeypatch):
+    """With tracker.max_step_motion_px, a window in which the tracks would move further (at the
+    last step's median speed) is advanced in equal shorter steps, each on its own events, up
+    to MAX_SUBSTEPS and no more than leave min_patch_events in the median patch; without it,
+    or before the first step, one step per window."""
+    from evvo.frontend.tracker import MAX_SUBSTEPS
+
+    torch.manual_seed(0)
+    frame = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
+    for limit, speed_px_per_10ms, min_events, expected in [
+        (None, 8.0, 0, 1),
+        (4.0, 8.0, 0, 2),
+        (3.0, 8.0, 0, 3),
+        (0.5, 8.0, 0, MAX_SUBSTEPS),
+        (4.0, 3.0, 0, 1),
+        (0.5, 8.0, 25, 2),  # 60 events in the patch: two steps keep 25 or more each
+    ]:
+        config = TrackerConfig(
+            mode=TrackMode.events,
+            max_step_px=1e9,
+            min_patch_events=min_events,
+            max_step_motion_px=limit,
+        )
+        tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (64, 48))
+        tracker.add(np.array([0]), np.array([[32.0, 24.0]]), frame, 0)
+        windows = []
+        advance = tracker._advance
+
+        def spy(
+            t,
+            p,
+            t0,
+            t1,
+            cells,
+            advance=advance,
+            windows=windows,
+            tracker=tracker,
+            speed=speed_px_per_10ms / 10_000,
+        ):
+            windows.append((t0, t1, t.copy()))
+            advance(t, p, t0, t1, cells)
+            tracker._speed_px_per_us = speed  # as if the tracks moved this fast
+
+        monkeypatch.setattr(tracker, "_advance", spy)
+        rng = np.random.default_rng(1)
+        tracker.step(*_sparse_window(rng, 0, n=60))  # no speed known yet: one step
+        assert [(a, b) for a, b, _ in windows] == [(0, 10_000)]
+        x, y, t, p, t0, t1 = _sparse_window(rng, 10_000, n=60)
+        tracker.step(x, y, t, p, t0, t1)
+        steps = windows[1:]
+        assert len(steps) == expected, (limit, speed_px_per_10ms)
+        bounds = [a for a, _, _ in steps] + [steps[-1][1]]
+        np.testing.assert_allclose(bounds, np.linspace(10_000, 20_000, expected + 1), atol=1)
+        # every event in exactly one sub-step, inside its bounds
+        np.testing.assert_array_equal(np.concatenate([e for _, _, e in steps]), t)
+        assert all(((e >= a) & (e < b)).all() for a, b, e in steps)
+        assert tracker.history[0][-1][0] == 20_000
+
+
 def test_eval_tracks_events_and_hybrid(aligned):
     data, ckpt = aligned
     runner = CliRunner()
