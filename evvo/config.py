@@ -131,8 +131,9 @@ class TrackerConfig(_Section):
         None,
         gt=0,
         description="fast motion: split an event window into up to 4 network steps so that "
-        "each moves the tracks at most this far at the last step's median speed, px (null: "
-        "one step per window)",
+        "each moves the tracks at most this far at the last step's median speed, but into no "
+        "more than leave about min_patch_events per median patch, px (null: one step per "
+        "window)",
     )
     max_window_us: int = Field(
         40_000,

@@ -19,8 +19,10 @@ about as much motion as the network saw in training instead of a near-empty 10 m
 
 Fast motion: with ``max_step_motion_px`` set, a window in which the tracks would move more than
 that (at the median speed of the last step) is split into up to ``MAX_SUBSTEPS`` equal network
-steps, so a step sees no more motion than the network saw in training; each keeps at least
-``min_patch_events`` events in the median patch (fast motion brings many events).
+steps, so a step sees no more motion than the network saw in training, but into no more than
+leave about ``min_patch_events`` events per median patch (fast motion brings many events). The
+speed is the median motion of the last network step; it restarts at zero when a track set
+starts from nothing. ``max_step_px`` applies to each of the shorter steps.
 
 Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
 """
@@ -123,6 +125,8 @@ class HybridTracker:
         if len(ids) == 0:
             return
         self.flush()  # the new tracks' first step starts at their birth
+        if not len(self.tracks):
+            self._speed_px_per_us = 0.0  # a fresh set: no speed from tracks long gone
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         offset = np.zeros_like(uv) if offset is None else np.asarray(offset, np.float64)
         enc = self.net.encode_template(templates_from_frame(frame, uv + offset).to(self.device))
@@ -173,19 +177,21 @@ class HybridTracker:
     def _substeps(self, window_us: int, t_us_events: np.ndarray, cells) -> int:
         """Network steps for a window: enough that each sees at most ``max_step_motion_px`` of
         image motion at the speed of the last step, at most ``MAX_SUBSTEPS``, and no more than
-        leave ``min_patch_events`` events in the median patch of each (slow motion lengthens
-        windows for those events; splitting must not undo it). 1 when off, before any step,
-        or when the events are not in time order."""
+        leave about ``min_patch_events`` events in the median patch of each (the window's
+        median count over the steps: slow motion lengthens windows for those events, and
+        splitting must not undo it). 1 when off, before any step, or when the events are not
+        in time order."""
         c = self.config
         if c.max_step_motion_px is None or self._speed_px_per_us <= 0 or window_us <= 1:
             return 1
-        n = int(np.ceil(self._speed_px_per_us * window_us / c.max_step_motion_px))
-        if c.min_patch_events and n > 1:
+        motion_px = self._speed_px_per_us * window_us
+        n = int(min(np.ceil(motion_px / c.max_step_motion_px), MAX_SUBSTEPS, window_us))
+        if n > 1 and c.min_patch_events:
             median = float(np.median(np.bincount(cells[0], minlength=len(self.tracks))))
             n = min(n, int(median // c.min_patch_events))
-        if n <= 1 or np.any(np.diff(t_us_events) < 0):
+        if n > 1 and np.any(np.diff(t_us_events) < 0):
             return 1
-        return min(n, MAX_SUBSTEPS)
+        return max(n, 1)
 
     def _advance_split(self, x, y, t_us_events, p, t0_us: int, t1_us: int, cells) -> None:
         """Advance through [t0_us, t1_us) in one network step, or, at fast motion, in equal

@@ -124,7 +124,7 @@ def test_fast_motion_splits_a_window_into_shorter_network_steps(monkeypatch):
         )
         tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (64, 48))
         tracker.add(np.array([0]), np.array([[32.0, 24.0]]), frame, 0)
-        windows = []
+        windows, measured = [], []
         advance = tracker._advance
 
         def spy(
@@ -135,17 +135,22 @@ def test_fast_motion_splits_a_window_into_shorter_network_steps(monkeypatch):
             cells,
             advance=advance,
             windows=windows,
+            measured=measured,
             tracker=tracker,
             speed=speed_px_per_10ms / 10_000,
         ):
             windows.append((t0, t1, t.copy()))
             advance(t, p, t0, t1, cells)
+            measured.append(tracker._speed_px_per_us)
             tracker._speed_px_per_us = speed  # as if the tracks moved this fast
 
         monkeypatch.setattr(tracker, "_advance", spy)
         rng = np.random.default_rng(1)
         tracker.step(*_sparse_window(rng, 0, n=60))  # no speed known yet: one step
         assert [(a, b) for a, b, _ in windows] == [(0, 10_000)]
+        # the real step measured the speed (median motion / window) before the spy set it
+        moved = np.linalg.norm(tracker.history[0][1][1] - tracker.history[0][0][1])
+        assert measured[0] == pytest.approx(moved / 10_000) and moved > 0
         x, y, t, p, t0, t1 = _sparse_window(rng, 10_000, n=60)
         tracker.step(x, y, t, p, t0, t1)
         steps = windows[1:]
