@@ -156,8 +156,7 @@ class HybridTracker:
         cells = patch_cells(x, y, t.uv, PATCH, PATCH)  # counted here, filled by _advance
         c = self.config
         if c.min_patch_events and t1_us - t0_us < c.max_window_us:
-            counts = np.bincount(cells[0], minlength=len(t))
-            if np.median(counts) < c.min_patch_events:
+            if self._median_patch_events(cells) < c.min_patch_events:
                 self._pending.hold(x, y, t_us_events, p, t0_us, t1_us)
                 return False
         self._advance_split(x, y, t_us_events, p, t0_us, t1_us, cells)
@@ -174,6 +173,10 @@ class HybridTracker:
         self._advance_split(x, y, ts, p, t0_us, t1_us, cells)
         return t1_us
 
+    def _median_patch_events(self, cells) -> float:
+        """Events in the median track's patch, from :func:`patch_cells`' output."""
+        return float(np.median(np.bincount(cells[0], minlength=len(self.tracks))))
+
     def _substeps(self, window_us: int, t_us_events: np.ndarray, cells) -> int:
         """Network steps for a window: enough that each sees at most ``max_step_motion_px`` of
         image motion at the speed of the last step, at most ``MAX_SUBSTEPS``, and no more than
@@ -187,8 +190,7 @@ class HybridTracker:
         motion_px = self._speed_px_per_us * window_us
         n = int(min(np.ceil(motion_px / c.max_step_motion_px), MAX_SUBSTEPS, window_us))
         if n > 1 and c.min_patch_events:
-            median = float(np.median(np.bincount(cells[0], minlength=len(self.tracks))))
-            n = min(n, int(median // c.min_patch_events))
+            n = min(n, int(self._median_patch_events(cells) // c.min_patch_events))
         if n > 1 and np.any(np.diff(t_us_events) < 0):
             return 1
         return max(n, 1)
