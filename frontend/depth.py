@@ -145,6 +145,17 @@ class ClassicalMatcher:
         return d, np.full(len(d), self.config.classical_sigma_px)
 
 
+def side_by_side_rectification(seq: Sequence, config: EvvoConfig, what: str, hint: str = ""):
+    """The rectified event / frame pair of ``config.data``'s cameras; a one-line
+    :class:`ConfigError` naming ``what`` needs it when the rig is aligned (no baseline)."""
+    ev, fr = config.data.event_camera, config.data.frame_camera
+    if seq.is_aligned_rig(ev, fr):
+        raise ConfigError(
+            f"{seq.name}: {what} needs a side-by-side rig (an aligned rig has no baseline){hint}"
+        )
+    return seq.rectification(ev, fr, config.data.rectify_alpha)
+
+
 class DisparityDepth:
     """Depth of features at frames from a disparity matcher (classical or learned):
     ``Z_rect = f * baseline / d``, turned into the depth along the feature's camera.
@@ -159,14 +170,11 @@ class DisparityDepth:
     HISTORY = 4  # frames of disparity kept per track
 
     def __init__(self, seq: Sequence, config: EvvoConfig, matcher_cls):
-        ev, fr = config.data.event_camera, config.data.frame_camera
-        if seq.is_aligned_rig(ev, fr):
-            raise ConfigError(
-                f"{seq.name}: --disparity {config.disparity.method.value} needs a side-by-side "
-                "rig (an aligned rig has no baseline); use --disparity gt"
-            )
-        self.rect = seq.rectification(ev, fr, config.data.rectify_alpha)
-        self.frame_camera = fr
+        method = config.disparity.method.value
+        self.rect = side_by_side_rectification(
+            seq, config, f"--disparity {method}", "; use --disparity gt"
+        )
+        self.frame_camera = config.data.frame_camera
         self.config = config.disparity
         self.matcher = matcher_cls(seq, config, self.rect)
         self._history: dict[int, list[tuple[int, float, float]]] = {}  # (t_us, d, sigma) px
@@ -244,13 +252,7 @@ class NoisyGTDepth:
     disparity (:func:`disparity_source`)."""
 
     def __init__(self, seq: Sequence, config: EvvoConfig):
-        ev, fr = config.data.event_camera, config.data.frame_camera
-        if seq.is_aligned_rig(ev, fr):
-            raise ConfigError(
-                f"{seq.name}: disparity.gt_noise_px needs a side-by-side rig (an aligned rig has "
-                "no baseline)"
-            )
-        rect = seq.rectification(ev, fr, config.data.rectify_alpha)
+        rect = side_by_side_rectification(seq, config, "disparity.gt_noise_px")
         self.focal_baseline_px_m = rect.focal_px * rect.baseline_m
         self.noise_px = config.disparity.gt_noise_px
         self.gt = GTDepth(seq, config)

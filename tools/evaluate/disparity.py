@@ -159,7 +159,7 @@ def evaluate_disparity(
     """Metrics of ``method`` at the GT tracks' points (``points="tracks"``) or at the Harris
     corners the pipeline detects in every rectified frame (``"corners"``, GT from the depth
     maps; with ``by_depth_edge``: the corners on depth edges and the flat ones apart)."""
-    from evvo.frontend.depth import matcher_class
+    from evvo.frontend.depth import matcher_class, side_by_side_rectification
 
     config = config or EvvoConfig()
     method = DisparityMethod(method)
@@ -170,11 +170,8 @@ def evaluate_disparity(
     with Sequence.open(sequence, data_root) as seq:
         if not seq.paths.tracks_gt.is_file():
             raise GroundTruthError(f"{seq.paths.tracks_gt}: no GT tracks (simulated only)")
-        ev, fr = config.data.event_camera, config.data.frame_camera
-        if seq.is_aligned_rig(ev, fr):
-            raise ConfigError(f"{seq.name}: an aligned rig has no disparity")
-        rect = seq.rectification(ev, fr, config.data.rectify_alpha)
-        frames = seq.frames(fr)
+        rect = side_by_side_rectification(seq, config, "evvo eval-disparity")
+        frames = seq.frames(config.data.frame_camera)
         samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
         matcher = matcher_class(method)(seq, config, rect)
         corners = CornerDisparity(seq, rect) if points == "corners" else None
