@@ -26,7 +26,7 @@ from evvo.frontend.depth import depth_source
 from evvo.frontend.track_sources import track_steps
 from evvo.outputs import KeyframeSink, LandmarkSink
 from evvo.progress import ProgressBar
-from evvo.resources import peak_rss_mb
+from evvo.resources import library_versions, peak_rss_mb
 from evvo.sequence.calib import undistort_points
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.evaluate.trajectory import TumWriter
@@ -116,6 +116,7 @@ def run_pipeline(
         "tracks": config.tracker.mode.value,
         "disparity": config.disparity.method.value,
         "config": config_to_dict(config),
+        "versions": library_versions(),
     }
     timer = StageTimer()
     with Sequence.open(sequence, data_root) as seq:

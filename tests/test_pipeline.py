@@ -64,6 +64,11 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     points = read_ply_points(out / "landmarks.ply")
     assert len(points) == info["num_landmarks"] > 10 and np.isfinite(points).all()
     assert info["realtime_factor"] > 0  # measured, not asserted: no timed tests
+    import cv2
+
+    # the libraries that shape the numbers, as installed (cv2 reports its version shorter)
+    assert info["versions"]["opencv"].startswith(cv2.__version__), info["versions"]
+    assert info["versions"]["numpy"] == np.__version__ and info["versions"]["gtsam"]
     # only the event network's steps between frames are fused with the motion prediction
     assert (info["counts"]["poses_fused"] > 0) == (tracks == "hybrid"), info["counts"]
     ev = runner.invoke(

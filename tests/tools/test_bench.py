@@ -32,6 +32,7 @@ def test_bench_quick_reports_every_figure(tmp_path):
         assert r["events_per_s"] > 0 and r["peak_rss_mb"] > 0 and r["windows"] > 0
     assert report["decompress_only"]["events"] == 200_000
     assert report["machine"]["cpu_count"] >= 1
+    assert report["machine"]["opencv"] and report["machine"]["gtsam"]
     patches = full["patches"]["rows"]
     assert [r["features"] for r in patches] == [16, 64]
     assert all(r["speedup"] > 1 and r["vectorised_ms"] > 0 for r in patches)

@@ -28,7 +28,7 @@ import h5py
 import numpy as np
 
 from evvo.progress import ProgressBar
-from evvo.resources import peak_rss_mb
+from evvo.resources import library_versions, peak_rss_mb
 from evvo.sequence.calib import CameraCalibration
 from evvo.sequence.chunks import fast_path_available
 from evvo.sequence.writer import EVENT_CHUNK, M3EDWriter
@@ -211,21 +211,11 @@ def _cpu_model() -> str:
     return platform.processor() or platform.machine()
 
 
-def _version(dist: str, module) -> str:
-    from importlib.metadata import PackageNotFoundError, version
-
-    try:
-        return version(dist)
-    except PackageNotFoundError:
-        return getattr(module, "__version__", "unknown")
-
-
 def machine_info() -> dict:
     """What the figures depend on: CPU, core count, library versions, GPU if any."""
-    import gtsam
-    import h5py as _h5py
     import torch
 
+    versions = library_versions()
     return {
         "platform": platform.platform(),
         "processor": platform.processor() or platform.machine(),
@@ -233,12 +223,14 @@ def machine_info() -> dict:
         "torch": torch.__version__,
         "torch_threads": torch.get_num_threads(),
         "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
-        "gtsam": _version("gtsam", gtsam),
+        "gtsam": versions["gtsam"],
+        "opencv": versions["opencv"],
         "cpu_count": os.cpu_count(),
-        "python": platform.python_version(),
-        "numpy": np.__version__,
-        "h5py": _h5py.__version__,
-        "hdf5": _h5py.version.hdf5_version,
+        "python": versions["python"],
+        "numpy": versions["numpy"],
+        "scipy": versions["scipy"],
+        "h5py": versions["h5py"],
+        "hdf5": h5py.version.hdf5_version,
         "python_lzf": fast_path_available(),
     }
 
