@@ -131,14 +131,18 @@ class FrameAttention(nn.Module):
 def for_inference(net: nn.Module) -> nn.Module:
     """Eval mode, each convolution's batch norm folded into its weights and bias (64
     features on this CPU: tracker step 8.7 % and disparity forward 10.8 % faster, outputs
-    equal to about 6e-6 px with the committed weights), and the weights in
-    channels-last layout: oneDNN's convolutions on 31x31 patches run about 25 % faster on this
-    CPU in that layout (``evvo bench --only latency``). Inputs may stay contiguous. For
-    inference only: the folded network no longer trains like the original."""
+    equal to about 6e-6 px with the committed weights), the activations in place (each
+    LeakyReLU overwrites the fresh output of the layer before it: no allocation, the same
+    outputs), and the weights in channels-last layout: oneDNN's convolutions on 31x31 patches
+    run about 25 % faster on this CPU in that layout (``evvo bench --only latency``). Inputs
+    may stay contiguous. For inference only: the folded network no longer trains like the
+    original."""
     net = net.eval()
     for module in net.modules():
         if isinstance(module, nn.Sequential):
             _fold_batch_norms(module)
+        if isinstance(module, nn.LeakyReLU):
+            module.inplace = True
     return net.to(memory_format=torch.channels_last)
 
 

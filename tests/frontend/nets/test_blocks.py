@@ -64,6 +64,7 @@ def test_folded_tracker_matches_the_eval_network():
     net = _randomised(TrackerNet.from_preset("cpu"))
     folded = for_inference(copy.deepcopy(net))
     assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.modules())
+    assert all(m.inplace for m in folded.modules() if isinstance(m, nn.LeakyReLU))
     template, events = torch.rand(5, 1, 31, 31), torch.rand(5, 10, 31, 31)
     with torch.no_grad():
         enc, enc_f = net.encode_template(template), folded.encode_template(template)
@@ -83,6 +84,7 @@ def test_folded_disparity_network_matches_the_eval_network():
     net = _randomised(DisparityNet.from_preset("cpu", peak_prior=True, uncertainty=True))
     folded = for_inference(copy.deepcopy(net))
     assert not any(isinstance(m, nn.BatchNorm2d) for m in folded.modules())
+    assert all(m.inplace for m in folded.modules() if isinstance(m, nn.LeakyReLU))
     fused = {}  # the vector both heads read, after every folded layer
     for name, m in (("eval", net), ("folded", folded)):
         m.attention.register_forward_hook(lambda _m, _i, out, name=name: fused.update({name: out}))
