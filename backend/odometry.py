@@ -94,6 +94,7 @@ class OdometryCounts:
     landmarks_triangulated: int = 0  # depth from the track's motion, not its disparity
     landmarks_kept: int = 0  # carried into the window that replaced a failed one (not created)
     poses_fused: int = 0  # steps tracked by events alone: PnP fused with the motion prediction
+    landmarks_behind: int = 0  # slid along their rays behind the camera: retired by the window
 
 
 @dataclass(frozen=True)
@@ -330,6 +331,7 @@ class Odometry:
         ranges = self._ranges_again(camera, uv_px, lm, use, depth_fn)
         try:
             T = self.window.update(k, t_s, T_guess, [obs], new, ranges)
+            self.counts.landmarks_behind += len(self.window.retired)
             jump = _jump(T, T_guess, self.config)
             if jump:
                 raise BackendError(f"smoother pose {jump}")

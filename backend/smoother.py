@@ -35,6 +35,7 @@ from evvo.backend.geometry import (
     pose_is_sane,
     reprojection_error_px,
     to_pose3,
+    transform_points,
 )
 from evvo.config import BackendConfig, RangeModel, SmootherKind
 from evvo.errors import BackendError
@@ -44,6 +45,9 @@ log = logging.getLogger(__name__)
 
 PRIOR_SIGMAS = np.array([1e-3] * 3 + [1e-3] * 3)  # rotation rad, translation m (gtsam order)
 BETWEEN_SIGMAS = np.array([0.3] * 3 + [0.5] * 3)  # weak: only keeps sparse keyframes determined
+# a landmark closer than this in front of the new keyframe (or behind it) is retired, m
+MIN_DEPTH_M = 0.05
+RETIRED_SIGMA_M = 1.0  # the prior that keeps a retired landmark determined, m
 
 
 def X(k: int) -> int:
@@ -124,6 +128,7 @@ class SlidingWindow:
         huber = gtsam.noiseModel.mEstimator.Huber.Create(config.huber_k)
         self._pixel_noise = gtsam.noiseModel.Robust.Create(huber, base)
         self.state = WindowState()
+        self.retired = np.zeros(0, np.int64)  # landmarks the last update retired (behind)
         self._last_seen_s: dict[int, float] = {}
         self._last_keyframe: tuple[int, float] | None = None
         self.num_updates = 0
@@ -164,6 +169,7 @@ class SlidingWindow:
         """
         self._forget_old(t_s)
         graph = gtsam.NonlinearFactorGraph()
+        self.retired = self._retire_behind(graph, guess_T_world_body)
         values = gtsam.Values()
         stamps: dict[int, float] = {}
         xk = X(keyframe)
@@ -250,6 +256,23 @@ class SlidingWindow:
             return np.array([e])
 
         return gtsam.CustomFactor(noise, [xk, L(j)], error)
+
+    def _retire_behind(self, graph: gtsam.NonlinearFactorGraph, T_world_body: np.ndarray):
+        """Retire the landmarks that slid along their rays to behind the body (an uncertain
+        depth can): their projection factors then have no Jacobian (gtsam's cheirality
+        case), which would leave the system indeterminate at the next relinearisation. Each
+        gets a weak prior at its estimate, which keeps it determined until it leaves the
+        window, and no new factor. Returns their ids (M,)."""
+        if not self.state.landmarks:
+            return np.zeros(0, np.int64)
+        ids = np.array(list(self.state.landmarks), np.int64)
+        p_world = np.array([self.state.landmarks[j] for j in ids.tolist()])
+        z_body = transform_points(invert_se3(T_world_body), p_world)[:, 2]
+        behind = ids[z_body < MIN_DEPTH_M]
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, RETIRED_SIGMA_M)
+        for j in behind.tolist():
+            graph.add(gtsam.PriorFactorPoint3(L(j), self.state.landmarks.pop(j), noise))
+        return behind
 
     def reprojection_errors(self, keyframe: int, obs: Observations) -> np.ndarray:
         """(N,) px error of each observation against the current estimates (inf if unknown)."""

@@ -71,3 +71,46 @@ def test_an_indeterminate_window_is_a_one_line_error_naming_the_landmark():
     assert "\n" not in message
     assert "Indeterminate linear system" in message and "(Symbol: l1)" in message
     assert "Thrown when" not in message
+
+
+def test_a_landmark_behind_the_new_keyframe_is_retired_and_the_window_goes_on():
+    """A landmark the camera has passed (or one whose uncertain depth slid along its ray to
+    behind the camera: its projection factors then have no Jacobian, and gtsam would find the
+    system indeterminate) is retired at the next keyframe: a weak prior keeps it determined,
+    it gets no new factor (a stale observation of it is ignored) and is not read back."""
+    from evvo.backend.geometry import project_pinhole
+    from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
+    from evvo.config import BackendConfig
+
+    K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
+    window = SlidingWindow({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    rng = np.random.default_rng(0)
+    far = np.column_stack(
+        [rng.uniform(-3, 3, 30), rng.uniform(-1.5, 1.5, 30), rng.uniform(8, 12, 30)]
+    )
+    points = np.vstack([far, [[0.2, 0.1, 1.0]]])  # the last one 1 m ahead of the first pose
+    ids = np.arange(len(points))
+
+    def observe(T_world_body, which):
+        T = np.linalg.inv(T_world_body)
+        uv, _ = project_pinhole(K, points[which] @ T[:3, :3].T + T[:3, 3])
+        return Observations("ev", ids[which], uv)
+
+    everything = np.ones(len(points), bool)
+    ranges = np.linalg.norm(points, axis=1)
+    new = NewLandmarks(ids, points.copy(), ranges, np.full(len(points), 0.05))
+    window.update(0, 0.0, np.eye(4), [observe(np.eye(4), everything)], new)
+    assert len(window.retired) == 0 and len(window.state.landmarks) == len(points)
+    past = np.eye(4)
+    past[2, 3] = 2.0  # 2 m forward: the near landmark is now 1 m behind the body
+    seen = everything.copy()
+    seen[-1] = False
+    T = window.update(1, 0.2, past, [observe(past, seen)], NewLandmarks.empty())
+    assert window.retired.tolist() == [ids[-1]] and ids[-1] not in window.state.landmarks
+    assert np.linalg.norm(T[:3, 3] - past[:3, 3]) < 0.01
+    further = past.copy()
+    further[2, 3] = 2.2
+    stale = Observations("ev", ids, np.vstack([observe(further, seen).uv_px, [[160.0, 90.0]]]))
+    T = window.update(2, 0.4, further, [stale], NewLandmarks.empty())
+    assert len(window.retired) == 0 and ids[-1] not in window.state.landmarks
+    assert np.linalg.norm(T[:3, 3] - further[:3, 3]) < 0.01
