@@ -127,7 +127,9 @@ def test_pose_supervision_is_consistent_and_trains(tiny_config):
     np.testing.assert_allclose(reproject(triangulate_dlt(xy, poses), poses), xy, atol=3e-3)
     torch.manual_seed(0)
     net = TrackerNet.from_preset("cpu")
-    opt = torch.optim.Adam(net.parameters(), lr=3e-3)
+    # lr 1e-3: the targets come from the predictions' own triangulation, and from random
+    # weights at 3e-3 the loss falls for ten steps, then diverges (0.23 -> 0.08 -> 0.42)
+    opt = torch.optim.Adam(net.parameters(), lr=1e-3)
     ids = np.arange(min(8, len(gt)))
     losses = []
     for _ in range(20):
@@ -136,7 +138,7 @@ def test_pose_supervision_is_consistent_and_trains(tiny_config):
         loss.backward()
         opt.step()
         losses.append(loss.item())
-    assert np.isfinite(losses).all() and np.mean(losses[-5:]) < np.mean(losses[:5])
+    assert np.isfinite(losses).all() and np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
     assert "endpoint_px" in info
 
 
