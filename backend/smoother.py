@@ -35,7 +35,6 @@ from evvo.backend.geometry import (
     pose_is_sane,
     reprojection_error_px,
     to_pose3,
-    transform_points,
 )
 from evvo.config import BackendConfig, RangeModel, SmootherKind
 from evvo.errors import BackendError
@@ -45,9 +44,9 @@ log = logging.getLogger(__name__)
 
 PRIOR_SIGMAS = np.array([1e-3] * 3 + [1e-3] * 3)  # rotation rad, translation m (gtsam order)
 BETWEEN_SIGMAS = np.array([0.3] * 3 + [0.5] * 3)  # weak: only keeps sparse keyframes determined
-# a landmark closer than this in front of the new keyframe (or behind it) is retired, m
+# a landmark closer than this in front of a camera that saw it (or behind it) is retired, m
 MIN_DEPTH_M = 0.05
-RETIRED_SIGMA_M = 1.0  # the prior that keeps a retired landmark determined, m
+PIN_SIGMA_M = 1.0  # the prior that keeps a retired or discarded landmark determined, m
 
 
 def X(k: int) -> int:
@@ -129,6 +128,8 @@ class SlidingWindow:
         self._pixel_noise = gtsam.noiseModel.Robust.Create(huber, base)
         self.state = WindowState()
         self.retired = np.zeros(0, np.int64)  # landmarks the last update retired (behind)
+        self._seen_by: dict[int, set[tuple[int, str]]] = {}  # landmark -> (keyframe, camera)
+        self._to_pin: dict[int, np.ndarray] = {}  # discarded landmarks, pinned at the next update
         self._last_seen_s: dict[int, float] = {}
         self._last_keyframe: tuple[int, float] | None = None
         self.num_updates = 0
@@ -144,6 +145,9 @@ class SlidingWindow:
         else:
             self._smoother = gtsam.BatchFixedLagSmoother(self.config.lag_s)
         self.state = WindowState()
+        self.retired = np.zeros(0, np.int64)
+        self._seen_by = {}
+        self._to_pin = {}
         self._last_seen_s = {}
         self._last_keyframe = None
 
@@ -169,7 +173,8 @@ class SlidingWindow:
         """
         self._forget_old(t_s)
         graph = gtsam.NonlinearFactorGraph()
-        self.retired = self._retire_behind(graph, guess_T_world_body)
+        self.retired = self._retire_behind()
+        self._pin_removed(graph)
         values = gtsam.Values()
         stamps: dict[int, float] = {}
         xk = X(keyframe)
@@ -219,6 +224,7 @@ class SlidingWindow:
                 )
                 stamps[L(j)] = t_s
                 self._last_seen_s[j] = t_s
+                self._seen_by.setdefault(j, set()).add((keyframe, obs.camera))
         try:
             self._smoother.update(graph, values, stamps)
             estimate = self._smoother.calculateEstimate()
@@ -257,22 +263,38 @@ class SlidingWindow:
 
         return gtsam.CustomFactor(noise, [xk, L(j)], error)
 
-    def _retire_behind(self, graph: gtsam.NonlinearFactorGraph, T_world_body: np.ndarray):
-        """Retire the landmarks that slid along their rays to behind the body (an uncertain
-        depth can): their projection factors then have no Jacobian (gtsam's cheirality
-        case), which would leave the system indeterminate at the next relinearisation. Each
-        gets a weak prior at its estimate, which keeps it determined until it leaves the
-        window, and no new factor. Returns their ids (M,)."""
-        if not self.state.landmarks:
-            return np.zeros(0, np.int64)
-        ids = np.array(list(self.state.landmarks), np.int64)
-        p_world = np.array([self.state.landmarks[j] for j in ids.tolist()])
-        z_body = transform_points(invert_se3(T_world_body), p_world)[:, 2]
-        behind = ids[z_body < MIN_DEPTH_M]
-        noise = gtsam.noiseModel.Isotropic.Sigma(3, RETIRED_SIGMA_M)
-        for j in behind.tolist():
-            graph.add(gtsam.PriorFactorPoint3(L(j), self.state.landmarks.pop(j), noise))
-        return behind
+    def _retire_behind(self) -> np.ndarray:
+        """Retire the landmarks whose estimate lies behind a camera that saw them in the window
+        (a depth that is nearly unknown lets a landmark slide along its ray through the
+        camera). There gtsam's projection factors have no Jacobian (its cheirality case): with
+        every one of them so, only the range factor would hold the landmark, and the next
+        relinearisation would find the system indeterminate. A retired landmark gets no new
+        factor and is pinned (:meth:`_pin_removed`). Returns their ids (M,)."""
+        behind = []
+        for j, p_world in self.state.landmarks.items():
+            for k, camera in self._seen_by.get(j, ()):
+                T_world_body = self.state.poses.get(k)
+                if T_world_body is None:
+                    continue  # that keyframe left the window
+                T_cam_world = invert_se3(T_world_body @ self.cameras[camera].T_body_cam)
+                if (T_cam_world[:3, :3] @ p_world + T_cam_world[:3, 3])[2] < MIN_DEPTH_M:
+                    behind.append(j)
+                    break
+        if behind:
+            log.debug("landmarks behind a camera that saw them, retired: %s", behind)
+        self.discard(np.array(behind, np.int64))
+        return np.array(behind, np.int64)
+
+    def _pin_removed(self, graph: gtsam.NonlinearFactorGraph) -> None:
+        """A weak prior at its estimate on each landmark taken out of use since the last
+        update (retired or discarded) that is still in the smoother: its old factors stay,
+        and should they all lose their Jacobian (the landmark behind the cameras), the prior
+        keeps it determined until it leaves the window."""
+        noise = gtsam.noiseModel.Isotropic.Sigma(3, PIN_SIGMA_M)
+        for j, p_world in self._to_pin.items():
+            if j in self._last_seen_s:  # not marginalised yet
+                graph.add(gtsam.PriorFactorPoint3(L(j), p_world, noise))
+        self._to_pin = {}
 
     def reprojection_errors(self, keyframe: int, obs: Observations) -> np.ndarray:
         """(N,) px error of each observation against the current estimates (inf if unknown)."""
@@ -286,9 +308,12 @@ class SlidingWindow:
         return err
 
     def discard(self, ids: np.ndarray) -> None:
-        """Stop using landmarks (outliers): no new factors; the smoother marginalises them."""
+        """Stop using landmarks (outliers): no new factors, a weak prior at the next update
+        (:meth:`_pin_removed`); the smoother marginalises them."""
         for j in ids.tolist():
-            self.state.landmarks.pop(int(j), None)
+            p_world = self.state.landmarks.pop(int(j), None)
+            if p_world is not None:
+                self._to_pin[int(j)] = p_world
 
     @property
     def window_size(self) -> tuple[int, int]:
@@ -317,6 +342,11 @@ class SlidingWindow:
                     landmarks[j] = np.asarray(estimate.atPoint3(key), np.float64)
         self.state.poses = poses
         self.state.landmarks = landmarks
+        self._seen_by = {  # bounded: the window's landmarks, seen from the window's keyframes
+            j: {(k, cam) for k, cam in seen if k in poses}
+            for j, seen in self._seen_by.items()
+            if j in landmarks
+        }
 
 
 def gtsam_error_summary(err: BaseException) -> str:

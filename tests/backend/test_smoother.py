@@ -73,44 +73,72 @@ def test_an_indeterminate_window_is_a_one_line_error_naming_the_landmark():
     assert "Thrown when" not in message
 
 
-def test_a_landmark_behind_the_new_keyframe_is_retired_and_the_window_goes_on():
-    """A landmark the camera has passed (or one whose uncertain depth slid along its ray to
-    behind the camera: its projection factors then have no Jacobian, and gtsam would find the
-    system indeterminate) is retired at the next keyframe: a weak prior keeps it determined,
-    it gets no new factor (a stale observation of it is ignored) and is not read back."""
-    from evvo.backend.geometry import project_pinhole
-    from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
-    from evvo.config import BackendConfig
-
-    K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
-    window = SlidingWindow({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
-    rng = np.random.default_rng(0)
-    far = np.column_stack(
-        [rng.uniform(-3, 3, 30), rng.uniform(-1.5, 1.5, 30), rng.uniform(8, 12, 30)]
+def _slide_behind_window(monkeypatch, smoother: str, retire: bool):
+    """A landmark with a nearly unknown depth (sigma 80 m at 5 m, as a far point's disparity
+    gives) that a later range measurement pulls along its ray through the camera that saw it:
+    three keyframes on a rig whose camera is offset from the body. Returns the window."""
+    from evvo.backend.geometry import project_pinhole, transform_points
+    from evvo.backend.smoother import (
+        NewLandmarks,
+        Observations,
+        PinholeCamera,
+        Ranges,
+        SlidingWindow,
     )
-    points = np.vstack([far, [[0.2, 0.1, 1.0]]])  # the last one 1 m ahead of the first pose
-    ids = np.arange(len(points))
+    from evvo.config import BackendConfig
+    from evvo.sequence.calib import invert_se3
+
+    if not retire:
+        monkeypatch.setattr(SlidingWindow, "_retire_behind", lambda self: np.zeros(0, np.int64))
+    K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
+    T_body_cam = se3_exp(np.array([0.02, 0.0, 0.0, 0.0, -0.07, 0.0]))  # 7 cm above, tilted
+    window = SlidingWindow({"cam": PinholeCamera(K, T_body_cam)}, BackendConfig(smoother=smoother))
+    rng = np.random.default_rng(0)
+    n = 30
+    far = np.column_stack([rng.uniform(-6, 6, n), rng.uniform(-3, 3, n), rng.uniform(20, 30, n)])
+    T0 = np.eye(4)
+    p_cam = np.array([[0.0, 0.0, 5.0]])
+    slider = transform_points(T0 @ T_body_cam, p_cam)  # 5 m along the camera's optical axis
+    points = np.vstack([far, slider])
+    ids = np.arange(n + 1)
 
     def observe(T_world_body, which):
-        T = np.linalg.inv(T_world_body)
-        uv, _ = project_pinhole(K, points[which] @ T[:3, :3].T + T[:3, 3])
-        return Observations("ev", ids[which], uv)
+        p = transform_points(invert_se3(T_world_body @ T_body_cam), points[which])
+        uv, _ = project_pinhole(K, p)
+        return Observations("cam", ids[which], uv)
 
-    everything = np.ones(len(points), bool)
-    ranges = np.linalg.norm(points, axis=1)
-    new = NewLandmarks(ids, points.copy(), ranges, np.full(len(points), 0.05))
-    window.update(0, 0.0, np.eye(4), [observe(np.eye(4), everything)], new)
-    assert len(window.retired) == 0 and len(window.state.landmarks) == len(points)
-    past = np.eye(4)
-    past[2, 3] = 2.0  # 2 m forward: the near landmark is now 1 m behind the body
-    seen = everything.copy()
-    seen[-1] = False
-    T = window.update(1, 0.2, past, [observe(past, seen)], NewLandmarks.empty())
-    assert window.retired.tolist() == [ids[-1]] and ids[-1] not in window.state.landmarks
-    assert np.linalg.norm(T[:3, 3] - past[:3, 3]) < 0.01
-    further = past.copy()
-    further[2, 3] = 2.2
-    stale = Observations("ev", ids, np.vstack([observe(further, seen).uv_px, [[160.0, 90.0]]]))
-    T = window.update(2, 0.4, further, [stale], NewLandmarks.empty())
-    assert len(window.retired) == 0 and ids[-1] not in window.state.landmarks
-    assert np.linalg.norm(T[:3, 3] - further[:3, 3]) < 0.01
+    ranges = np.linalg.norm(points - transform_points(T0, np.zeros((1, 3))), axis=1)
+    sigma = np.full(n + 1, 0.05)
+    sigma[-1] = 80.0
+    new = NewLandmarks(ids, points.copy(), ranges, sigma)
+    window.update(0, 0.0, T0, [observe(T0, np.ones(n + 1, bool))], new)
+    far_only = np.arange(n + 1) < n
+    T1 = np.eye(4)
+    T1[2, 3] = 10.0  # 10 m forward, past the slider
+    # a precise range of 12 m from here: the slider's ray meets it 2 m behind the first camera
+    pull = Ranges(ids[-1:], np.array([12.0]), np.array([0.01]))
+    window.update(1, 0.5, T1, [observe(T1, far_only)], NewLandmarks.empty(), pull)
+    T2 = T1.copy()
+    T2[2, 3] = 10.5
+    window.update(2, 0.9, T2, [observe(T2, far_only)], NewLandmarks.empty())
+    return window, ids[-1], T2
+
+
+@pytest.mark.parametrize("smoother", ["incremental", "batch"])
+def test_a_landmark_behind_the_camera_that_saw_it_is_retired_and_the_window_goes_on(
+    monkeypatch, smoother
+):
+    """Without the retirement such a landmark leaves iSAM2 an indeterminate system (its only
+    projection factor has no Jacobian behind the camera; the batch smoother's damped
+    Levenberg-Marquardt gets through); with it, the window goes on: the landmark gets a weak
+    prior, no new factor, and is not read back."""
+    from evvo.errors import BackendError
+
+    if smoother == "incremental":
+        with pytest.raises(BackendError, match="Indeterminate linear system"):
+            with monkeypatch.context() as patch:
+                _slide_behind_window(patch, smoother, retire=False)
+    window, slider, T2 = _slide_behind_window(monkeypatch, smoother, retire=True)
+    assert window.retired.tolist() == [slider]  # at the third keyframe, once it slid
+    assert slider not in window.state.landmarks and len(window.state.landmarks) == slider
+    assert np.linalg.norm(window.state.poses[2][:3, 3] - T2[:3, 3]) < 0.01
