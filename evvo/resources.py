@@ -33,17 +33,27 @@ _LIBRARIES = {
 }
 
 
+# the wheels that provide cv2 (evvo asks for the headless one; a user may have another)
+_OPENCV_DISTRIBUTIONS = (
+    "opencv-python-headless",
+    "opencv-python",
+    "opencv-contrib-python-headless",
+    "opencv-contrib-python",
+)
+
+
 def library_versions() -> dict[str, str | None]:
-    """Versions of Python and of the libraries that shape the results (KLT, PnP, the smoother,
-    the networks), from the installed distributions, so that nothing is imported (None: not
-    installed)."""
+    """Versions of Python, of evvo (with its git commit, :func:`source_commit`) and of the
+    libraries that shape the results (KLT, PnP, the smoother, the networks), from the
+    installed distributions, so that nothing is imported (None: not installed)."""
     import platform
     import sys
     from importlib.metadata import PackageNotFoundError, version
 
     out: dict[str, str | None] = {"python": platform.python_version()}
+    out["evvo_commit"] = source_commit()
     for name, module in _LIBRARIES.items():
-        dists = ("opencv-python-headless", "opencv-python") if name == "opencv" else (name,)
+        dists = _OPENCV_DISTRIBUTIONS if name == "opencv" else (name,)
         out[name] = None
         for dist in dists:
             try:
@@ -54,3 +64,31 @@ def library_versions() -> dict[str, str | None]:
         if out[name] is None and module in sys.modules:  # e.g. a source build
             out[name] = getattr(sys.modules[module], "__version__", None)
     return out
+
+
+def source_commit() -> str | None:
+    """The git commit of the evvo source that runs (``+dirty`` with uncommitted changes), or
+    None outside a git checkout (an installed wheel)."""
+    import subprocess
+
+    root = Path(__file__).resolve().parent.parent
+    if not (root / ".git").exists():
+        return None
+    try:
+        head = subprocess.run(
+            ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+        dirty = subprocess.run(
+            ["git", "-C", str(root), "status", "--porcelain", "--untracked-files=no"],
+            capture_output=True,
+            text=True,
+            timeout=5,
+            check=True,
+        ).stdout.strip()
+    except (OSError, subprocess.SubprocessError):
+        return None
+    return head + ("+dirty" if dirty else "") if head else None

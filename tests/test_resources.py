@@ -22,3 +22,23 @@ def test_library_versions_import_nothing():
     )
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True)
     assert out.stdout.split() == ["True", "False", "False"]
+
+
+def test_source_commit_names_this_checkout():
+    from pathlib import Path
+
+    from evvo.resources import source_commit
+
+    commit = source_commit()
+    root = Path(__file__).resolve().parents[1]
+    if not (root / ".git").exists():
+        assert commit is None
+        return
+    head = subprocess.run(
+        ["git", "-C", str(root), "rev-parse", "--short=12", "HEAD"],
+        capture_output=True,
+        text=True,
+        check=True,
+    ).stdout.strip()
+    assert commit.split("+")[0] == head
+    assert library_versions()["evvo_commit"] == commit
