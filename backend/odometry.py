@@ -94,7 +94,7 @@ class OdometryCounts:
     landmarks_triangulated: int = 0  # depth from the track's motion, not its disparity
     landmarks_kept: int = 0  # carried into the window that replaced a failed one (not created)
     poses_fused: int = 0  # steps tracked by events alone: PnP fused with the motion prediction
-    landmarks_behind: int = 0  # slid along their rays behind the camera: retired by the window
+    landmarks_behind: int = 0  # slid along their rays behind a camera that saw them: retired
 
 
 @dataclass(frozen=True)
