@@ -129,7 +129,7 @@ class SlidingWindow:
         self.state = WindowState()
         self.retired = np.zeros(0, np.int64)  # landmarks the last update retired (behind)
         self._seen_by: dict[int, set[tuple[int, str]]] = {}  # landmark -> (keyframe, camera)
-        self._to_pin: dict[int, np.ndarray] = {}  # discarded landmarks, pinned at the next update
+        self._to_pin: dict[int, np.ndarray] = {}  # retired landmarks, pinned in this update
         self._last_seen_s: dict[int, float] = {}
         self._last_keyframe: tuple[int, float] | None = None
         self.num_updates = 0
@@ -282,14 +282,15 @@ class SlidingWindow:
                     break
         if behind:
             log.debug("landmarks behind a camera that saw them, retired: %s", behind)
-        self.discard(np.array(behind, np.int64))
+        for j in behind:
+            self._to_pin[j] = self.state.landmarks.pop(j)
         return np.array(behind, np.int64)
 
     def _pin_removed(self, graph: gtsam.NonlinearFactorGraph) -> None:
-        """A weak prior at its estimate on each landmark taken out of use since the last
-        update (retired or discarded) that is still in the smoother: its old factors stay,
-        and should they all lose their Jacobian (the landmark behind the cameras), the prior
-        keeps it determined until it leaves the window."""
+        """A weak prior at its estimate on each landmark just retired: its old factors stay,
+        and with all of them without a Jacobian (the landmark behind the cameras) the prior
+        keeps it determined until it leaves the window. (Pinning the discarded outliers as
+        well changed no failure and made the tuning seeds slightly worse: docs/benchmarks.md.)"""
         noise = gtsam.noiseModel.Isotropic.Sigma(3, PIN_SIGMA_M)
         for j, p_world in self._to_pin.items():
             if j in self._last_seen_s:  # not marginalised yet
@@ -308,12 +309,9 @@ class SlidingWindow:
         return err
 
     def discard(self, ids: np.ndarray) -> None:
-        """Stop using landmarks (outliers): no new factors, a weak prior at the next update
-        (:meth:`_pin_removed`); the smoother marginalises them."""
+        """Stop using landmarks (outliers): no new factors; the smoother marginalises them."""
         for j in ids.tolist():
-            p_world = self.state.landmarks.pop(int(j), None)
-            if p_world is not None:
-                self._to_pin[int(j)] = p_world
+            self.state.landmarks.pop(int(j), None)
 
     @property
     def window_size(self) -> tuple[int, int]:
