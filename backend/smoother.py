@@ -46,7 +46,7 @@ PRIOR_SIGMAS = np.array([1e-3] * 3 + [1e-3] * 3)  # rotation rad, translation m 
 BETWEEN_SIGMAS = np.array([0.3] * 3 + [0.5] * 3)  # weak: only keeps sparse keyframes determined
 # a landmark closer than this in front of a camera that saw it (or behind it) is retired, m
 MIN_DEPTH_M = 0.05
-PIN_SIGMA_M = 1.0  # the prior that keeps a retired or discarded landmark determined, m
+PIN_SIGMA_M = 1.0  # the prior that keeps a retired landmark determined, m
 
 
 def X(k: int) -> int:

@@ -225,6 +225,7 @@ def machine_info() -> dict:
         "gpu": torch.cuda.get_device_name(0) if torch.cuda.is_available() else None,
         "gtsam": versions["gtsam"],
         "opencv": versions["opencv"],
+        "evvo_commit": versions["evvo_commit"],
         "cpu_count": os.cpu_count(),
         "python": versions["python"],
         "numpy": versions["numpy"],
