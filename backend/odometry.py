@@ -347,6 +347,7 @@ class Odometry:
             n_kept = 0
         for tid, j in zip(track_ids[new_idx].tolist(), new.ids.tolist(), strict=True):
             self._track_landmark[tid] = j
+            self._retired_tracks.discard(tid)
         self.counts.landmarks_created += len(new.ids) - n_kept
         self._reject_outliers(k, obs)
         # ended tracks never come back: keep the maps as small as the current tracks
@@ -440,7 +441,11 @@ class Odometry:
         return both, np.concatenate([new_idx, kept.idx])
 
     def _new_landmarks(self, camera, track_ids, uv_px, lm, T_world_body, depth_fn):
-        candidates = (lm == -1) & ~np.isin(track_ids, list(self._retired_tracks))
+        candidates = lm == -1
+        # a retired track gets no landmark again, unless the map is starving (fewer landmarks
+        # in view than ``min_landmarks``, a restarted window): then its landmark is made anew
+        if int((lm >= 0).sum()) >= self.config.min_landmarks:
+            candidates &= ~np.isin(track_ids, list(self._retired_tracks))
         if not candidates.any():
             return NewLandmarks.empty(), np.zeros(0, np.int64)
         idx, z, sigma = _valid_depths(depth_fn, candidates)

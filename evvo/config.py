@@ -304,7 +304,9 @@ class BackendConfig(_Section):
         "keyframe poses, whose position and rotation sigmas are this fraction of the motion it "
         "extrapolates (plus 0.05 m and 2 deg per second); null: PnP alone",
     )
-    min_landmarks: int = Field(12, ge=4, description="fewer -> re-initialise")
+    min_landmarks: int = Field(
+        12, ge=4, description="fewer in view -> a keyframe, where retired tracks may get landmarks"
+    )
     max_jump_m: float = Field(
         1.0, gt=0, description="a pose this far from the motion prediction is rejected, m"
     )

@@ -407,3 +407,34 @@ def test_failed_steps_between_frames_do_not_restart_the_window():
     assert brief.counts.pnp_failed >= 12 and not restarts(brief)
     assert "5 PnP failures in a row" in restarts(run(40))
     assert "20 PnP failures in a row, between frames too" in restarts(run(40, frames=False))
+
+
+def test_a_starving_map_gives_retired_tracks_a_new_landmark():
+    """A third of the tracks drift for a while (their landmarks are found out and their tracks
+    retired), then follow their points again; then the other tracks leave the view. The map
+    starves, and the retired tracks get new landmarks: PnP goes on, no restart. Without that,
+    every step is a keyframe with no landmark to add, and the window restarts again and
+    again (9 restarts, 0.2 m off at the end)."""
+    rng = np.random.default_rng(11)
+    points = _world_points(rng, 300)
+    late = rng.random(len(points)) < 0.3  # the tracks that stay in view
+    direction = rng.normal(size=(len(points), 2))
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 90, rng, 0.2):  # noqa: B007 (the last T_rel is checked)
+        if i < 30:
+            uv = uv + late[ids, None] * direction[ids] * 0.5 * i  # 0.5 px per step
+        if i == 44:
+            retired = odo._retired_tracks & set(ids[late[ids]].tolist())
+            assert len(retired) > 0.8 * late[ids].sum()
+        if i >= 45:  # the others leave the view
+            ids, uv, z = ids[late[ids]], uv[late[ids]], z[late[ids]]
+
+        def depth_fn(mask, z=z):
+            return z[mask], 0.01 * z[mask]
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+        if i > 46:
+            assert pose.source in ("pnp", "keyframe") and pose.num_inliers > 50, (i, pose)
+    assert odo.counts.resets == 0
+    assert not odo._retired_tracks & set(ids.tolist())  # they got landmarks again
+    assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.05
