@@ -48,6 +48,7 @@ disparity:
   learned_sigma_px: 1.5
   learned_sigma_scale: 1.0
   max_sigma_px: null
+  learned_downsample: null
   classical_sigma_px: 0.5
   classical_patch_px: 21
   event_window_us: 20000

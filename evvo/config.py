@@ -189,7 +189,7 @@ class DisparityConfig(_Section):
         1.5,
         gt=0,
         description="disparity noise of the learned module (the landmark's depth) when its "
-        "network has no uncertainty head, px",
+        "network has no uncertainty head, px of the image it sees (learned_downsample)",
     )
     learned_sigma_scale: float = Field(
         1.0,
@@ -201,6 +201,13 @@ class DisparityConfig(_Section):
         None,
         gt=0,
         description="reject disparities whose sigma is above this, px (null: keep all)",
+    )
+    learned_downsample: int | None = Field(
+        None,
+        ge=1,
+        description="the learned module sees the rectified pair downsampled by this factor "
+        "(null: the integer nearest the pair's focal length / 360 px, near that of its "
+        "training sequences: 1 on demo, 3 at M3ED's 1280 px)",
     )
     classical_sigma_px: float = Field(
         0.5, gt=0, description="disparity noise of the classical matcher (its depth), px"

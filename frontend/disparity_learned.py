@@ -8,12 +8,16 @@ negative disparity sign.
 
 from __future__ import annotations
 
+import logging
+
 import cv2
 import numpy as np
 import torch
 
 from evvo.frontend.events import patch_event_counts, sbt_max_patches
 from evvo.sequence.rectify import DisparityAxis
+
+log = logging.getLogger(__name__)
 
 
 def _canonical(a: np.ndarray, axis: DisparityAxis, sign: int) -> np.ndarray:
@@ -88,8 +92,45 @@ def disparity_inputs(
     return _canonical(template, axis, sign), _canonical(strip, axis, sign)
 
 
+# The focal length the learned module works at, near its training sequences' (the demo
+# preset's rectified 280 px), so that its 31 px patches and [0, 31) px disparity range cover
+# about the view and the disparities it was trained on. On three m3ed-preset sequences (a
+# rectified focal length of 1080 px) the pair downsampled 3x had the smallest disparity error
+# (mean MAE 4.5 px, against 12.9 at full resolution, 6.8 at 2x, 5.8 at 4x): 2x was as good
+# far away but broke on near points (over 40 px), and the odometry of 2x and 3x was alike
+# (docs/benchmarks.md, "Disparity at full resolution").
+WORKING_FOCAL_PX = 360.0
+
+
+def downsample_factor(focal_px: float, configured: int | None = None) -> int:
+    """How much the learned module downsamples a rectified pair of focal length ``focal_px``:
+    ``configured``, else the integer nearest ``focal_px / WORKING_FOCAL_PX``, at least 1 (1
+    on the demo preset's 280 px, 3 at M3ED's 1030-1100 px)."""
+    if configured is not None:
+        return int(configured)
+    return max(1, round(focal_px / WORKING_FOCAL_PX))
+
+
+def downsampled(uv: np.ndarray, factor: int) -> np.ndarray:
+    """Pixel positions (N, 2) in an image downsampled by ``factor`` (pixel centres: the
+    factor x factor block of pixels ``i`` has its centre at ``(i + 0.5) / factor - 0.5``)."""
+    return (np.asarray(uv, np.float64) + 0.5) / factor - 0.5 if factor > 1 else uv
+
+
+def downsample_image(image: np.ndarray, factor: int) -> np.ndarray:
+    """Block average (INTER_AREA) of an image (H, W) cropped to multiples of ``factor``."""
+    if factor == 1:
+        return image
+    h, w = (image.shape[0] // factor) * factor, (image.shape[1] // factor) * factor
+    return cv2.resize(image[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
+
+
 class LearnedMatcher:
     """Disparity of features at a frame: events of the window before it, one batched forward.
+
+    The network sees the rectified pair downsampled by ``disparity.learned_downsample`` (by
+    default :func:`downsample_factor`: 3 at M3ED's 1280 px, 1 on the demo preset), and its
+    disparities and sigmas are scaled back to the full-resolution pixels.
 
     The window is the one the network was trained on (20 ms), made longer (doubled, up to
     ``disparity.max_event_window_us``) while the median strip of the frame's features holds
@@ -109,6 +150,9 @@ class LearnedMatcher:
         self.window_us = getattr(self.net, "trained_window_us", self.config.event_window_us)
         self.d_min = getattr(self.net, "trained_d_min", self.config.min_disparity_px)
         self.events = seq.events(config.data.event_camera)
+        self.downsample = downsample_factor(rect.focal_px, self.config.learned_downsample)
+        if self.downsample > 1:
+            log.info("learned disparity on the rectified pair downsampled %dx", self.downsample)
         self._cache: tuple[int, np.ndarray, tuple] | None = None
 
     @torch.no_grad()
@@ -127,11 +171,13 @@ class LearnedMatcher:
             if self.config.min_strip_events > 0:
                 longest = max(longest, self.config.max_event_window_us)
             w = self.events.read(max(frame.t_us - longest, 0), frame.t_us)
-            xy = self.rect.event.rectify_events(w.x, w.y)
-            image = self.rect.frame.rectify_image(frame.image)
+            k = self.downsample
+            xy = downsampled(self.rect.event.rectify_events(w.x, w.y), k)
+            image = downsample_image(self.rect.frame.rectify_image(frame.image), k)
             self._cache = (frame.t_us, image, (xy, w.t_us, w.p))
         _, image, events = self._cache
-        xy, t, p, t0 = self._window(frame.t_us, uv_frame_rect, *events)
+        uv = downsampled(uv_frame_rect, self.downsample)
+        xy, t, p, t0 = self._window(frame.t_us, uv, *events)
         template, strip = disparity_inputs(
             image,
             xy,
@@ -139,7 +185,7 @@ class LearnedMatcher:
             p,
             t0,
             frame.t_us,
-            uv_frame_rect,
+            uv,
             self.rect.axis,
             self.rect.disparity_sign,
             self.d_min,
@@ -149,10 +195,11 @@ class LearnedMatcher:
         out, scale = self.net.predict(
             torch.from_numpy(template).to(self.device), torch.from_numpy(strip).to(self.device)
         )
-        d = self.d_min + out.cpu().numpy().astype(np.float64)
+        k = self.downsample  # back to full-resolution pixels
+        d = k * (self.d_min + out.cpu().numpy().astype(np.float64))
         if scale is None:
-            return d, np.full(n, self.config.learned_sigma_px)
-        scale_px = scale.cpu().numpy().astype(np.float64)
+            return d, np.full(n, k * self.config.learned_sigma_px)
+        scale_px = k * scale.cpu().numpy().astype(np.float64)
         return d, self.config.learned_sigma_scale * np.sqrt(2.0) * scale_px
 
     def _window(self, t_us: int, uv_frame_rect: np.ndarray, xy, t, p) -> tuple:

@@ -127,3 +127,46 @@ def test_matchers_handle_border_features_and_empty_event_windows(held_out, metho
         assert d_empty.shape == (4,) and np.all(np.isnan(d_empty) | np.isfinite(d_empty))
         if method == "classical":
             assert np.all(np.isnan(d_empty))  # nothing to match against
+
+
+def test_downsample_factor_brings_the_focal_length_near_training():
+    import numpy as np
+
+    from evvo.frontend.disparity_learned import downsample_factor, downsample_image, downsampled
+
+    assert downsample_factor(280.2) == 1 and downsample_factor(120.0) == 1  # demo, tiny
+    assert downsample_factor(1034.9) == 3 and downsample_factor(1100.0) == 3  # M3ED
+    assert downsample_factor(1034.9, configured=2) == 2
+    # pixel centres: the 4x4 block of pixels 0-3 is pixel 0, at its centre 1.5
+    assert np.allclose(downsampled(np.array([[1.5, 5.5]]), 4), [[0.0, 1.0]])
+    image = np.arange(10 * 9, dtype=np.uint8).reshape(10, 9)
+    small = downsample_image(image, 4)  # cropped to 8 x 8, then block means
+    assert small.shape == (2, 2) and small[0, 0] == round(image[:4, :4].mean())
+
+
+def test_learned_disparity_on_a_downsampled_pair_is_in_full_resolution_pixels(held_out):
+    """The same sequence seen by the network at half resolution: its disparities come back
+    in the sequence's pixels (a factor left out would halve them), less precise but close."""
+    import numpy as np
+
+    from evvo.config import EvvoConfig
+    from evvo.sequence.m3ed import Sequence
+    from evvo.sequence.tracks_gt import TracksGroundTruth
+    from evvo.tools.evaluate.disparity import evaluate_disparity, gt_disparity_samples
+
+    native = evaluate_disparity(str(held_out), None, "learned")
+    config = EvvoConfig()
+    config.disparity.learned_downsample = 2
+    half = evaluate_disparity(str(held_out), None, "learned", config)
+    assert half["num_points"] == native["num_points"]
+    with Sequence.open(held_out) as seq:
+        frames = seq.frames(config.data.frame_camera).ts_us
+        samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames)
+    mean_gt = np.concatenate([d for _, d in samples.values()]).mean()
+
+    def bias(result):
+        rows = result["by_gt_disparity"]
+        return sum(b["bias_px"] * b["num_points"] for b in rows) / result["num_points"]
+
+    assert abs(bias(half) - bias(native)) < 0.25 * mean_gt  # with the factor left out: -0.5
+    assert native["mae_px"] < half["mae_px"] < 2.5 * native["mae_px"]

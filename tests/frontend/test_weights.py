@@ -1,5 +1,7 @@
 """Loading the committed networks: device and CPU threads come from the tracker config."""
 
+from types import SimpleNamespace
+
 import numpy as np
 import pytest
 import torch
@@ -74,7 +76,7 @@ def test_the_learned_matcher_puts_its_network_on_the_tracker_device(monkeypatch)
         def events(self, camera):
             return None
 
-    LearnedMatcher(Seq(), EvvoConfig(), rect=None)
+    LearnedMatcher(Seq(), EvvoConfig(), rect=SimpleNamespace(focal_px=280.0))
     assert asked["device"] == torch.device("cpu")
 
 
