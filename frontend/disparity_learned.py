@@ -96,7 +96,7 @@ def disparity_inputs(
 # preset's rectified 280 px), so that its 31 px patches and [0, 31) px disparity range cover
 # about the view and the disparities it was trained on. On three m3ed-preset sequences (a
 # rectified focal length of 1080 px) the pair downsampled 3x had the smallest disparity error
-# (mean MAE 4.5 px, against 12.9 at full resolution, 6.8 at 2x, 5.8 at 4x): 2x was as good
+# (mean MAE 4.5 px, against 18.2 at full resolution, 6.8 at 2x, 5.7 at 4x): 2x was as good
 # far away but broke on near points (over 40 px), and the odometry of 2x and 3x was alike
 # (docs/benchmarks.md, "Disparity at full resolution").
 WORKING_FOCAL_PX = 360.0
