@@ -92,18 +92,22 @@ def patch_event_counts(
 
 def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
     """Every (feature, event) pair with the event inside the feature's rows x size patch, and
-    the cell (row, col) it falls in: four (K,) int64 arrays. Events are sorted by column once,
-    each feature takes its column strip by binary search, then one vectorised pass."""
+    the cell (row, col) it falls in: four (K,) int64 arrays. Events are sorted by integer
+    column once (numpy's radix sort of int16: several times faster than sorting the float
+    positions), each feature takes the columns its strip touches by binary search, then one
+    vectorised pass keeps the events inside. The pairs' order within a cell is unspecified."""
     n = len(centers)
     empty = np.zeros(0, np.int64)
     if n == 0 or len(x) == 0:
         return empty, empty, empty, empty
     ex = np.asarray(x, dtype=np.float64)
-    order = np.argsort(ex, kind="stable")
-    xs = ex[order]
+    column = _int16_floor(ex)
+    order = np.argsort(column, kind="stable")
+    xs = column[order]
     left = centers[:, 0] - size / 2
-    lo = np.searchsorted(xs, left, side="left")
-    hi = np.searchsorted(xs, left + size, side="left")
+    # floor is monotone: an event in [left, left + size) has its column in these bounds
+    lo = np.searchsorted(xs, _int16_floor(left), side="left")
+    hi = np.searchsorted(xs, _int16_floor(left + size), side="right")
     counts = hi - lo
     if counts.sum() == 0:
         return empty, empty, empty, empty
@@ -136,3 +140,8 @@ def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, nu
                 c = 2 * b + int(pi)
                 out[k, c, row, col] = max(out[k, c, row, col], max(tau, 1e-6))
     return out
+
+
+def _int16_floor(v: np.ndarray) -> np.ndarray:
+    """floor(v) as int16, clipped to its range (far beyond any image)."""
+    return np.clip(np.floor(v), -32768, 32767).astype(np.int16)

@@ -31,6 +31,14 @@ def test_vectorised_patches_equal_the_per_event_loop(seed):
     slow = sbt_max_patches_loop(x, y, t, p, 1000, 11000, centers, patch_size=(24, 9), num_bins=3)
     assert fast.shape == (7, 6, 24, 9)
     np.testing.assert_allclose(fast, slow, atol=1e-7)
+    # rectified events: sub-pixel float positions, some left of and above the image, and on
+    # the patches' cell borders (the integer-column search must not lose them)
+    xf = np.concatenate([rng.uniform(-4.5, 84, 2900), np.floor(centers[:, 0]) - 7.5 + 0.5])
+    yf = np.concatenate([rng.uniform(-3.5, 63, 2900), centers[:, 1]])
+    xf, yf = np.resize(xf, len(x)).astype(np.float32), np.resize(yf, len(x)).astype(np.float32)
+    fast = sbt_max_patches(xf, yf, t, p, 1000, 11000, centers, patch_size=15, num_bins=5)
+    slow = sbt_max_patches_loop(xf, yf, t, p, 1000, 11000, centers, patch_size=15, num_bins=5)
+    np.testing.assert_allclose(fast, slow, atol=1e-7)
 
 
 def test_channel_layout_and_values():
