@@ -85,6 +85,18 @@ def bench(
             help="--pipeline: motion speed of the simulated sequences (default the preset's, 1)",
         ),
     ] = None,
+    preset: Annotated[
+        str | None,
+        typer.Option(
+            "--preset",
+            help="--pipeline: simulator preset of the sequences (default demo; m3ed: M3ED's "
+            "resolution, about 3 min to simulate each second)",
+        ),
+    ] = None,
+    duration_s: Annotated[
+        float | None,
+        typer.Option("--duration", min=0.1, help="--pipeline: seconds per sequence (default 3)"),
+    ] = None,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -136,6 +148,10 @@ def bench(
             chosen["modes"] = tuple(_mode(m) for m in modes)
         if speed is not None:
             chosen["speed"] = speed
+        if preset is not None:
+            chosen["preset"] = preset
+        if duration_s is not None:
+            chosen["duration_s"] = duration_s
         result = run_pipeline_benchmark(work, **chosen)
         text = format_pipeline_report(result)
     elif tracking:

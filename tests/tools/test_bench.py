@@ -118,6 +118,8 @@ def test_pipeline_benchmark_reports_every_mode(tmp_path):
         assert {"frontend", "backend", "total"} <= set(r["timings_s"])
     text = format_pipeline_report(result)
     assert "| klt | gt |" in text and "| 300 | gt | gt |" in text
+    assert "held-out `tiny` sequences" in text
+    assert (tmp_path / "work" / "s300-tiny" / "klt-gt" / "trajectory.tum").is_file()
 
 
 def test_pipeline_benchmark_keeps_going_when_a_run_cannot_be_evaluated(tmp_path, monkeypatch):
@@ -190,6 +192,7 @@ def test_pipeline_bench_takes_seeds_and_modes(monkeypatch, tmp_path):
     monkeypatch.setattr(tp, "format_pipeline_report", lambda result: "report")
     args = ["bench", "--pipeline", "--workdir", str(tmp_path), "--seed", "305", "--seed", "306"]
     args += ["--mode", "hybrid/learned", "--set", "disparity.learned_sigma_px=2", "--speed", "4"]
+    args += ["--preset", "m3ed", "--duration", "2"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert seen == {
@@ -197,6 +200,8 @@ def test_pipeline_bench_takes_seeds_and_modes(monkeypatch, tmp_path):
         "modes": (("hybrid", "learned"),),
         "overrides": ("disparity.learned_sigma_px=2",),
         "speed": 4.0,
+        "preset": "m3ed",
+        "duration_s": 2.0,
     }
     bad = CliRunner().invoke(app, ["bench", "--pipeline", "--mode", "hybrid"])
     assert bad.exit_code == 2 and "TRACKS/DISPARITY" in bad.output

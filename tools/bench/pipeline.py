@@ -52,7 +52,11 @@ def run_pipeline_benchmark(
             cfg = load_config(
                 None, [f"tracker.mode={tracks}", f"disparity.method={disparity}", *overrides]
             )
-            seq_dir = f"s{seed}" + (f"-speed{speed:g}" if speed is not None else "")
+            seq_dir = (
+                f"s{seed}"
+                + (f"-speed{speed:g}" if speed is not None else "")
+                + (f"-{preset}" if preset != "demo" else "")
+            )
             run_dir = Path(work_dir) / seq_dir / f"{tracks}-{disparity}"
             info = run_pipeline(str(data), cfg, run_dir)
             try:
