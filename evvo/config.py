@@ -172,7 +172,7 @@ class DisparityConfig(_Section):
         description="frames of a track's disparity the consistency check needs (at most 4 kept)",
     )
     max_track_std_px: float = Field(
-        2.0, gt=0, description="reject tracks whose disparity varies more"
+        2.0, gt=0, description="reject tracks whose disparity varies more, full-resolution px"
     )
     gt_relative_sigma: float = Field(
         0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
@@ -200,14 +200,16 @@ class DisparityConfig(_Section):
     max_sigma_px: float | None = Field(
         None,
         gt=0,
-        description="reject disparities whose sigma is above this, px (null: keep all)",
+        description="reject disparities whose sigma is above this, full-resolution px (null: "
+        "keep all)",
     )
     learned_downsample: int | None = Field(
         None,
         ge=1,
         description="the learned module sees the rectified pair downsampled by this factor "
-        "(null: the integer nearest the pair's focal length / 360 px, near that of its "
-        "training sequences: 1 on demo, 3 at M3ED's 1280 px)",
+        "(null: the integer nearest the pair's focal length / 360 px, for the committed "
+        "networks trained at 280 px: 1 on demo, 3 at M3ED's 1280 px width, focal about 1080 "
+        "px; a network trained at full resolution needs 1)",
     )
     classical_sigma_px: float = Field(
         0.5, gt=0, description="disparity noise of the classical matcher (its depth), px"

@@ -112,8 +112,9 @@ def downsample_factor(focal_px: float, configured: int | None = None) -> int:
 
 
 def downsampled(uv: np.ndarray, factor: int) -> np.ndarray:
-    """Pixel positions (N, 2) in an image downsampled by ``factor`` (pixel centres: the
-    factor x factor block of pixels ``i`` has its centre at ``(i + 0.5) / factor - 0.5``)."""
+    """Pixel positions (N, 2) in an image downsampled by ``factor`` (block-averaged): a
+    full-resolution position ``i`` maps to ``(i + 0.5) / factor - 0.5``, so block ``j`` (pixels
+    ``factor j`` to ``factor j + factor - 1``) is centred at ``j``."""
     return (np.asarray(uv, np.float64) + 0.5) / factor - 0.5 if factor > 1 else uv
 
 
@@ -157,9 +158,10 @@ class LearnedMatcher:
 
     @torch.no_grad()
     def __call__(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(disparity (N,) px, its sigma (N,) px) of rectified frame positions (N, 2): the sigma
-        from the network's uncertainty head (``learned_sigma_scale * sqrt(2) * b``), else the
-        constant ``learned_sigma_px``."""
+        """(disparity (N,) px, its sigma (N,) px) of rectified frame positions (N, 2), all in
+        full-resolution pixels: the sigma from the network's uncertainty head
+        (``learned_sigma_scale * sqrt(2) * k b``), else ``k * learned_sigma_px``, for the
+        downsampling factor k."""
         n = len(uv_frame_rect)
         if n == 0:
             return np.zeros(0), np.zeros(0)
@@ -172,7 +174,7 @@ class LearnedMatcher:
                 longest = max(longest, self.config.max_event_window_us)
             w = self.events.read(max(frame.t_us - longest, 0), frame.t_us)
             k = self.downsample
-            xy = downsampled(self.rect.event.rectify_events(w.x, w.y), k)
+            xy = downsampled(self.rect.event.rectify_events(w.x, w.y), k).astype(np.float32)
             image = downsample_image(self.rect.frame.rectify_image(frame.image), k)
             self._cache = (frame.t_us, image, (xy, w.t_us, w.p))
         _, image, events = self._cache
@@ -205,7 +207,8 @@ class LearnedMatcher:
     def _window(self, t_us: int, uv_frame_rect: np.ndarray, xy, t, p) -> tuple:
         """The events (rectified xy (M, 2), t (M,), p (M,)) of the window before ``t_us`` for
         these features, and its start: the trained window, doubled while their median strip
-        holds fewer than ``min_strip_events`` events."""
+        holds fewer than ``min_strip_events`` events. Positions (features and events) are in
+        the image the network sees (downsampled)."""
         c = self.config
         window = self.window_us
         if c.min_strip_events == 0:  # the trained window: the cache holds just that

@@ -143,5 +143,5 @@ def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, nu
 
 
 def _int16_floor(v: np.ndarray) -> np.ndarray:
-    """floor(v) as int16, clipped to its range (far beyond any image)."""
-    return np.clip(np.floor(v), -32768, 32767).astype(np.int16)
+    """floor(v) as int16, clipped to its range (far beyond any image; NaN to its bottom)."""
+    return np.clip(np.nan_to_num(np.floor(v), nan=-32768.0), -32768, 32767).astype(np.int16)

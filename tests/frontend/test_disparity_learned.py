@@ -170,3 +170,33 @@ def test_learned_disparity_on_a_downsampled_pair_is_in_full_resolution_pixels(he
 
     assert abs(bias(half) - bias(native)) < 0.25 * mean_gt  # with the factor left out: -0.5
     assert native["mae_px"] < half["mae_px"] < 2.5 * native["mae_px"]
+
+
+def test_downsampled_disparity_and_sigma_come_back_in_full_resolution_pixels(held_out):
+    """The network's answer (in the pixels it sees) times the factor: disparity and sigma."""
+    import numpy as np
+    import torch
+
+    from evvo.config import EvvoConfig
+    from evvo.frontend.disparity_learned import LearnedMatcher
+    from evvo.sequence.m3ed import Sequence
+
+    config = EvvoConfig()
+    config.disparity.learned_downsample = 3
+    with Sequence.open(held_out) as seq:
+        rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
+        matcher = LearnedMatcher(seq, config, rect)
+        seen = {}
+
+        def predict(template, strip):
+            seen["template"], seen["strip"] = template, strip
+            n = len(template)
+            return torch.full((n,), 2.5), torch.full((n,), 0.5)
+
+        matcher.net.predict = predict
+        uv = np.array([[100.0, 60.0], [200.0, 90.0]])
+        d, sigma = matcher(seq.frames(config.data.frame_camera)[-1], uv)
+    assert np.allclose(d, 3 * (matcher.d_min + 2.5))
+    assert np.allclose(sigma, 3 * np.sqrt(2.0) * 0.5 * config.disparity.learned_sigma_scale)
+    p = matcher.net.patch  # the inputs keep the network's sizes
+    assert seen["template"].shape[-2:] == (p, p) and seen["strip"].shape[-2:] == (2 * p, p)

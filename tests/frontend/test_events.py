@@ -32,13 +32,19 @@ def test_vectorised_patches_equal_the_per_event_loop(seed):
     assert fast.shape == (7, 6, 24, 9)
     np.testing.assert_allclose(fast, slow, atol=1e-7)
     # rectified events: sub-pixel float positions, some left of and above the image, and on
-    # the patches' cell borders (the integer-column search must not lose them)
-    xf = np.concatenate([rng.uniform(-4.5, 84, 2900), np.floor(centers[:, 0]) - 7.5 + 0.5])
-    yf = np.concatenate([rng.uniform(-3.5, 63, 2900), centers[:, 1]])
-    xf, yf = np.resize(xf, len(x)).astype(np.float32), np.resize(yf, len(x)).astype(np.float32)
-    fast = sbt_max_patches(xf, yf, t, p, 1000, 11000, centers, patch_size=15, num_bins=5)
-    slow = sbt_max_patches_loop(xf, yf, t, p, 1000, 11000, centers, patch_size=15, num_bins=5)
-    np.testing.assert_allclose(fast, slow, atol=1e-7)
+    # the strips' ends (left = u - 7.5: the first column's start and the last column's end),
+    # where the integer-column search must neither lose nor add any
+    half = centers.copy()
+    half[:, 0] = np.floor(half[:, 0]) + 0.5  # left on an integer
+    left = half[:, 0] - 7.5
+    ends = np.concatenate([left, left + 15 - 1e-3, left + 15, left - 1e-3])
+    xf = np.concatenate([rng.uniform(-4.5, 84, len(x) - len(ends)), ends]).astype(np.float32)
+    rows = np.tile(half[:, 1], 4)
+    yf = np.concatenate([rng.uniform(-3.5, 63, len(x) - len(ends)), rows]).astype(np.float32)
+    for c in (centers, half):
+        fast = sbt_max_patches(xf, yf, t, p, 1000, 11000, c, patch_size=15, num_bins=5)
+        slow = sbt_max_patches_loop(xf, yf, t, p, 1000, 11000, c, patch_size=15, num_bins=5)
+        np.testing.assert_allclose(fast, slow, atol=1e-7)
 
 
 def test_channel_layout_and_values():
