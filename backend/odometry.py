@@ -324,7 +324,11 @@ class Odometry:
     def _keyframe(self, t_us, camera, track_ids, uv_px, lm, use, T_guess, depth_fn) -> np.ndarray:
         k = len(self.keyframes)
         t_s = t_us * 1e-6
-        new, new_idx = self._new_landmarks(camera, track_ids, uv_px, lm, T_guess, depth_fn)
+        # the map starves when too few landmarks in view pass PnP (the others retire below)
+        starving = int((use & (lm >= 0)).sum()) < self.config.min_landmarks
+        new, new_idx = self._new_landmarks(
+            camera, track_ids, uv_px, lm, T_guess, depth_fn, starving
+        )
         obs = Observations(
             camera, np.concatenate([lm[use], new.ids]), np.concatenate([uv_px[use], uv_px[new_idx]])
         )
@@ -395,7 +399,9 @@ class Odometry:
         fresh[kept.idx] = -2  # not a candidate for a new depth: it keeps its position
         if bad_idx >= 0:
             fresh[bad_idx] = -2
-        new, new_idx = self._new_landmarks(camera, track_ids, uv_px, fresh, T_guess, depth_fn)
+        new, new_idx = self._new_landmarks(
+            camera, track_ids, uv_px, fresh, T_guess, depth_fn, starving=True
+        )
         new, new_idx = self._with_kept(new, new_idx, kept, T_guess)
         obs = Observations(camera, new.ids, uv_px[new_idx])
         T = self.window.update(k, t_s, T_guess, [obs], new)
@@ -440,11 +446,13 @@ class Odometry:
         )
         return both, np.concatenate([new_idx, kept.idx])
 
-    def _new_landmarks(self, camera, track_ids, uv_px, lm, T_world_body, depth_fn):
+    def _new_landmarks(self, camera, track_ids, uv_px, lm, T_world_body, depth_fn, starving):
+        """New landmarks for the tracks without one (``lm`` -1) that have a depth. A retired
+        track gets none again, unless the map is ``starving`` (fewer PnP inliers among the
+        landmarks in view than ``min_landmarks``, or a restarted window): then its landmark is
+        made anew from its current depth."""
         candidates = lm == -1
-        # a retired track gets no landmark again, unless the map is starving (fewer landmarks
-        # in view than ``min_landmarks``, a restarted window): then its landmark is made anew
-        if int((lm >= 0).sum()) >= self.config.min_landmarks:
+        if not starving:
             candidates &= ~np.isin(track_ids, list(self._retired_tracks))
         if not candidates.any():
             return NewLandmarks.empty(), np.zeros(0, np.int64)
