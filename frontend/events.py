@@ -111,13 +111,33 @@ def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
     counts = hi - lo
     if counts.sum() == 0:
         return empty, empty, empty, empty
-    # every (feature, event) pair of the features' column strips, without a Python loop
-    feature = np.repeat(np.arange(n), counts)
+    ey = np.asarray(y, dtype=np.float64)
+    top = centers[:, 1] - rows / 2
+    # the strips' pairs in chunks of features of at most about MAX_STRIP_PAIRS (dense events
+    # and many features: hundreds of MB of pairs, of which a few per cent lie inside)
+    ends = np.cumsum(counts)
+    cuts = np.searchsorted(ends, np.arange(MAX_STRIP_PAIRS, ends[-1], MAX_STRIP_PAIRS), "right")
+    parts = []
+    for a, b in zip(np.r_[0, cuts], np.r_[cuts, n], strict=True):
+        if b > a:
+            chunk = np.arange(a, b)
+            parts.append(
+                _pairs_inside(chunk, lo[a:b], counts[a:b], order, ex, ey, left, top, rows, size)
+            )
+    return tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
+
+
+MAX_STRIP_PAIRS = 2_000_000  # (feature, event) pairs held at once by patch_cells
+
+
+def _pairs_inside(features, lo, counts, order, ex, ey, left, top, rows: int, size: int):
+    """The (feature, event, row, col) of the events inside the patches of ``features`` (M,),
+    from their column strips ``order[lo:lo + counts]``, without a Python loop."""
+    feature = np.repeat(features, counts)
     starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
     event = order[np.arange(counts.sum()) + starts]
     col = np.floor(ex[event] - left[feature]).astype(np.int64)
-    row = np.floor(np.asarray(y, dtype=np.float64)[event] - (centers[feature, 1] - rows / 2))
-    row = row.astype(np.int64)
+    row = np.floor(ey[event] - top[feature]).astype(np.int64)
     inside = (row >= 0) & (row < rows) & (col >= 0) & (col < size)
     return feature[inside], event[inside], row[inside], col[inside]
 

@@ -93,3 +93,19 @@ def test_patch_event_counts_match_a_brute_force_count():
     brute = ((col >= 0) & (col < 31) & (row >= 0) & (row < 31)).sum(1)
     np.testing.assert_array_equal(counts, brute)
     assert patch_event_counts(x[:0], y[:0], centers).tolist() == [0] * 7
+
+
+def test_patch_cells_in_chunks_give_the_same_pairs(monkeypatch):
+    """Many features on dense events: the pairs are built a chunk of features at a time
+    (bounded memory), with the same result as in one pass."""
+    import evvo.frontend.events as events
+
+    rng = np.random.default_rng(5)
+    x, y = rng.uniform(0, 200, 20_000), rng.uniform(0, 100, 20_000)
+    centers = np.column_stack([rng.uniform(0, 200, 50), rng.uniform(0, 100, 50)])
+    whole = events.patch_cells(x, y, centers, 21, 11)
+    monkeypatch.setattr(events, "MAX_STRIP_PAIRS", 3_000)  # about 3 features per chunk
+    chunked = events.patch_cells(x, y, centers, 21, 11)
+    assert len(whole[0]) > 1000
+    for a, b in zip(whole, chunked, strict=True):
+        np.testing.assert_array_equal(a, b)
