@@ -3,8 +3,8 @@
 SBT-Max (the paper's event representation): ``num_bins`` temporal bins x 2 polarities, channel
 ``2 * bin + polarity``; each pixel holds the normalised time ``(t - t0) / window`` in (0, 1] of
 the most recent event of that polarity in that bin, 0 where there is none. Only events near the
-features are touched: events are sorted by column once, each feature takes its column strip by
-binary search, and one scatter-max fills every patch.
+features are touched: events are sorted by integer column once, each feature takes its column
+strip by binary search, and one scatter-max fills every patch.
 """
 
 from __future__ import annotations
@@ -12,6 +12,8 @@ from __future__ import annotations
 import numpy as np
 
 from evvo.errors import TrackingError
+
+MAX_STRIP_PAIRS = 2_000_000  # (feature, event) pairs :func:`patch_cells` holds at once
 
 
 def sbt_max_patches(
@@ -95,7 +97,9 @@ def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
     the cell (row, col) it falls in: four (K,) int64 arrays. Events are sorted by integer
     column once (numpy's radix sort of int16: several times faster than sorting the float
     positions), each feature takes the columns its strip touches by binary search, then one
-    vectorised pass keeps the events inside. The pairs' order within a cell is unspecified."""
+    vectorised pass keeps the events inside, for chunks of features of at most about
+    ``MAX_STRIP_PAIRS`` strip pairs (bounded memory). The pairs' order within a cell is
+    unspecified."""
     n = len(centers)
     empty = np.zeros(0, np.int64)
     if n == 0 or len(x) == 0:
@@ -125,9 +129,6 @@ def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
                 _pairs_inside(chunk, lo[a:b], counts[a:b], order, ex, ey, left, top, rows, size)
             )
     return tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
-
-
-MAX_STRIP_PAIRS = 2_000_000  # (feature, event) pairs held at once by patch_cells
 
 
 def _pairs_inside(features, lo, counts, order, ex, ey, left, top, rows: int, size: int):
