@@ -221,8 +221,8 @@ class DisparityConfig(_Section):
     min_strip_events: int = Field(
         0,
         ge=0,
-        description="learned: a longer event window until the median strip holds this many "
-        "events (0: always the trained window)",
+        description="learned: a longer event window until the median strip (of the image the "
+        "network sees, learned_downsample) holds this many events (0: always the trained window)",
     )
     max_event_window_us: int = Field(
         80_000, gt=0, description="learned: the longest event window before a frame, us"

@@ -149,7 +149,7 @@ class LearnedMatcher:
         self.device = inference_device(config.tracker)
         self.net = load_disparity_weights(config.disparity, self.device)
         self.window_us = getattr(self.net, "trained_window_us", self.config.event_window_us)
-        self.d_min = getattr(self.net, "trained_d_min", self.config.min_disparity_px)
+        self.d_min = getattr(self.net, "trained_d_min", 0.0)  # px of the image the net sees
         self.events = seq.events(config.data.event_camera)
         self.downsample = downsample_factor(rect.focal_px, self.config.learned_downsample)
         if self.downsample > 1:
