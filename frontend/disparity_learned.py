@@ -162,7 +162,7 @@ class LearnedMatcher:
         full-resolution pixels: the sigma from the network's uncertainty head
         (``learned_sigma_scale * sqrt(2) * k b``), else ``k * learned_sigma_px``, for the
         downsampling factor k."""
-        n = len(uv_frame_rect)
+        n, k = len(uv_frame_rect), self.downsample
         if n == 0:
             return np.zeros(0), np.zeros(0)
         if frame.t_us - self.window_us < 0:  # no full event window before the first frames
@@ -173,12 +173,12 @@ class LearnedMatcher:
             if self.config.min_strip_events > 0:
                 longest = max(longest, self.config.max_event_window_us)
             w = self.events.read(max(frame.t_us - longest, 0), frame.t_us)
-            k = self.downsample
-            xy = downsampled(self.rect.event.rectify_events(w.x, w.y), k).astype(np.float32)
+            xy = downsampled(self.rect.event.rectify_events(w.x, w.y), k)
+            xy = xy.astype(np.float32, copy=False)  # no copy at k = 1 (already float32)
             image = downsample_image(self.rect.frame.rectify_image(frame.image), k)
             self._cache = (frame.t_us, image, (xy, w.t_us, w.p))
         _, image, events = self._cache
-        uv = downsampled(uv_frame_rect, self.downsample)
+        uv = downsampled(uv_frame_rect, k)
         xy, t, p, t0 = self._window(frame.t_us, uv, *events)
         template, strip = disparity_inputs(
             image,
@@ -197,8 +197,7 @@ class LearnedMatcher:
         out, scale = self.net.predict(
             torch.from_numpy(template).to(self.device), torch.from_numpy(strip).to(self.device)
         )
-        k = self.downsample  # back to full-resolution pixels
-        d = k * (self.d_min + out.cpu().numpy().astype(np.float64))
+        d = k * (self.d_min + out.cpu().numpy().astype(np.float64))  # full-resolution px
         if scale is None:
             return d, np.full(n, k * self.config.learned_sigma_px)
         scale_px = k * scale.cpu().numpy().astype(np.float64)
