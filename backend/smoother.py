@@ -141,6 +141,7 @@ class SlidingWindow:
             params = gtsam.ISAM2Params()
             params.setRelinearizeThreshold(0.01)
             params.relinearizeSkip = 1
+            params.setFactorization(self.config.factorization.name.upper())
             self._smoother = gtsam.IncrementalFixedLagSmoother(self.config.lag_s, params)
         else:
             self._smoother = gtsam.BatchFixedLagSmoother(self.config.lag_s)

@@ -57,6 +57,7 @@ disparity:
   classical_min_score: 0.3
 backend:
   smoother: incremental
+  factorization: qr
   lag_s: 1.0
   pixel_sigma_px: 1.0
   huber_k: 1.345

@@ -50,6 +50,13 @@ class SmootherKind(str, enum.Enum):
     batch = "batch"  # gtsam.BatchFixedLagSmoother (Levenberg-Marquardt)
 
 
+class Factorization(str, enum.Enum):
+    """How ISAM2 (the incremental smoother) factors its linear systems."""
+
+    qr = "qr"  # Householder QR: slower, robust to ill-conditioned windows
+    cholesky = "cholesky"  # faster; fails ("indeterminate linear system") on ill-conditioned ones
+
+
 class RangeModel(str, enum.Enum):
     """How a landmark's measured depth enters the sliding window."""
 
@@ -244,6 +251,13 @@ class BackendConfig(_Section):
     """PnP and the gtsam fixed-lag smoother."""
 
     smoother: SmootherKind = Field(SmootherKind.incremental, strict=False)
+    factorization: Factorization = Field(
+        Factorization.qr,
+        strict=False,
+        description="the incremental smoother's linear solver: qr, or cholesky (faster, but at "
+        "M3ED's resolution gtsam found the windows of 3 of 5 sequences 'indeterminate' with it "
+        "and the window restarted; docs/benchmarks.md)",
+    )
     lag_s: float = Field(1.0, gt=0, description="fixed-lag window length, s")
     pixel_sigma_px: float = Field(1.0, gt=0, description="projection factor noise, px")
     huber_k: float = Field(1.345, gt=0, description="Huber kernel threshold, in sigmas")

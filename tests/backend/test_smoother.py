@@ -50,21 +50,30 @@ def test_inverse_range_factor_pulls_the_point_to_its_measured_range():
     assert abs(factor.error(near) - 0.5 * 2.5**2) < 1e-9
 
 
-def test_an_indeterminate_window_is_a_one_line_error_naming_the_landmark():
-    """A landmark seen once whose range is unknown (sigma 1e9 m) leaves gtsam an
-    indeterminate system; the error keeps gtsam's first sentence (the odometry reads the
-    landmark from it) and drops its paragraphs of advice."""
+def _nearly_unknown_range_window(factorization: str):
+    """A window of one keyframe and a landmark seen once whose range is nearly unknown (sigma
+    1e9 m), and what to add to it."""
     from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
     from evvo.config import BackendConfig
-    from evvo.errors import BackendError
 
     K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
-    window = SlidingWindow({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    config = BackendConfig(factorization=factorization)
+    window = SlidingWindow({"ev": PinholeCamera(K, np.eye(4))}, config)
     p_world = np.array([[0.0, 0.0, 5.0], [1.0, 0.0, 5.0]])
     new = NewLandmarks(
         np.array([0, 1]), p_world, np.linalg.norm(p_world, axis=1), np.array([0.05, 1e9])
     )
     obs = Observations("ev", np.array([0, 1]), np.array([[160.0, 90.0], [211.2, 90.0]]))
+    return window, obs, new
+
+
+def test_an_indeterminate_window_is_a_one_line_error_naming_the_landmark():
+    """With Cholesky, a landmark seen once whose range is unknown (sigma 1e9 m) leaves gtsam an
+    indeterminate system; the error keeps gtsam's first sentence (the odometry reads the
+    landmark from it) and drops its paragraphs of advice."""
+    from evvo.errors import BackendError
+
+    window, obs, new = _nearly_unknown_range_window("cholesky")
     with pytest.raises(BackendError) as caught:
         window.update(0, 0.0, np.eye(4), [obs], new)
     message = str(caught.value)
@@ -73,7 +82,16 @@ def test_an_indeterminate_window_is_a_one_line_error_naming_the_landmark():
     assert "Thrown when" not in message
 
 
-def _slide_behind_window(monkeypatch, smoother: str, retire: bool):
+def test_qr_solves_the_window_cholesky_finds_indeterminate():
+    """The default factorization (QR) solves that ill-conditioned window: the pose stays at
+    its prior and the landmark at its measured position."""
+    window, obs, new = _nearly_unknown_range_window("qr")
+    T = window.update(0, 0.0, np.eye(4), [obs], new)
+    np.testing.assert_allclose(T, np.eye(4), atol=1e-6)
+    np.testing.assert_allclose(window.state.landmarks[1], [1.0, 0.0, 5.0], atol=1e-3)
+
+
+def _slide_behind_window(monkeypatch, smoother: str, retire: bool, factorization: str = "qr"):
     """A landmark with a nearly unknown depth (sigma 80 m at 5 m, as a far point's disparity
     gives) that a later range measurement pulls along its ray through the camera that saw it:
     three keyframes on a rig whose camera is offset from the body. Returns the window."""
@@ -92,7 +110,8 @@ def _slide_behind_window(monkeypatch, smoother: str, retire: bool):
         monkeypatch.setattr(SlidingWindow, "_retire_behind", lambda self: np.zeros(0, np.int64))
     K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
     T_body_cam = se3_exp(np.array([0.02, 0.0, 0.0, 0.0, -0.07, 0.0]))  # 7 cm above, tilted
-    window = SlidingWindow({"cam": PinholeCamera(K, T_body_cam)}, BackendConfig(smoother=smoother))
+    config = BackendConfig(smoother=smoother, factorization=factorization)
+    window = SlidingWindow({"cam": PinholeCamera(K, T_body_cam)}, config)
     rng = np.random.default_rng(0)
     n = 30
     far = np.column_stack([rng.uniform(-6, 6, n), rng.uniform(-3, 3, n), rng.uniform(20, 30, n)])
@@ -128,16 +147,16 @@ def _slide_behind_window(monkeypatch, smoother: str, retire: bool):
 def test_a_landmark_behind_the_camera_that_saw_it_is_retired_and_the_window_goes_on(
     monkeypatch, smoother
 ):
-    """Without the retirement such a landmark leaves iSAM2 an indeterminate system (its only
-    projection factor has no Jacobian behind the camera; the batch smoother's damped
-    Levenberg-Marquardt gets through); with it, the window goes on: the landmark gets a weak
-    prior, no new factor, and is not read back."""
+    """Without the retirement such a landmark leaves iSAM2 with Cholesky an indeterminate
+    system (its only projection factor has no Jacobian behind the camera; the batch smoother's
+    damped Levenberg-Marquardt gets through); with it, the window goes on: the landmark gets a
+    weak prior, no new factor, and is not read back."""
     from evvo.errors import BackendError
 
     if smoother == "incremental":
         with pytest.raises(BackendError, match="Indeterminate linear system"):
             with monkeypatch.context() as patch:
-                _slide_behind_window(patch, smoother, retire=False)
+                _slide_behind_window(patch, smoother, retire=False, factorization="cholesky")
     window, slider, T2 = _slide_behind_window(monkeypatch, smoother, retire=True)
     assert window.retired.tolist() == [slider]  # at the third keyframe, once it slid
     assert slider not in window.state.landmarks and len(window.state.landmarks) == slider
