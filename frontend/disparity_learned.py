@@ -147,13 +147,19 @@ class LearnedMatcher:
         self.rect = rect
         self.config = config.disparity
         self.device = inference_device(config.tracker)
-        self.net = load_disparity_weights(config.disparity, self.device)
+        self.downsample = downsample_factor(rect.focal_px, self.config.learned_downsample)
+        self.net = load_disparity_weights(config.disparity, self.device, self.downsample)
         self.window_us = getattr(self.net, "trained_window_us", self.config.event_window_us)
         self.d_min = getattr(self.net, "trained_d_min", 0.0)  # px of the image the net sees
         self.events = seq.events(config.data.event_camera)
-        self.downsample = downsample_factor(rect.focal_px, self.config.learned_downsample)
-        if self.downsample > 1:
-            log.info("learned disparity on the rectified pair downsampled %dx", self.downsample)
+        trained = getattr(self.net, "trained_downsample", 1)
+        if self.downsample > 1 or trained > 1:
+            log.info(
+                "learned disparity on the rectified pair downsampled %dx (the network was "
+                "trained at %dx)",
+                self.downsample,
+                trained,
+            )
         self._cache: tuple[int, np.ndarray, tuple] | None = None
 
     @torch.no_grad()

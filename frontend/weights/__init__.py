@@ -4,8 +4,10 @@
 and ``disparity_cpu.pt`` in three stages: ``evvo train disparity --config
 configs/train_disparity_cpu.yaml`` (GT tracks; kept as ``disparity_cpu_tracks.pt``), then
 ``--config configs/train_disparity_corners_cpu.yaml`` (fine-tuning with Harris corners), then
-``--config configs/train_disparity_uncertainty_cpu.yaml`` (the uncertainty head alone); their
-commands, data seeds, wall times and metrics are in the ``.md`` files beside them.
+``--config configs/train_disparity_uncertainty_cpu.yaml`` (the uncertainty head alone);
+``disparity_cpu_m3ed.pt`` is that network fine-tuned on M3ED-resolution pairs downsampled 3x
+(``--config configs/train_disparity_m3ed_cpu.yaml``). Their commands, data seeds, wall times and
+metrics are in the ``.md`` files beside them.
 """
 
 from __future__ import annotations
@@ -20,6 +22,9 @@ from evvo.errors import ConfigError
 WEIGHTS_DIR = Path(__file__).resolve().parent
 DEFAULT_TRACKER = {NetworkPreset.cpu: WEIGHTS_DIR / "tracker_cpu.pt"}
 DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
+# the committed disparity weights fine-tuned on a pair downsampled by this factor (the learned
+# matcher's downsample_factor: 3 at M3ED's 1280 px); other factors take DEFAULT_DISPARITY's
+DEFAULT_DISPARITY_BY_FACTOR = {(NetworkPreset.cpu, 3): WEIGHTS_DIR / "disparity_cpu_m3ed.pt"}
 
 
 def inference_device(config: TrackerConfig) -> torch.device:
@@ -66,13 +71,20 @@ def load_tracker_weights(config: TrackerConfig):
     return for_inference(net).to(device)
 
 
-def load_disparity_weights(config: DisparityConfig, device: torch.device | str = "cpu"):
+def load_disparity_weights(
+    config: DisparityConfig, device: torch.device | str = "cpu", downsample: int = 1
+):
     """The disparity network of ``config.checkpoint``, else the committed weights of its
-    preset, on ``device``."""
+    preset for a pair downsampled by ``downsample`` (:data:`DEFAULT_DISPARITY_BY_FACTOR`, else
+    :data:`DEFAULT_DISPARITY`), on ``device``."""
     from evvo.frontend.nets.blocks import for_inference
     from evvo.tools.train.disparity import load_disparity
 
-    net = load_disparity(_weights_path(config, DEFAULT_DISPARITY, "disparity"))
+    defaults = DEFAULT_DISPARITY
+    by_factor = DEFAULT_DISPARITY_BY_FACTOR.get((config.preset, downsample))
+    if by_factor is not None and by_factor.is_file():
+        defaults = {config.preset: by_factor}
+    net = load_disparity(_weights_path(config, defaults, "disparity"))
     return for_inference(net).to(device)
 
 

@@ -48,6 +48,21 @@ def test_disparity_weights_go_to_the_given_device():
     assert {p.device.type for p in net.parameters()} == {"cpu"}
 
 
+def test_the_disparity_weights_follow_the_downsampling_factor(tmp_path):
+    """At M3ED's factor (3) the committed weights fine-tuned on pairs downsampled 3x load; at
+    any other factor the preset's; an explicit checkpoint wins over both."""
+    from evvo.frontend.weights import DEFAULT_DISPARITY, DEFAULT_DISPARITY_BY_FACTOR
+
+    config = EvvoConfig().disparity
+    m3ed = DEFAULT_DISPARITY_BY_FACTOR[(config.preset, 3)]
+    assert m3ed.is_file() and m3ed != DEFAULT_DISPARITY[config.preset]
+    assert load_disparity_weights(config, "cpu", downsample=3).trained_downsample == 3
+    for factor in (1, 2, 4):
+        assert load_disparity_weights(config, "cpu", downsample=factor).trained_downsample == 1
+    config.checkpoint = DEFAULT_DISPARITY[config.preset]
+    assert load_disparity_weights(config, "cpu", downsample=3).trained_downsample == 1
+
+
 @pytest.mark.parametrize("device", ["not-a-device", "cuda:99", "mps", "meta"])
 def test_an_unusable_device_is_a_one_line_config_error(device):
     if device == "mps" and torch.backends.mps.is_available():
@@ -66,9 +81,9 @@ def test_the_learned_matcher_puts_its_network_on_the_tracker_device(monkeypatch)
     asked = {}
     real = weights.load_disparity_weights
 
-    def spy(config, device="cpu"):
+    def spy(config, device="cpu", downsample=1):
         asked["device"] = device
-        return real(config, device)
+        return real(config, device, downsample)
 
     monkeypatch.setattr(weights, "load_disparity_weights", spy)
 

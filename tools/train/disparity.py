@@ -30,7 +30,7 @@ import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from evvo.errors import ConfigError, TrackingError
-from evvo.frontend.disparity_learned import disparity_inputs
+from evvo.frontend.disparity_learned import disparity_inputs, downsample_image, downsampled
 from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPreset
 from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.sequence.m3ed import Sequence
@@ -87,6 +87,13 @@ class TrainDisparityConfig(BaseModel):
     )
     shift_px: int = Field(
         8, ge=0, description="random shift of the strip along the axis, px (below the template)"
+    )
+    downsample: int = Field(
+        1,
+        ge=1,
+        description="the rectified pair downsampled by this factor before the samples are cut, "
+        "as the pipeline does (disparity.learned_downsample; 3 at M3ED's 1280 px): d_min, "
+        "shift_px and the targets are in the downsampled image's pixels",
     )
     init_checkpoint: Path | None = Field(
         None, description="start from these weights (same preset and peak_prior)"
@@ -155,9 +162,14 @@ def build_samples(
         events = seq.events("prophesee/left")
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
         corners = CornerDisparity(seq, rect) if cfg.data.corners_per_frame else None
+        f = cfg.downsample
+
+        def in_range(d_px: np.ndarray) -> np.ndarray:  # full-resolution px
+            return (d_px / f >= cfg.d_min) & (d_px / f < cfg.d_min + cfg.patch - 1)
+
         for k, t in enumerate(sorted(by_time)):
             uv, d = by_time[t]
-            keep = (d >= cfg.d_min) & (d < cfg.d_min + cfg.patch - 1)
+            keep = in_range(d)
             uv, d = uv[keep], d[keep]
             if t < cfg.window_us or len(d) < 2:
                 continue
@@ -166,14 +178,15 @@ def build_samples(
             image = rect.frame.rectify_image(frame_stream.at(t).image)
             if corners is not None:
                 uv_c, d_c = corners(image, t)
-                keep = (d_c >= cfg.d_min) & (d_c < cfg.d_min + cfg.patch - 1)
+                keep = in_range(d_c)
                 pick = rng.permutation(int(keep.sum()))[: cfg.data.corners_per_frame]
                 uv = np.concatenate([uv, uv_c[keep][pick]])
                 d = np.concatenate([d, d_c[keep][pick]])
             w = events.read(t - cfg.window_us, t)
-            xy = rect.event.rectify_events(w.x, w.y)
+            xy = downsampled(rect.event.rectify_events(w.x, w.y), f)
+            uv, d = downsampled(uv, f), d / f
             template, strip = disparity_inputs(
-                image,
+                downsample_image(image, f),
                 xy,
                 w.t_us,
                 w.p,
@@ -441,4 +454,5 @@ def load_disparity(path: Path) -> DisparityNet:
     net.load_state_dict(ckpt["model"])
     net.trained_window_us = int(config.get("window_us", 20_000))
     net.trained_d_min = float(config.get("d_min", 0.0))
+    net.trained_downsample = int(config.get("downsample", 1))
     return net.eval()

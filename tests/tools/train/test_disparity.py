@@ -180,6 +180,43 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
         np.testing.assert_allclose(mixed.target[corners], gt.at("frame", uv, t), atol=0.05)
 
 
+def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(tmp_path):
+    """With ``downsample`` k the samples come from the rectified pair downsampled as the
+    pipeline's learned matcher does: each template sits at the track's downsampled position and
+    its target is the GT disparity divided by k."""
+    from evvo.sequence.m3ed import Sequence
+    from evvo.sequence.tracks_gt import TracksGroundTruth
+    from evvo.tools.evaluate.disparity import gt_disparity_samples
+    from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
+
+    k = 2
+    cfg = TrainDisparityConfig.model_validate(
+        {
+            "downsample": k,
+            "data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(tmp_path)},
+        }
+    )
+    path = cfg.data.simulated("disp")[0]
+    samples = build_samples(path, cfg, np.random.default_rng(0))
+    assert samples.template.shape[1:] == (3, 31, 31)
+    with Sequence.open(path) as seq:
+        rect = seq.rectification()
+        tracks = TracksGroundTruth(seq.paths.tracks_gt)
+        by_time = gt_disparity_samples(tracks, seq.frames("ovc/left").ts_us)
+    w_k, h_k = rect.size[0] // k, rect.size[1] // k
+    checked = 0
+    for frame in np.unique(samples.frame)[:3]:
+        uv_full, d_full = by_time[sorted(by_time)[int(frame)]]
+        for i in np.flatnonzero(samples.frame == frame):
+            centre = samples.template[i, 1:, 15, 15].astype(np.float64)  # (x, y) channels
+            uv_k = (centre + 0.5) * np.array([w_k, h_k])
+            nearest = np.argmin(np.linalg.norm((uv_full + 0.5) / k - 0.5 - uv_k, axis=1))
+            assert np.linalg.norm((uv_full[nearest] + 0.5) / k - 0.5 - uv_k) < 0.1
+            assert samples.target[i] == pytest.approx(d_full[nearest] / k, abs=1e-3)
+            checked += 1
+    assert checked >= 6
+
+
 def test_committed_fine_tuning_config_is_valid():
     """The committed weights: configs/train_disparity_cpu.yaml (GT tracks, kept as
     disparity_cpu_tracks.pt), then this fine-tuning with Harris corners."""
@@ -292,3 +329,32 @@ def test_uncertainty_head_never_changes_the_disparity():
         assert param.grad is None or not param.grad.any(), name
     assert net.log_scale[-1].weight.grad.abs().sum() > 0
     assert (scale >= 0.1 - 1e-6).all() and (scale <= 150).all()
+
+
+def test_committed_m3ed_fine_tuning_config_is_valid():
+    """frontend/weights/disparity_cpu_m3ed.pt: the committed network fine-tuned on
+    m3ed-preset pairs downsampled 3x, from seeds no other stage and no benchmark used."""
+    from pathlib import Path
+
+    from evvo.frontend.weights import DEFAULT_DISPARITY, DEFAULT_DISPARITY_BY_FACTOR
+    from evvo.tools.bench.pipeline import SEEDS
+    from evvo.tools.train.checkpoints import read_checkpoint
+    from evvo.tools.train.disparity import FORMAT, _init_weights, load_train_config
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = load_train_config(root / "configs" / "train_disparity_m3ed_cpu.yaml")
+    assert cfg.data.preset == "m3ed" and cfg.downsample == 3 and cfg.uncertainty
+    assert cfg.init_checkpoint == Path("frontend/weights/disparity_cpu.pt")
+    earlier = set()
+    for name in ("cpu", "corners_cpu", "uncertainty_cpu"):
+        earlier |= set(
+            load_train_config(root / "configs" / f"train_disparity_{name}.yaml").data.seeds
+        )
+    benchmarks = set(SEEDS) | set(range(300, 340))  # held-out and tuning sequences of docs/
+    assert not set(cfg.data.seeds) & (earlier | benchmarks)
+    cfg.init_checkpoint = root / cfg.init_checkpoint
+    assert _init_weights(cfg).trained_downsample == 1  # it starts from the demo-scale weights
+    committed = read_checkpoint(DEFAULT_DISPARITY_BY_FACTOR[("cpu", 3)], FORMAT, "disparity")
+    assert committed["config"]["downsample"] == 3
+    assert committed["config"]["data"]["seeds"] == cfg.data.seeds
+    assert DEFAULT_DISPARITY["cpu"] != DEFAULT_DISPARITY_BY_FACTOR[("cpu", 3)]
