@@ -47,6 +47,7 @@ BETWEEN_SIGMAS = np.array([0.3] * 3 + [0.5] * 3)  # weak: only keeps sparse keyf
 # a landmark closer than this in front of a camera that saw it (or behind it) is retired, m
 MIN_DEPTH_M = 0.05
 PIN_SIGMA_M = 1.0  # the prior that keeps a retired landmark determined, m
+MAX_COORDINATE_M = 1e6  # an estimate farther than this from the origin has exploded, m
 
 
 def X(k: int) -> int:
@@ -234,6 +235,7 @@ class SlidingWindow:
                 f"smoother update at t={t_s:.3f} s failed: {gtsam_error_summary(err)}"
             ) from None
         self.num_updates += 1
+        self._check_finite(estimate, t_s)
         self._read(estimate)
         pose = self.state.poses.get(keyframe)
         if pose is None or not pose_is_sane(pose):
@@ -328,6 +330,29 @@ class SlidingWindow:
         if self._last_keyframe is not None and self._last_keyframe[1] <= horizon:
             # the previous keyframe leaves the window: the new one needs its own prior
             self._last_keyframe = None
+
+    def _check_finite(self, estimate: gtsam.Values, t_s: float) -> None:
+        """QR solves windows Cholesky finds indeterminate, but a truly undetermined direction
+        can still come back as inf (NaN makes gtsam raise): such an estimate is an error that
+        names the variable, as gtsam's own, so the caller restarts without it.
+
+        Raises:
+            BackendError: a pose or a window landmark is not finite or absurdly far.
+        """
+        for key in estimate.keys():
+            sym = gtsam.Symbol(key)
+            name, index = chr(sym.chr()), int(sym.index())
+            if name == "x":
+                value = estimate.atPose3(key).matrix()
+            elif name == "l" and index in self.state.landmarks:
+                value = np.asarray(estimate.atPoint3(key))
+            else:
+                continue  # discarded landmarks are not read back
+            if not np.all(np.isfinite(value)) or np.abs(value).max() > MAX_COORDINATE_M:
+                raise BackendError(
+                    f"smoother update at t={t_s:.3f} s gave a non-finite estimate "
+                    f"(Symbol: {name}{index})"
+                )
 
     def _read(self, estimate: gtsam.Values) -> None:
         poses, landmarks = {}, {}

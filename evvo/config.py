@@ -53,7 +53,7 @@ class SmootherKind(str, enum.Enum):
 class Factorization(str, enum.Enum):
     """How ISAM2 (the incremental smoother) factors its linear systems."""
 
-    qr = "qr"  # Householder QR: slower, robust to ill-conditioned windows
+    qr = "qr"  # Householder QR: solves ill-conditioned windows (an inf estimate is an error)
     cholesky = "cholesky"  # faster; fails ("indeterminate linear system") on ill-conditioned ones
 
 

@@ -153,8 +153,9 @@ class LearnedMatcher:
         self.d_min = getattr(self.net, "trained_d_min", 0.0)  # px of the image the net sees
         self.events = seq.events(config.data.event_camera)
         trained = getattr(self.net, "trained_downsample", 1)
+        report = log.warning if trained != self.downsample else log.info
         if self.downsample > 1 or trained > 1:
-            log.info(
+            report(
                 "learned disparity on the rectified pair downsampled %dx (the network was "
                 "trained at %dx)",
                 self.downsample,

@@ -12,6 +12,7 @@ metrics are in the ``.md`` files beside them.
 
 from __future__ import annotations
 
+import logging
 from pathlib import Path
 
 import torch
@@ -19,6 +20,7 @@ import torch
 from evvo.config import DisparityConfig, NetworkPreset, TrackerConfig
 from evvo.errors import ConfigError
 
+log = logging.getLogger(__name__)
 WEIGHTS_DIR = Path(__file__).resolve().parent
 DEFAULT_TRACKER = {NetworkPreset.cpu: WEIGHTS_DIR / "tracker_cpu.pt"}
 DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
@@ -84,6 +86,13 @@ def load_disparity_weights(
     by_factor = DEFAULT_DISPARITY_BY_FACTOR.get((config.preset, downsample))
     if by_factor is not None and by_factor.is_file():
         defaults = {config.preset: by_factor}
+    elif by_factor is not None and config.checkpoint is None:
+        log.warning(
+            "%s is missing: the %dx pair gets %s",
+            by_factor,
+            downsample,
+            DEFAULT_DISPARITY.get(config.preset),
+        )
     net = load_disparity(_weights_path(config, defaults, "disparity"))
     return for_inference(net).to(device)
 

@@ -161,3 +161,35 @@ def test_a_landmark_behind_the_camera_that_saw_it_is_retired_and_the_window_goes
     assert window.retired.tolist() == [slider]  # at the third keyframe, once it slid
     assert slider not in window.state.landmarks and len(window.state.landmarks) == slider
     assert np.linalg.norm(window.state.poses[2][:3, 3] - T2[:3, 3]) < 0.01
+
+
+def test_without_the_retirement_qr_fails_loudly_or_stays_finite(monkeypatch):
+    """QR does not raise on that landmark as Cholesky does; whatever it solves, the window
+    never holds a non-finite estimate: it stays finite or the update is a BackendError that
+    names the variable (the caller restarts without it)."""
+    from evvo.errors import BackendError
+
+    try:
+        window, _, _ = _slide_behind_window(monkeypatch, "incremental", retire=False)
+    except BackendError as err:
+        assert "(Symbol: " in str(err)
+    else:
+        for p_world in window.state.landmarks.values():
+            assert np.all(np.isfinite(p_world))
+        for T in window.state.poses.values():
+            assert np.all(np.isfinite(T))
+
+
+def test_a_non_finite_estimate_is_an_error_naming_the_variable():
+    from evvo.backend.smoother import SlidingWindow
+    from evvo.errors import BackendError
+
+    window, obs, new = _nearly_unknown_range_window("qr")
+    window.update(0, 0.0, np.eye(4), [obs], new)
+    values = gtsam.Values()
+    values.insert(gtsam.symbol("x", 0), gtsam.Pose3())
+    values.insert(gtsam.symbol("l", 1), np.array([np.inf, 0.0, 5.0]))
+    with pytest.raises(BackendError, match=r"non-finite estimate \(Symbol: l1\)"):
+        SlidingWindow._check_finite(window, values, 0.5)
+    values.update(gtsam.symbol("l", 1), np.array([1.0, 0.0, 5.0]))
+    SlidingWindow._check_finite(window, values, 0.5)  # finite: no error

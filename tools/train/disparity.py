@@ -343,8 +343,9 @@ def train_disparity(
     device = training_device(cfg.device, ctx)  # before any work: a clear error
     if resume is not None:  # the same state-dict keys: a variant mismatch would load silently
         was = read_checkpoint(resume, FORMAT, "disparity")["config"]
-        for key in ("peak_prior", "uncertainty"):
-            trained, wanted = bool(was.get(key)), bool(getattr(cfg, key))
+        kinds = {"peak_prior": (bool, False), "uncertainty": (bool, False), "downsample": (int, 1)}
+        for key, (kind, default) in kinds.items():
+            trained, wanted = kind(was.get(key, default)), kind(getattr(cfg, key))
             if trained != wanted:
                 raise ConfigError(
                     f"{resume} was trained with {key}={trained}, the config says {wanted}"

@@ -217,6 +217,51 @@ def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(tmp_
     assert checked >= 6
 
 
+def test_training_and_the_learned_matcher_cut_the_same_downsampled_inputs(tmp_path, monkeypatch):
+    """At a factor of 2 the training samples and the pipeline's learned matcher feed
+    disparity_inputs the same downsampled frame, the same downsampled event positions and the
+    same feature positions (the matcher from full-resolution ones)."""
+    import evvo.frontend.disparity_learned as matcher_module
+    import evvo.tools.train.disparity as train_module
+    from evvo.config import EvvoConfig
+    from evvo.sequence.m3ed import Sequence
+    from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
+
+    k = 2
+    cfg = TrainDisparityConfig.model_validate(
+        {
+            "downsample": k,
+            "shift_px": 0,
+            "data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(tmp_path)},
+        }
+    )
+    path = cfg.data.simulated("disp")[0]
+    calls = []
+    real = matcher_module.disparity_inputs
+
+    def spy(image, xy, t_us, p, t0_us, t1_us, uv, *args, **kwargs):
+        calls.append((image.copy(), np.asarray(xy, np.float64), t1_us, np.asarray(uv).copy()))
+        return real(image, xy, t_us, p, t0_us, t1_us, uv, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "disparity_inputs", spy)
+    monkeypatch.setattr(matcher_module, "disparity_inputs", spy)
+    build_samples(path, cfg, np.random.default_rng(0))
+    image_t, xy_t, t_us, uv_t = calls[0]
+    config = EvvoConfig()
+    config.disparity.learned_downsample = k
+    with Sequence.open(path) as seq:
+        rect = seq.rectification()
+        frames = seq.frames(config.data.frame_camera)
+        frame = frames[int(np.flatnonzero(frames.ts_us == t_us)[0])]
+        matcher = matcher_module.LearnedMatcher(seq, config, rect)
+        matcher(frame, (uv_t + 0.5) * k - 0.5)  # the same features at full resolution
+    image_m, xy_m, _, uv_m = calls[-1]
+    np.testing.assert_array_equal(image_m, image_t)
+    np.testing.assert_allclose(uv_m, uv_t, atol=1e-9)
+    assert xy_m.shape == xy_t.shape
+    np.testing.assert_allclose(xy_m, xy_t, atol=1e-4)  # the matcher keeps float32
+
+
 def test_committed_fine_tuning_config_is_valid():
     """The committed weights: configs/train_disparity_cpu.yaml (GT tracks, kept as
     disparity_cpu_tracks.pt), then this fine-tuning with Harris corners."""
