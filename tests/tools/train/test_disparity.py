@@ -13,6 +13,12 @@ from evvo.sequence.rectify import DisparityAxis
 STRIP = 62  # the cpu preset's event rows: twice its 31 px template
 
 
+@pytest.fixture(scope="module")
+def seed5_cache(tmp_path_factory):
+    """One cache folder for the 0.3 s demo sequence (seed 5) the sample tests simulate."""
+    return tmp_path_factory.mktemp("disp_cache")
+
+
 def test_network_shapes_and_determinism():
     torch.manual_seed(0)
     net = DisparityNet.from_preset("cpu").eval()
@@ -141,7 +147,7 @@ def test_committed_config_is_valid():
     assert len(set(cfg.data.seeds)) == 20 and cfg.iterations == 8000
 
 
-def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
+def test_corner_samples_carry_the_gt_disparity_of_their_pixel(seed5_cache):
     """With corners_per_frame, each frame adds Harris corners whose target is the GT
     disparity of the depth maps at the corner; the GT-track samples stay the same."""
     from evvo.config import EvvoConfig
@@ -152,7 +158,7 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
     from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
 
     base = TrainDisparityConfig.model_validate(
-        {"data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(tmp_path)}}
+        {"data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(seed5_cache)}}
     )
     with_corners = base.model_copy(deep=True)
     with_corners.data.corners_per_frame = 6
@@ -180,7 +186,7 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(tmp_path):
         np.testing.assert_allclose(mixed.target[corners], gt.at("frame", uv, t), atol=0.05)
 
 
-def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(tmp_path):
+def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(seed5_cache):
     """With ``downsample`` k the samples come from the rectified pair downsampled as the
     pipeline's learned matcher does: each template sits at the track's downsampled position and
     its target is the GT disparity divided by k."""
@@ -193,7 +199,12 @@ def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(tmp_
     cfg = TrainDisparityConfig.model_validate(
         {
             "downsample": k,
-            "data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(tmp_path)},
+            "data": {
+                "preset": "demo",
+                "duration_s": 0.3,
+                "seeds": [5],
+                "cache_dir": str(seed5_cache),
+            },
         }
     )
     path = cfg.data.simulated("disp")[0]
@@ -217,7 +228,7 @@ def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(tmp_
     assert checked >= 6
 
 
-def test_training_and_the_learned_matcher_cut_the_same_downsampled_inputs(tmp_path, monkeypatch):
+def test_training_and_the_learned_matcher_cut_the_same_downsampled_inputs(seed5_cache, monkeypatch):
     """At a factor of 2 the training samples and the pipeline's learned matcher feed
     disparity_inputs the same downsampled frame, the same downsampled event positions and the
     same feature positions (the matcher from full-resolution ones)."""
@@ -232,7 +243,12 @@ def test_training_and_the_learned_matcher_cut_the_same_downsampled_inputs(tmp_pa
         {
             "downsample": k,
             "shift_px": 0,
-            "data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(tmp_path)},
+            "data": {
+                "preset": "demo",
+                "duration_s": 0.3,
+                "seeds": [5],
+                "cache_dir": str(seed5_cache),
+            },
         }
     )
     path = cfg.data.simulated("disp")[0]
