@@ -95,6 +95,28 @@ def network_pixel_sigma_px(config: EvvoConfig, at_frame: bool) -> float | None:
     return None
 
 
+def network_weights(seq: Sequence, config: EvvoConfig) -> dict[str, str]:
+    """The weights files the run's networks load (run.json ``weights``): the tracker's in the
+    network modes, the learned disparity's (chosen by its downsampling factor) on a
+    side-by-side rig."""
+    out = {}
+    if config.tracker.mode in (TrackMode.events, TrackMode.hybrid):
+        from evvo.frontend.weights import tracker_weights_path
+
+        out["tracker"] = str(tracker_weights_path(config.tracker))
+    ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
+    if config.disparity.method == DisparityMethod.learned and not seq.is_aligned_rig(
+        ev_cam, fr_cam
+    ):
+        from evvo.frontend.disparity_learned import downsample_factor
+        from evvo.frontend.weights import disparity_weights_path
+
+        rect = seq.rectification(ev_cam, fr_cam, config.data.rectify_alpha)
+        factor = downsample_factor(rect.focal_px, config.disparity.learned_downsample)
+        out["disparity"] = str(disparity_weights_path(config.disparity, factor))
+    return out
+
+
 def run_pipeline(
     sequence: str,
     config: EvvoConfig,
@@ -121,6 +143,7 @@ def run_pipeline(
     timer = StageTimer()
     with Sequence.open(sequence, data_root) as seq:
         info["sequence"] = _sequence_key(sequence, seq)
+        info["weights"] = network_weights(seq, config)
         if sequence.startswith("m3ed/"):
             info["data_root"] = str(seq.paths.data.parent.parent.resolve())
         t0, t1 = time_span_us(seq, config)

@@ -69,6 +69,8 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     # the libraries that shape the numbers, as installed (cv2 reports its version shorter)
     assert info["versions"]["opencv"].startswith(cv2.__version__), info["versions"]
     assert info["versions"]["numpy"] == np.__version__ and info["versions"]["gtsam"]
+    # the weights files the networks loaded (none without a network)
+    assert set(info["weights"]) == ({"tracker"} if tracks == "hybrid" else set())
     # only the event network's steps between frames are fused with the motion prediction
     assert (info["counts"]["poses_fused"] > 0) == (tracks == "hybrid"), info["counts"]
     ev = runner.invoke(
@@ -325,3 +327,25 @@ def test_only_hybrid_steps_between_frames_carry_a_pixel_sigma():
     for (mode, at_frame), sigma in expected.items():
         c.tracker.mode = mode
         assert network_pixel_sigma_px(c, at_frame) == sigma, (mode, at_frame)
+
+
+def test_run_json_names_the_disparity_weights_of_the_downsampling_factor(sim_root):
+    """The learned disparity's weights follow the matcher's downsampling factor: the preset's
+    at 1x, the committed fine-tuned file at 3x, an explicit checkpoint whatever the factor."""
+    from evvo.config import load_config
+    from evvo.frontend.weights import DEFAULT_DISPARITY, DEFAULT_DISPARITY_BY_FACTOR
+    from evvo.pipeline import network_weights
+    from evvo.sequence.m3ed import Sequence
+
+    def weights(*overrides):
+        config = load_config(None, ["disparity.method=learned", *overrides])
+        with Sequence.open("m3ed/side", sim_root) as seq:
+            return network_weights(seq, config)
+
+    assert weights() == {"disparity": str(DEFAULT_DISPARITY["cpu"])}
+    m3ed = str(DEFAULT_DISPARITY_BY_FACTOR[("cpu", 3)])
+    assert weights("disparity.learned_downsample=3") == {"disparity": m3ed}
+    explicit = f"disparity.checkpoint={DEFAULT_DISPARITY['cpu']}"
+    assert weights("disparity.learned_downsample=3", explicit)["disparity"] == str(
+        DEFAULT_DISPARITY["cpu"]
+    )

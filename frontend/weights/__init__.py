@@ -69,7 +69,7 @@ def load_tracker_weights(config: TrackerConfig):
     from evvo.tools.train.tracker import load_tracker
 
     device = inference_device(config)
-    net = load_tracker(_weights_path(config, DEFAULT_TRACKER, "tracker"))
+    net = load_tracker(tracker_weights_path(config))
     return for_inference(net).to(device)
 
 
@@ -82,6 +82,19 @@ def load_disparity_weights(
     from evvo.frontend.nets.blocks import for_inference
     from evvo.tools.train.disparity import load_disparity
 
+    net = load_disparity(disparity_weights_path(config, downsample))
+    return for_inference(net).to(device)
+
+
+def tracker_weights_path(config: TrackerConfig) -> Path:
+    """The file :func:`load_tracker_weights` loads (``tracker.checkpoint`` or the preset's)."""
+    return _weights_path(config, DEFAULT_TRACKER, "tracker")
+
+
+def disparity_weights_path(config: DisparityConfig, downsample: int = 1) -> Path:
+    """The file :func:`load_disparity_weights` loads for a pair downsampled by ``downsample``:
+    ``disparity.checkpoint``, else :data:`DEFAULT_DISPARITY_BY_FACTOR`'s file where it exists,
+    else the preset's."""
     defaults = DEFAULT_DISPARITY
     by_factor = DEFAULT_DISPARITY_BY_FACTOR.get((config.preset, downsample))
     if by_factor is not None and by_factor.is_file():
@@ -93,8 +106,7 @@ def load_disparity_weights(
             downsample,
             DEFAULT_DISPARITY.get(config.preset),
         )
-    net = load_disparity(_weights_path(config, defaults, "disparity"))
-    return for_inference(net).to(device)
+    return _weights_path(config, defaults, "disparity")
 
 
 def _weights_path(config, defaults: dict, what: str) -> Path:
