@@ -19,6 +19,15 @@ def seed5_cache(tmp_path_factory):
     return tmp_path_factory.mktemp("disp_cache")
 
 
+def _seed5_config(cache, **fields):
+    """The training config of the 0.3 s demo sequence (seed 5) cached in ``cache``, with
+    ``fields`` set at its top level."""
+    from evvo.tools.train.disparity import TrainDisparityConfig
+
+    data = {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(cache)}
+    return TrainDisparityConfig.model_validate({**fields, "data": data})
+
+
 def test_network_shapes_and_determinism():
     torch.manual_seed(0)
     net = DisparityNet.from_preset("cpu").eval()
@@ -155,11 +164,9 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(seed5_cache):
     from evvo.sequence.m3ed import Sequence
     from evvo.sequence.tracks_gt import TracksGroundTruth
     from evvo.tools.evaluate.disparity import gt_disparity_samples
-    from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
+    from evvo.tools.train.disparity import build_samples
 
-    base = TrainDisparityConfig.model_validate(
-        {"data": {"preset": "demo", "duration_s": 0.3, "seeds": [5], "cache_dir": str(seed5_cache)}}
-    )
+    base = _seed5_config(seed5_cache)
     with_corners = base.model_copy(deep=True)
     with_corners.data.corners_per_frame = 6
     path = base.data.simulated("disp")[0]
@@ -193,20 +200,10 @@ def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(seed
     from evvo.sequence.m3ed import Sequence
     from evvo.sequence.tracks_gt import TracksGroundTruth
     from evvo.tools.evaluate.disparity import gt_disparity_samples
-    from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
+    from evvo.tools.train.disparity import build_samples
 
     k = 2
-    cfg = TrainDisparityConfig.model_validate(
-        {
-            "downsample": k,
-            "data": {
-                "preset": "demo",
-                "duration_s": 0.3,
-                "seeds": [5],
-                "cache_dir": str(seed5_cache),
-            },
-        }
-    )
+    cfg = _seed5_config(seed5_cache, downsample=k)
     path = cfg.data.simulated("disp")[0]
     samples = build_samples(path, cfg, np.random.default_rng(0))
     assert samples.template.shape[1:] == (3, 31, 31)
@@ -236,21 +233,10 @@ def test_training_and_the_learned_matcher_cut_the_same_downsampled_inputs(seed5_
     import evvo.tools.train.disparity as train_module
     from evvo.config import EvvoConfig
     from evvo.sequence.m3ed import Sequence
-    from evvo.tools.train.disparity import TrainDisparityConfig, build_samples
+    from evvo.tools.train.disparity import build_samples
 
     k = 2
-    cfg = TrainDisparityConfig.model_validate(
-        {
-            "downsample": k,
-            "shift_px": 0,
-            "data": {
-                "preset": "demo",
-                "duration_s": 0.3,
-                "seeds": [5],
-                "cache_dir": str(seed5_cache),
-            },
-        }
-    )
+    cfg = _seed5_config(seed5_cache, downsample=k, shift_px=0)
     path = cfg.data.simulated("disp")[0]
     calls = []
     real = matcher_module.disparity_inputs
