@@ -235,8 +235,7 @@ class SlidingWindow:
                 f"smoother update at t={t_s:.3f} s failed: {gtsam_error_summary(err)}"
             ) from None
         self.num_updates += 1
-        self._check_finite(estimate, t_s)
-        self._read(estimate)
+        self._read(estimate, t_s)
         pose = self.state.poses.get(keyframe)
         if pose is None or not pose_is_sane(pose):
             raise BackendError(f"smoother gave no valid pose for keyframe {keyframe}")
@@ -331,39 +330,31 @@ class SlidingWindow:
             # the previous keyframe leaves the window: the new one needs its own prior
             self._last_keyframe = None
 
-    def _check_finite(self, estimate: gtsam.Values, t_s: float) -> None:
-        """QR solves windows Cholesky finds indeterminate, but a truly undetermined direction
-        can still come back as inf (NaN makes gtsam raise): such an estimate is an error that
-        names the variable, as gtsam's own, so the caller restarts without it.
+    def _read(self, estimate: gtsam.Values, t_s: float) -> None:
+        """The window's poses and landmarks from ``estimate``.
+
+        QR solves windows Cholesky finds indeterminate, but a truly undetermined direction can
+        still come back as inf (NaN makes gtsam raise): such an estimate is an error that names
+        the variable, as gtsam's own, so the caller restarts without it (nothing is read).
 
         Raises:
             BackendError: a pose or a window landmark is not finite or absurdly far.
         """
+        poses, landmarks = {}, {}
         for key in estimate.keys():
             sym = gtsam.Symbol(key)
             name, index = chr(sym.chr()), int(sym.index())
             if name == "x":
-                value = estimate.atPose3(key).matrix()
-            elif name == "l" and index in self.state.landmarks:
-                value = np.asarray(estimate.atPoint3(key))
+                value = poses[index] = from_pose3(estimate.atPose3(key))
+            elif name == "l" and index in self.state.landmarks:  # discarded: not read back
+                value = landmarks[index] = np.asarray(estimate.atPoint3(key), np.float64)
             else:
-                continue  # discarded landmarks are not read back
+                continue
             if not np.all(np.isfinite(value)) or np.abs(value).max() > MAX_COORDINATE_M:
                 raise BackendError(
                     f"smoother update at t={t_s:.3f} s gave a non-finite estimate "
                     f"(Symbol: {name}{index})"
                 )
-
-    def _read(self, estimate: gtsam.Values) -> None:
-        poses, landmarks = {}, {}
-        for key in estimate.keys():
-            sym = gtsam.Symbol(key)
-            if chr(sym.chr()) == "x":
-                poses[int(sym.index())] = from_pose3(estimate.atPose3(key))
-            elif chr(sym.chr()) == "l":
-                j = int(sym.index())
-                if j in self.state.landmarks:  # discarded ones are not read back
-                    landmarks[j] = np.asarray(estimate.atPoint3(key), np.float64)
         self.state.poses = poses
         self.state.landmarks = landmarks
         self._seen_by = {  # bounded: the window's landmarks, seen from the window's keyframes

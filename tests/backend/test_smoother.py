@@ -181,7 +181,6 @@ def test_without_the_retirement_qr_fails_loudly_or_stays_finite(monkeypatch):
 
 
 def test_a_non_finite_estimate_is_an_error_naming_the_variable():
-    from evvo.backend.smoother import SlidingWindow
     from evvo.errors import BackendError
 
     window, obs, new = _nearly_unknown_range_window("qr")
@@ -190,6 +189,6 @@ def test_a_non_finite_estimate_is_an_error_naming_the_variable():
     values.insert(gtsam.symbol("x", 0), gtsam.Pose3())
     values.insert(gtsam.symbol("l", 1), np.array([np.inf, 0.0, 5.0]))
     with pytest.raises(BackendError, match=r"non-finite estimate \(Symbol: l1\)"):
-        SlidingWindow._check_finite(window, values, 0.5)
+        window._read(values, 0.5)
     values.update(gtsam.symbol("l", 1), np.array([1.0, 0.0, 5.0]))
-    SlidingWindow._check_finite(window, values, 0.5)  # finite: no error
+    window._read(values, 0.5)  # finite: no error
