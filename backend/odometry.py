@@ -188,6 +188,7 @@ class Odometry:
         self._history = _History()
         self._pnp_failures = 0  # consecutive, at steps with frame (or KLT / GT) positions
         self._step_failures = 0  # consecutive, at every step
+        self._map_wait_reported = False  # an empty map's wait for enough depths, said once
 
     @property
     def landmarks(self) -> dict[int, np.ndarray]:
@@ -329,6 +330,19 @@ class Odometry:
         new, new_idx = self._new_landmarks(
             camera, track_ids, uv_px, lm, T_guess, depth_fn, starving
         )
+        if not self.landmarks and len(new.ids) < self.config.pnp_min_inliers:
+            # a map too small for PnP (at the start, or after a restart or a retired map)
+            # would only fail the steps after it: it waits for a keyframe where enough tracks
+            # have a depth (the steps until then are no PnP failures); the first keyframe of
+            # a wait that had some depths says so, once
+            if len(new.ids) and not self._map_wait_reported:
+                n, need = len(new.ids), self.config.pnp_min_inliers
+                self._fail(t_us, "map", f"empty map: {n} tracks with a depth (< {need}), waits")
+                self._map_wait_reported = True
+            self.counts.depth_rejected += len(new.ids)
+            new, new_idx = NewLandmarks.empty(), np.zeros(0, np.int64)
+        elif len(new.ids):
+            self._map_wait_reported = False
         obs = Observations(
             camera, np.concatenate([lm[use], new.ids]), np.concatenate([uv_px[use], uv_px[new_idx]])
         )

@@ -43,12 +43,16 @@ disparity:
   max_disparity_px: 90.0
   min_track_frames: 2
   max_track_std_px: 2.0
+  mirror_first_window: true
+  first_frame_max_rel_sigma: null
   gt_relative_sigma: 0.01
   gt_noise_px: 0.0
   learned_sigma_px: 1.5
   learned_sigma_scale: 1.0
   max_sigma_px: null
   learned_downsample: null
+  learned_refine: true
+  refine_checkpoint: null
   classical_sigma_px: 0.5
   classical_patch_px: 21
   event_window_us: 20000

@@ -181,6 +181,22 @@ class DisparityConfig(_Section):
     max_track_std_px: float = Field(
         2.0, gt=0, description="reject tracks whose disparity varies more, full-resolution px"
     )
+    mirror_first_window: bool = Field(
+        True,
+        description="learned: a frame with no full event window before it (the first frames of "
+        "a recording that starts with a frame) gets the events of the window after it, "
+        "mirrored in time, instead of no disparity",
+    )
+    first_frame_max_rel_sigma: float | None = Field(
+        None,
+        gt=0,
+        description="opt-in: the run's first frame gives a track a depth from that frame's "
+        "disparity alone (there is no earlier frame to check it against) where its sigma is at "
+        "most this fraction of the disparity (the depth's relative sigma), so the map starts "
+        "at the first processed time instead of a frame later (0.1 helped on the m3ed tuning "
+        "sequences but let wrong depths with a confident sigma start the map on a held-out "
+        "one; docs/benchmarks.md); null: the first frame waits for min_track_frames too",
+    )
     gt_relative_sigma: float = Field(
         0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
     )
@@ -218,6 +234,17 @@ class DisparityConfig(_Section):
         "networks trained at 280 px: 1 on demo, 3 at M3ED's 1280 px width, focal about 1080 "
         "px; a network trained at full resolution needs 1)",
     )
+    learned_refine: bool = Field(
+        True,
+        description="on a downsampled pair (learned_downsample > 1), a second pass at full "
+        "resolution by the refining network, its strip centred on the first answer",
+    )
+    refine_checkpoint: Path | None = Field(
+        None,
+        strict=False,
+        description="weights of the refining pass (null: the preset's committed refining "
+        "network, trained with refine_centre_px)",
+    )
     classical_sigma_px: float = Field(
         0.5, gt=0, description="disparity noise of the classical matcher (its depth), px"
     )
@@ -229,7 +256,8 @@ class DisparityConfig(_Section):
         0,
         ge=0,
         description="learned: a longer event window until the median strip (of the image the "
-        "network sees, learned_downsample) holds this many events (0: always the trained window)",
+        "network sees, learned_downsample; the refining pass counts its own full-resolution "
+        "strips) holds this many events (0: always the trained window)",
     )
     max_event_window_us: int = Field(
         80_000, gt=0, description="learned: the longest event window before a frame, us"

@@ -98,7 +98,7 @@ def network_pixel_sigma_px(config: EvvoConfig, at_frame: bool) -> float | None:
 def network_weights(seq: Sequence, config: EvvoConfig) -> dict[str, str]:
     """The weights files the run's networks load (run.json ``weights``): the tracker's in the
     network modes, the learned disparity's (chosen by its downsampling factor) on a
-    side-by-side rig."""
+    side-by-side rig, and its refining network's on a downsampled pair."""
     out = {}
     if config.tracker.mode in (TrackMode.events, TrackMode.hybrid):
         from evvo.frontend.weights import tracker_weights_path
@@ -109,11 +109,13 @@ def network_weights(seq: Sequence, config: EvvoConfig) -> dict[str, str]:
         ev_cam, fr_cam
     ):
         from evvo.frontend.disparity_learned import downsample_factor
-        from evvo.frontend.weights import disparity_weights_path
+        from evvo.frontend.weights import disparity_weights_path, refine_weights_path, refines
 
         rect = seq.rectification(ev_cam, fr_cam, config.data.rectify_alpha)
         factor = downsample_factor(rect.focal_px, config.disparity.learned_downsample)
         out["disparity"] = str(disparity_weights_path(config.disparity, factor))
+        if refines(config.disparity, factor):
+            out["disparity_refine"] = str(refine_weights_path(config.disparity))
     return out
 
 

@@ -164,7 +164,10 @@ class DisparityDepth:
     landmark's depth needs its track's disparity to be consistent over its last frames (the
     current one within ``max_track_std_px`` of the median of the earlier ones, at least two
     frames), which rejects the matches that jump at depth discontinuities and weak matches, and
-    its current sigma at most ``max_sigma_px`` (the learned module's uncertainty head).
+    its current sigma at most ``max_sigma_px`` (the learned module's uncertainty head). The
+    run's first frame is the exception where its disparity is precise
+    (``first_frame_max_rel_sigma``): nothing earlier can check it, and the map should start
+    there.
     """
 
     HISTORY = 4  # frames of disparity kept per track
@@ -178,6 +181,7 @@ class DisparityDepth:
         self.config = config.disparity
         self.matcher = matcher_cls(seq, config, self.rect)
         self._history: dict[int, list[tuple[int, float, float]]] = {}  # (t_us, d, sigma) px
+        self._first_frame_us: int | None = None  # the first frame measured
 
     def observe(self, step: TrackStep) -> None:
         """Measure the disparity of every track of a frame step."""
@@ -192,6 +196,8 @@ class DisparityDepth:
             )
         else:
             d, sigma = self._measure(step, np.ones(len(step), bool))
+        if self._first_frame_us is None:
+            self._first_frame_us = step.t_us
         current = set(step.ids.tolist())
         self._history = {k: v for k, v in self._history.items() if k in current}
         for k, dk, sk in zip(step.ids.tolist(), d, sigma, strict=True):
@@ -232,7 +238,13 @@ class DisparityDepth:
 
     def _consistent(self, hist: list[tuple[int, float, float]]) -> float:
         values = np.array([d for _, d, _ in hist])
-        if len(values) < self.config.min_track_frames or not np.isfinite(values[-1]):
+        if len(values) == 0 or not np.isfinite(values[-1]):
+            return np.nan
+        first = self.config.first_frame_max_rel_sigma
+        if first is not None and hist[-1][0] == self._first_frame_us:
+            sigma_px = hist[-1][2]
+            return float(values[-1]) if sigma_px <= first * values[-1] else np.nan
+        if len(values) < self.config.min_track_frames:
             return np.nan
         earlier = values[:-1][np.isfinite(values[:-1])]
         if len(earlier) == 0 or abs(values[-1] - np.median(earlier)) > self.config.max_track_std_px:

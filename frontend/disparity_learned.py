@@ -126,12 +126,43 @@ def downsample_image(image: np.ndarray, factor: int) -> np.ndarray:
     return cv2.resize(image[:h, :w], (w // factor, h // factor), interpolation=cv2.INTER_AREA)
 
 
+def starts_inside(stream, t_us: int, window_us: int) -> bool:
+    """Whether the event stream starts inside ``(t_us - window_us, t_us]``: a frame at ``t_us``
+    with no full window before it (the first frames of a recording that begins with a frame, as
+    the simulator's do)."""
+    return t_us - window_us < stream.t_first_us <= t_us
+
+
+def events_before(
+    stream, t_us: int, window_us: int, mirror: bool = False
+) -> tuple[np.ndarray, ...]:
+    """The events (x, y, t, p) of ``stream`` in ``[t_us - window_us, t_us)``, times sorted.
+
+    With ``mirror`` (for a frame with no full window before it, :func:`starts_inside`), the
+    events of ``[t_us, t_us + window_us)`` instead, mirrored in time (``t' = 2 t_us - 1 - t``,
+    order reversed, polarity flipped: a brightness increase seen backwards is a decrease). They
+    show the same edges converging on their positions at ``t_us`` from the other side, so the
+    frame gets a disparity (and its tracks a landmark) from its first frame on, instead of a map
+    that starts one or two frames late at a pose it cannot know.
+    """
+    if not mirror:
+        w = stream.read(max(t_us - window_us, 0), t_us)
+        return w.x, w.y, w.t_us, w.p
+    w = stream.read(t_us, t_us + window_us)
+    flip = slice(None, None, -1)
+    return w.x[flip], w.y[flip], 2 * t_us - 1 - w.t_us[flip], (1 - w.p[flip]).astype(w.p.dtype)
+
+
 class LearnedMatcher:
     """Disparity of features at a frame: events of the window before it, one batched forward.
 
     The network sees the rectified pair downsampled by ``disparity.learned_downsample`` (by
     default :func:`downsample_factor`: 3 at M3ED's 1280 px, 1 on the demo preset), and its
-    disparities and sigmas are scaled back to the full-resolution pixels.
+    disparities and sigmas are scaled back to the full-resolution pixels. On a downsampled pair
+    with ``disparity.learned_refine``, a second network (the refining one, trained for it by
+    ``refine_centre_px`` in the training config) looks again at full resolution, its strip
+    placed so that the coarse answer falls at the centre it was trained for, and its answer and
+    sigma are the ones returned.
 
     The window is the one the network was trained on (20 ms), made longer (doubled, up to
     ``disparity.max_event_window_us``) while the median strip of the frame's features holds
@@ -142,7 +173,12 @@ class LearnedMatcher:
     """
 
     def __init__(self, seq, config, rect):
-        from evvo.frontend.weights import inference_device, load_disparity_weights
+        from evvo.frontend.weights import (
+            inference_device,
+            load_disparity_weights,
+            load_refine_weights,
+            refines,
+        )
 
         self.rect = rect
         self.config = config.disparity
@@ -161,32 +197,47 @@ class LearnedMatcher:
                 self.downsample,
                 trained,
             )
-        self._cache: tuple[int, np.ndarray, tuple] | None = None
+        self.refine_net = None
+        if refines(self.config, self.downsample):
+            self.refine_net = load_refine_weights(config.disparity, self.device, self.window_us)
+            log.info(
+                "learned disparity refined at full resolution (coarse answer at %.1f px of "
+                "the refining network's range)",
+                self.refine_net.trained_refine_centre_px,
+            )
+        # (frame time, {factor: (image the network sees, its events (xy, t, p))})
+        self._cache: tuple[int, dict[int, tuple]] | None = None
 
     @torch.no_grad()
     def __call__(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(disparity (N,) px, its sigma (N,) px) of rectified frame positions (N, 2), all in
         full-resolution pixels: the sigma from the network's uncertainty head
         (``learned_sigma_scale * sqrt(2) * k b``), else ``k * learned_sigma_px``, for the
-        downsampling factor k."""
+        downsampling factor k of the pass that answered (1 for the refining pass)."""
         n, k = len(uv_frame_rect), self.downsample
         if n == 0:
             return np.zeros(0), np.zeros(0)
-        if frame.t_us - self.window_us < 0:  # no full event window before the first frames
-            return np.full(n, np.nan), np.full(n, np.nan)
-        if self._cache is None or self._cache[0] != frame.t_us:
-            # the longest window once per frame; each call takes the part its features need
-            longest = self.window_us
-            if self.config.min_strip_events > 0:
-                longest = max(longest, self.config.max_event_window_us)
-            w = self.events.read(max(frame.t_us - longest, 0), frame.t_us)
-            xy = downsampled(self.rect.event.rectify_events(w.x, w.y), k)
-            xy = xy.astype(np.float32, copy=False)  # no copy at k = 1 (already float32)
-            image = downsample_image(self.rect.frame.rectify_image(frame.image), k)
-            self._cache = (frame.t_us, image, (xy, w.t_us, w.p))
-        _, image, events = self._cache
+        if not self._mirrors(frame.t_us) and frame.t_us - self.window_us < 0:
+            return np.full(n, np.nan), np.full(n, np.nan)  # no full event window before it
+        d, scale_px = self._predict(self.net, frame, uv_frame_rect, k, self.d_min)
+        if self.refine_net is not None:
+            k = 1
+            centre = self.refine_net.trained_refine_centre_px
+            d_min = np.maximum(0.0, d - centre)  # the coarse answer at the trained centre
+            d, scale_px = self._predict(self.refine_net, frame, uv_frame_rect, k, d_min)
+        if scale_px is None:
+            return d, np.full(n, k * self.config.learned_sigma_px)
+        return d, self.config.learned_sigma_scale * np.sqrt(2.0) * scale_px
+
+    def _predict(
+        self, net, frame, uv_frame_rect: np.ndarray, k: int, d_min: float | np.ndarray
+    ) -> tuple[np.ndarray, np.ndarray | None]:
+        """One forward of ``net`` on the pair downsampled ``k`` x, strips starting at ``d_min``
+        (scalar or (N,), px of that image): (disparity (N,), error scale b (N,) or None), in
+        full-resolution px."""
+        image, events = self._level(frame, k)
         uv = downsampled(uv_frame_rect, k)
-        xy, t, p, t0 = self._window(frame.t_us, uv, *events)
+        xy, t, p, t0 = self._window(frame.t_us, uv, d_min, net.patch, *events)
         template, strip = disparity_inputs(
             image,
             xy,
@@ -197,40 +248,65 @@ class LearnedMatcher:
             uv,
             self.rect.axis,
             self.rect.disparity_sign,
-            self.d_min,
-            self.net.num_bins,
-            patch=self.net.patch,
+            d_min,
+            net.num_bins,
+            patch=net.patch,
         )
-        out, scale = self.net.predict(
+        out, scale = net.predict(
             torch.from_numpy(template).to(self.device), torch.from_numpy(strip).to(self.device)
         )
-        d = k * (self.d_min + out.cpu().numpy().astype(np.float64))  # full-resolution px
-        if scale is None:
-            return d, np.full(n, k * self.config.learned_sigma_px)
-        scale_px = k * scale.cpu().numpy().astype(np.float64)
-        return d, self.config.learned_sigma_scale * np.sqrt(2.0) * scale_px
+        d = k * (d_min + out.cpu().numpy().astype(np.float64))
+        return d, None if scale is None else k * scale.cpu().numpy().astype(np.float64)
 
-    def _window(self, t_us: int, uv_frame_rect: np.ndarray, xy, t, p) -> tuple:
+    def _mirrors(self, t_us: int) -> bool:
+        """Whether the frame at ``t_us`` sees the mirrored window after it (no full trained
+        window before it, ``disparity.mirror_first_window``)."""
+        return self.config.mirror_first_window and starts_inside(self.events, t_us, self.window_us)
+
+    def _level(self, frame, k: int) -> tuple[np.ndarray, tuple]:
+        """The rectified frame and the rectified events (xy float32 (M, 2), t, p) of the longest
+        window before it, downsampled ``k`` x; rectified once per frame, cached per factor."""
+        if self._cache is None or self._cache[0] != frame.t_us:
+            longest = self.window_us
+            if self.config.min_strip_events > 0:
+                longest = max(longest, self.config.max_event_window_us)
+            x, y, t, p = events_before(self.events, frame.t_us, longest, self._mirrors(frame.t_us))
+            xy = self.rect.event.rectify_events(x, y)
+            image = self.rect.frame.rectify_image(frame.image)
+            self._cache = (frame.t_us, {1: (image, (xy, t, p))})
+        levels = self._cache[1]
+        if k not in levels:
+            image, (xy, t, p) = levels[1]
+            xy_k = downsampled(xy, k).astype(np.float32, copy=False)
+            levels[k] = (downsample_image(image, k), (xy_k, t, p))
+        return levels[k]
+
+    def _window(self, t_us: int, uv_frame_rect: np.ndarray, d_min, patch: int, xy, t, p) -> tuple:
         """The events (rectified xy (M, 2), t (M,), p (M,)) of the window before ``t_us`` for
         these features, and its start: the trained window, doubled while their median strip
-        holds fewer than ``min_strip_events`` events. Positions (features and events) are in
-        the image the network sees (downsampled)."""
+        (starting at ``d_min``) holds fewer than ``min_strip_events`` events. Positions
+        (features and events) are in the image the network sees (downsampled)."""
         c = self.config
         window = self.window_us
+        mirrored = self._mirrors(t_us)
+
+        def start(window_us: int) -> int:  # mirrored times may start before 0
+            return t_us - window_us if mirrored else max(t_us - window_us, 0)
+
         if c.min_strip_events == 0:  # the trained window: the cache holds just that
-            return xy, t, p, max(t_us - window, 0)
+            return xy, t, p, start(window)
         centre, shape = strip_geometry(
             uv_frame_rect,
             self.rect.axis,
             self.rect.disparity_sign,
-            self.d_min,
-            patch=self.net.patch,
+            d_min,
+            patch=patch,
         )
         while True:
-            t0 = max(t_us - window, 0)
+            t0 = start(window)
             lo = int(np.searchsorted(t, t0))
-            if window >= c.max_event_window_us or t0 == 0:
-                break
+            if window >= c.max_event_window_us or (lo == 0 if mirrored else t0 == 0):
+                break  # as long as it may be, or nothing earlier to add
             counts = patch_event_counts(xy[lo:, 0], xy[lo:, 1], centre, shape)
             if np.median(counts) >= c.min_strip_events:
                 break

@@ -227,6 +227,46 @@ def test_depth_weights_and_rejects_by_each_disparitys_sigma(sim_root):
     np.testing.assert_allclose(sigma[:2] / z[:2], [0.5 / 5.0, 1.0 / 5.0])
 
 
+def test_first_frame_starts_the_map_where_its_disparity_is_precise(sim_root):
+    """disparity.first_frame_max_rel_sigma: a track of the run's first frame gets a depth from
+    that frame alone where its sigma is at most that fraction of its disparity; a track that
+    starts later still needs min_track_frames consistent frames; null: the first frame waits
+    like any other."""
+    from evvo.config import load_config
+    from evvo.frontend.depth import DisparityDepth
+    from evvo.frontend.track_sources import TrackStep
+    from evvo.sequence.m3ed import Sequence
+
+    class Matcher:  # 5 px everywhere; sigma 0.25 px (5 %), then 1 px (20 %), then 0.25 px
+        def __init__(self, seq, config, rect):
+            pass
+
+        def __call__(self, frame, uv):
+            return np.full(len(uv), 5.0), np.resize([0.25, 1.0, 0.25], len(uv))
+
+    def depths(rel_sigma: str) -> list[np.ndarray]:
+        cfg = load_config(
+            None, ["disparity.method=learned", f"disparity.first_frame_max_rel_sigma={rel_sigma}"]
+        )
+        out = []
+        with Sequence.open("m3ed/side", sim_root) as seq:
+            depth = DisparityDepth(seq, cfg, Matcher)
+            frames = seq.frames("ovc/left")
+            uv = np.array([[40.0, 40.0], [60.0, 50.0], [80.0, 60.0]])
+            for k, ids in ((0, np.arange(2)), (1, np.arange(3)), (2, np.arange(3))):
+                t = int(frames.ts_us[k])
+                step = TrackStep(t, "ovc/left", ids, uv[: len(ids)], frames.at(t))
+                out.append(depth(step, np.ones(len(ids), bool))[0])
+        return out
+
+    first, second, third = depths("0.1")
+    assert np.isfinite(first[0]) and np.isnan(first[1])  # the precise one alone
+    assert np.isfinite(second[:2]).all() and np.isnan(second[2])  # track 2 started later
+    assert np.isfinite(third).all()
+    first, second, _ = depths("null")
+    assert np.isnan(first).all() and np.isfinite(second[:2]).all()
+
+
 def test_gt_depth_with_disparity_noise_is_repeatable_and_has_the_asked_spread(sim_root):
     """disparity.gt_noise_px: the GT disparity (f b / Z) plus zero-mean noise of that sigma,
     the same for a track at a time however often it is asked, its sigma consistent with it."""
@@ -331,9 +371,14 @@ def test_only_hybrid_steps_between_frames_carry_a_pixel_sigma():
 
 def test_run_json_names_the_disparity_weights_of_the_downsampling_factor(sim_root):
     """The learned disparity's weights follow the matcher's downsampling factor: the preset's
-    at 1x, the committed fine-tuned file at 3x, an explicit checkpoint whatever the factor."""
+    at 1x, the committed fine-tuned file at 3x (and the refining network's, unless the refining
+    pass is off), an explicit checkpoint whatever the factor."""
     from evvo.config import load_config
-    from evvo.frontend.weights import DEFAULT_DISPARITY, DEFAULT_DISPARITY_BY_FACTOR
+    from evvo.frontend.weights import (
+        DEFAULT_DISPARITY,
+        DEFAULT_DISPARITY_BY_FACTOR,
+        DEFAULT_DISPARITY_REFINE,
+    )
     from evvo.pipeline import network_weights
     from evvo.sequence.m3ed import Sequence
 
@@ -344,7 +389,10 @@ def test_run_json_names_the_disparity_weights_of_the_downsampling_factor(sim_roo
 
     assert weights() == {"disparity": str(DEFAULT_DISPARITY["cpu"])}
     m3ed = str(DEFAULT_DISPARITY_BY_FACTOR[("cpu", 3)])
-    assert weights("disparity.learned_downsample=3") == {"disparity": m3ed}
+    refine = str(DEFAULT_DISPARITY_REFINE["cpu"])
+    at_3x = "disparity.learned_downsample=3"
+    assert weights(at_3x) == {"disparity": m3ed, "disparity_refine": refine}
+    assert weights(at_3x, "disparity.learned_refine=false") == {"disparity": m3ed}
     explicit = f"disparity.checkpoint={DEFAULT_DISPARITY['cpu']}"
     assert weights("disparity.learned_downsample=3", explicit)["disparity"] == str(
         DEFAULT_DISPARITY["cpu"]

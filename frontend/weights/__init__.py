@@ -6,8 +6,10 @@ configs/train_disparity_cpu.yaml`` (GT tracks; kept as ``disparity_cpu_tracks.pt
 ``--config configs/train_disparity_corners_cpu.yaml`` (fine-tuning with Harris corners), then
 ``--config configs/train_disparity_uncertainty_cpu.yaml`` (the uncertainty head alone);
 ``disparity_cpu_m3ed.pt`` is that network fine-tuned on M3ED-resolution pairs downsampled 3x
-(``--config configs/train_disparity_m3ed_cpu.yaml``). Their commands, data seeds, wall times and
-metrics are in the ``.md`` files beside them.
+(``--config configs/train_disparity_m3ed_cpu.yaml``), and ``disparity_cpu_refine.pt`` the
+network of the refining pass at full resolution
+(``--config configs/train_disparity_m3ed_refine_cpu.yaml``). Their commands, data seeds, wall
+times and metrics are in the ``.md`` files beside them.
 """
 
 from __future__ import annotations
@@ -27,6 +29,8 @@ DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
 # the committed disparity weights fine-tuned on a pair downsampled by this factor (the learned
 # matcher's downsample_factor: 3 at M3ED's 1280 px); other factors take DEFAULT_DISPARITY's
 DEFAULT_DISPARITY_BY_FACTOR = {(NetworkPreset.cpu, 3): WEIGHTS_DIR / "disparity_cpu_m3ed.pt"}
+# the committed refining networks (full resolution, strip centred on the coarse answer)
+DEFAULT_DISPARITY_REFINE = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu_refine.pt"}
 
 
 def inference_device(config: TrackerConfig) -> torch.device:
@@ -86,9 +90,61 @@ def load_disparity_weights(
     return for_inference(net).to(device)
 
 
+def load_refine_weights(
+    config: DisparityConfig, device: torch.device | str = "cpu", window_us: int | None = None
+):
+    """The refining disparity network (``disparity.refine_checkpoint``, else the preset's
+    :data:`DEFAULT_DISPARITY_REFINE`) on ``device``; a one-line :class:`ConfigError` if it was
+    not trained to refine (``refine_centre_px``) or on another event window than ``window_us``
+    (the coarse network's)."""
+    from evvo.frontend.nets.blocks import for_inference
+    from evvo.tools.train.disparity import load_disparity
+
+    path = refine_weights_path(config)
+    net = load_disparity(path)
+    if net.trained_downsample != 1:
+        raise ConfigError(
+            f"{path} was trained on a pair downsampled {net.trained_downsample}x; the refining "
+            "pass looks at full resolution"
+        )
+    if net.trained_refine_centre_px is None:
+        raise ConfigError(
+            f"disparity.refine_checkpoint={path}: not a refining network (trained without "
+            "refine_centre_px); set disparity.learned_refine=false or give one"
+        )
+    if window_us is not None and net.trained_window_us != window_us:
+        raise ConfigError(
+            f"{path} was trained on {net.trained_window_us} us event windows, the coarse "
+            f"disparity network on {window_us} us"
+        )
+    return for_inference(net).to(device)
+
+
+def refine_weights_path(config: DisparityConfig) -> Path:
+    """The file :func:`load_refine_weights` loads (``disparity.refine_checkpoint`` or the
+    preset's)."""
+    hint = (
+        "train them with configs/train_disparity_m3ed_refine_cpu.yaml and pass --set "
+        "disparity.refine_checkpoint=FILE, or set disparity.learned_refine=false"
+    )
+    return _weights_path(
+        config.refine_checkpoint,
+        DEFAULT_DISPARITY_REFINE,
+        config.preset,
+        "refining disparity",
+        hint,
+    )
+
+
+def refines(config: DisparityConfig, downsample: int) -> bool:
+    """Whether the learned matcher runs its refining pass on a pair downsampled by
+    ``downsample`` (only a downsampled pair has a finer level to look at)."""
+    return config.learned_refine and downsample > 1
+
+
 def tracker_weights_path(config: TrackerConfig) -> Path:
     """The file :func:`load_tracker_weights` loads (``tracker.checkpoint`` or the preset's)."""
-    return _weights_path(config, DEFAULT_TRACKER, "tracker")
+    return _weights_path(config.checkpoint, DEFAULT_TRACKER, config.preset, "tracker")
 
 
 def disparity_weights_path(config: DisparityConfig, downsample: int = 1) -> Path:
@@ -106,14 +162,18 @@ def disparity_weights_path(config: DisparityConfig, downsample: int = 1) -> Path
             downsample,
             DEFAULT_DISPARITY.get(config.preset),
         )
-    return _weights_path(config, defaults, "disparity")
+    return _weights_path(config.checkpoint, defaults, config.preset, "disparity")
 
 
-def _weights_path(config, defaults: dict, what: str) -> Path:
-    path = config.checkpoint or defaults.get(config.preset)
+def _weights_path(
+    explicit: Path | None, defaults: dict, preset: NetworkPreset, what: str, hint: str | None = None
+) -> Path:
+    """``explicit`` (the config's checkpoint), else the preset's file in ``defaults``; a
+    one-line :class:`ConfigError` if there is none."""
+    path = explicit or defaults.get(preset)
     if path is None or not Path(path).is_file():
+        hint = hint or f"train them with evvo train {what} and pass --set {what}.checkpoint=FILE"
         raise ConfigError(
-            f"no {what} weights for preset '{config.preset.value}' (looked for {path}); train "
-            f"them with evvo train {what} and pass --set {what}.checkpoint=FILE"
+            f"no {what} weights for preset '{preset.value}' (looked for {path}); {hint}"
         )
     return Path(path)

@@ -154,6 +154,33 @@ def test_frames_before_any_depth_are_no_failures():
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.1
 
 
+def test_a_first_map_too_small_for_pnp_waits_for_more_depths():
+    """While the map is empty, a keyframe where fewer tracks than backend.pnp_min_inliers have
+    a depth makes no landmark (PnP on them would fail every step after it) and reports it; the
+    map starts at the first keyframe with enough, and no step fails PnP."""
+    rng = np.random.default_rng(3)
+    points = _world_points(rng, 300)
+    config = BackendConfig(keyframe_max_interval_s=0.05)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, config)
+    first_map_step = None
+    for i, t_us, _, ids, uv, z in _event_camera_steps(points, 20, rng, 0.3):
+        few = config.pnp_min_inliers - 1 if i < 8 else len(ids)  # depths for 5, then for all
+
+        def depth_fn(mask, z=z, few=few, ids=ids):
+            d = np.where(np.isin(ids, ids[:few]), z, np.nan)[mask]
+            return d, 0.01 * d
+
+        odo.process(t_us, "ev", ids, uv, depth_fn)
+        if first_map_step is None and odo.landmarks:
+            first_map_step = i
+    assert first_map_step is not None and first_map_step >= 8
+    assert odo.counts.pnp_failed == 0 and odo.counts.resets == 0
+    # the wait is said once, at its first keyframe
+    assert [f.kind for f in odo.failures] == ["map"] and odo.failures[0].t_us < 8 * 20_000
+    assert "5 tracks with a depth" in odo.failures[0].detail
+    assert odo.counts.landmarks_created >= config.pnp_min_inliers
+
+
 def test_depth_measured_again_at_keyframes_averages_its_noise():
     """With independent depth noise at every keyframe (a well-calibrated stereo depth), the
     range factor of each later keyframe makes a landmark's depth the average of its

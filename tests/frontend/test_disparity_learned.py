@@ -81,7 +81,8 @@ def test_event_window_grows_until_the_strips_hold_enough_events(held_out):
             matcher = LearnedMatcher(seq, config, rect)
             assert matcher.d_min == 0.0
             matcher(frame, uv)  # fills the per-frame cache
-            *_, t0 = matcher._window(t, uv, *matcher._cache[2])
+            _, events_1x = matcher._level(frame, 1)
+            *_, t0 = matcher._window(t, uv, matcher.d_min, matcher.net.patch, *events_1x)
             return t - t0
 
         at_20, at_40 = median_count(20_000), median_count(40_000)
@@ -157,6 +158,7 @@ def test_learned_disparity_on_a_downsampled_pair_is_in_full_resolution_pixels(he
     native = evaluate_disparity(str(held_out), None, "learned")
     config = EvvoConfig()
     config.disparity.learned_downsample = 2
+    config.disparity.learned_refine = False  # the downsampled pass alone
     half = evaluate_disparity(str(held_out), None, "learned", config)
     assert half["num_points"] == native["num_points"]
     with Sequence.open(held_out) as seq:
@@ -183,6 +185,7 @@ def test_downsampled_disparity_and_sigma_come_back_in_full_resolution_pixels(hel
 
     config = EvvoConfig()
     config.disparity.learned_downsample = 3
+    config.disparity.learned_refine = False  # the downsampled pass alone
     with Sequence.open(held_out) as seq:
         rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
         matcher = LearnedMatcher(seq, config, rect)
@@ -200,3 +203,124 @@ def test_downsampled_disparity_and_sigma_come_back_in_full_resolution_pixels(hel
     assert np.allclose(sigma, 3 * np.sqrt(2.0) * 0.5 * config.disparity.learned_sigma_scale)
     p = matcher.net.patch  # the inputs keep the network's sizes
     assert seen["template"].shape[-2:] == (p, p) and seen["strip"].shape[-2:] == (2 * p, p)
+
+
+def test_refining_pass_centres_its_strip_on_the_coarse_answer(held_out, monkeypatch):
+    """On a downsampled pair the refining network (loaded by default) looks again at full
+    resolution: the full-resolution frame, events and feature positions, its strip starting so
+    that the coarse answer falls at the centre it was trained for (at 0 at the earliest); its
+    disparity and sigma are the ones returned, in full-resolution pixels. At 1x there is no
+    refining pass."""
+    import numpy as np
+    import torch
+
+    import evvo.frontend.disparity_learned as matcher_module
+    from evvo.config import EvvoConfig
+    from evvo.sequence.m3ed import Sequence
+
+    config = EvvoConfig()
+    calls = []
+    real = matcher_module.disparity_inputs
+
+    def spy(image, xy, *args, **kwargs):
+        start = np.broadcast_to(args[7], (len(args[4]),)).copy()
+        calls.append((image.shape, np.asarray(xy).copy(), np.asarray(args[4]).copy(), start))
+        return real(image, xy, *args, **kwargs)
+
+    monkeypatch.setattr(matcher_module, "disparity_inputs", spy)
+    with Sequence.open(held_out) as seq:
+        rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
+        assert matcher_module.LearnedMatcher(seq, config, rect).refine_net is None  # 1x
+        config.disparity.learned_downsample = 3
+        matcher = matcher_module.LearnedMatcher(seq, config, rect)
+        assert matcher.refine_net.trained_refine_centre_px == 15.0  # the committed refiner
+        coarse = torch.tensor([10.0, 2.0])  # 30 and 6 px at full resolution
+        matcher.net.predict = lambda template, strip: (coarse, torch.full((2,), 0.5))
+        matcher.refine_net.predict = lambda template, strip: (
+            torch.tensor([14.0, 7.0]),
+            torch.tensor([0.4, 0.8]),
+        )
+        uv = np.array([[100.0, 60.0], [200.0, 90.0]])
+        frame = seq.frames(config.data.frame_camera)[-1]
+        d, sigma = matcher(frame, uv)
+        w = seq.events(config.data.event_camera).read(frame.t_us - matcher.window_us, frame.t_us)
+        xy_full = rect.event.rectify_events(w.x, w.y)
+    (small, xy_small, uv_small, d_coarse), (full, xy_refine, uv_refine, d_refine) = calls
+    assert full == rect.frame.rectify_image(frame.image).shape  # the full pair
+    assert small[0] == full[0] // 3 and np.allclose(d_coarse, matcher.d_min)
+    np.testing.assert_allclose(uv_small, (uv + 0.5) / 3 - 0.5)
+    np.testing.assert_array_equal(uv_refine, uv)
+    np.testing.assert_array_equal(xy_refine, xy_full)
+    assert np.abs(xy_small).max() < np.abs(xy_full).max() / 2
+    np.testing.assert_allclose(d_refine, [30.0 - 15.0, 0.0])  # 6 - 15 < 0: from 0
+    np.testing.assert_allclose(d, [15.0 + 14.0, 7.0])
+    scale = config.disparity.learned_sigma_scale
+    np.testing.assert_allclose(sigma, scale * np.sqrt(2.0) * np.array([0.4, 0.8]))
+
+
+def test_first_frame_sees_the_events_after_it_mirrored_in_time(held_out):
+    """A frame with no full event window before it (the simulator's recordings start with a
+    frame) gets the window after it, mirrored: times inside the window before the frame, sorted,
+    polarities flipped; and the learned disparity there is about as good as at later frames."""
+    import cv2
+    import numpy as np
+
+    from evvo.config import EvvoConfig
+    from evvo.frontend.depth import GTDepth, GTDisparity
+    from evvo.frontend.disparity_learned import LearnedMatcher, events_before, starts_inside
+    from evvo.sequence.m3ed import Sequence
+
+    config = EvvoConfig()
+    window_us = 20_000
+    with Sequence.open(held_out) as seq:
+        events = seq.events(config.data.event_camera)
+        frames = seq.frames(config.data.frame_camera)
+        first, later = frames[0], frames[5]
+        assert first.t_us - window_us < events.t_first_us <= later.t_us - window_us
+
+        assert starts_inside(events, first.t_us, window_us)
+        assert not starts_inside(events, later.t_us, window_us)
+        x, y, t, p = events_before(events, first.t_us, window_us, mirror=True)
+        after = events.read(first.t_us, first.t_us + window_us)
+        assert len(t) == len(after) > 100
+        assert np.all(np.diff(t) >= 0)
+        assert t.min() >= first.t_us - window_us and t.max() < first.t_us
+        assert np.array_equal(x, after.x[::-1]) and np.array_equal(y, after.y[::-1])
+        assert np.array_equal(p, 1 - after.p[::-1]) and p.dtype == after.p.dtype
+        # a frame with a full window before it gets exactly that window
+        w = events.read(later.t_us - window_us, later.t_us)
+        got = events_before(events, later.t_us, window_us)
+        assert all(np.array_equal(a, b) for a, b in zip(got, (w.x, w.y, w.t_us, w.p), strict=True))
+
+        rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
+        matcher = LearnedMatcher(seq, config, rect)
+        gt = GTDisparity(
+            GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera
+        )
+
+        def error_px(frame):
+            image = rect.frame.rectify_image(frame.image)
+            corners = cv2.goodFeaturesToTrack(image, 60, 0.01, 8, blockSize=5)
+            uv = corners.reshape(-1, 2).astype(np.float64)
+            d, _ = matcher(frame, uv)
+            err = np.abs(d - gt.at("frame", uv, frame.t_us))
+            return float(np.nanmedian(err)), int(np.isfinite(err).sum())
+
+        first_err, first_n = error_px(first)
+        later_err, _ = error_px(later)
+        assert first_n >= 20  # the first frame has disparities (it had none before)
+        assert first_err < max(1.0, 2.0 * later_err), (first_err, later_err)
+
+        # switched off: no disparity at a frame without a full window before it, as before
+        config.disparity.mirror_first_window = False
+        matcher = LearnedMatcher(seq, config, rect)
+        assert np.isnan(matcher(first, np.array([[100.0, 50.0]]))[0]).all()
+        # a longer window at slow motion (min_strip_events) starts at the stream's start
+        config.disparity.min_strip_events = 10**9
+        matcher = LearnedMatcher(seq, config, rect)
+        frame = frames[1]  # 40 ms: a full trained window, not the longest one
+        assert not matcher._mirrors(frame.t_us)
+        matcher(frame, np.array([[100.0, 50.0]]))
+        _, events_1x = matcher._level(frame, 1)
+        *_, t0 = matcher._window(frame.t_us, np.array([[100.0, 50.0]]), 0.0, 31, *events_1x)
+        assert t0 == 0 and np.all(events_1x[1] >= 0)

@@ -63,6 +63,25 @@ def test_the_disparity_weights_follow_the_downsampling_factor(tmp_path):
     assert load_disparity_weights(config, "cpu", downsample=3).trained_downsample == 1
 
 
+def test_the_refining_pass_needs_a_refining_network(tmp_path):
+    """A coarse network given as the refining one, or no refining weights at all, is a
+    one-line error that says how to turn the pass off."""
+    from evvo.frontend.weights import DEFAULT_DISPARITY, load_refine_weights
+
+    config = EvvoConfig().disparity
+    config.refine_checkpoint = DEFAULT_DISPARITY[config.preset]
+    with pytest.raises(ConfigError, match="not a refining network") as caught:
+        load_refine_weights(config)
+    assert "\n" not in str(caught.value) and "learned_refine=false" in str(caught.value)
+    config.refine_checkpoint = tmp_path / "missing.pt"
+    with pytest.raises(ConfigError, match="no refining disparity weights"):
+        load_refine_weights(config)
+    config.refine_checkpoint = None  # the committed refiner, but not for another window
+    assert load_refine_weights(config, window_us=20_000).trained_refine_centre_px == 15.0
+    with pytest.raises(ConfigError, match="20000 us event windows"):
+        load_refine_weights(config, window_us=10_000)
+
+
 @pytest.mark.parametrize("device", ["not-a-device", "cuda:99", "mps", "meta"])
 def test_an_unusable_device_is_a_one_line_config_error(device):
     if device == "mps" and torch.backends.mps.is_available():

@@ -95,6 +95,16 @@ class TrainDisparityConfig(BaseModel):
         "as the pipeline does (disparity.learned_downsample; 3 at M3ED's 1280 px): d_min, "
         "shift_px and the targets are in the downsampled image's pixels",
     )
+    refine_centre_px: float | None = Field(
+        None,
+        description="cut samples for the refining pass (disparity.learned_refine): each strip "
+        "starts where the GT disparity falls at this position of the network's range, "
+        "+- refine_jitter_px, as the pass places the strip around the coarse answer (d_min 0; "
+        "the strip starts at 0 at the earliest)",
+    )
+    refine_jitter_px: float = Field(
+        6.0, ge=0, description="uniform jitter of the refining samples' strip start, px"
+    )
     init_checkpoint: Path | None = Field(
         None, description="start from these weights (same preset and peak_prior)"
     )
@@ -123,6 +133,19 @@ class TrainDisparityConfig(BaseModel):
     def _shift_inside_the_range(self) -> TrainDisparityConfig:
         if self.shift_px >= self.patch:
             raise ValueError(f"shift_px must be below the template side ({self.patch} px)")
+        return self
+
+    @model_validator(mode="after")
+    def _refine_inside_the_range(self) -> TrainDisparityConfig:
+        c = self.refine_centre_px
+        if c is not None and (self.d_min != 0 or not 0 <= c - self.refine_jitter_px):
+            raise ValueError("refine_centre_px needs d_min 0 and refine_jitter_px <= it")
+        if c is not None and self.downsample != 1:
+            raise ValueError("refine_centre_px: the refining pass looks at full resolution")
+        if c is not None and c + self.refine_jitter_px >= self.patch - 1:
+            raise ValueError(
+                f"refine_centre_px + refine_jitter_px must be below {self.patch - 1} px"
+            )
         return self
 
     @model_validator(mode="after")
@@ -165,6 +188,8 @@ def build_samples(
         f = cfg.downsample
 
         def in_range(d_px: np.ndarray) -> np.ndarray:  # full-resolution px
+            if cfg.refine_centre_px is not None:  # the strip follows the disparity
+                return d_px >= 0
             return (d_px / f >= cfg.d_min) & (d_px / f < cfg.d_min + cfg.patch - 1)
 
         for k, t in enumerate(sorted(by_time)):
@@ -185,6 +210,7 @@ def build_samples(
             w = events.read(t - cfg.window_us, t)
             xy = downsampled(rect.event.rectify_events(w.x, w.y), f)
             uv, d = downsampled(uv, f), d / f
+            d_min = strip_start(cfg, d, rng)
             template, strip = disparity_inputs(
                 downsample_image(image, f),
                 xy,
@@ -195,14 +221,14 @@ def build_samples(
                 uv,
                 rect.axis,
                 rect.disparity_sign,
-                cfg.d_min,
+                d_min,
                 cfg.num_bins,
                 cfg.shift_px,
                 cfg.patch,
             )
             templates.append(template.astype(np.float16))
             strips.append(strip.astype(np.float16))
-            targets.append(d.astype(np.float32))
+            targets.append((d if cfg.refine_centre_px is None else d - d_min).astype(np.float32))
             frames.append(np.full(len(d), frame_offset + k))
     if not targets:
         raise TrackingError(f"{path}: no GT disparity sample")
@@ -212,6 +238,19 @@ def build_samples(
         np.concatenate(targets),
         np.concatenate(frames),
     )
+
+
+def strip_start(
+    cfg: TrainDisparityConfig, d_px: np.ndarray, rng: np.random.Generator
+) -> float | np.ndarray:
+    """Where the samples' strips start (px of the image the network sees): ``d_min``, or for
+    refining samples, per sample, ``d - refine_centre_px`` +- ``refine_jitter_px`` (uniform),
+    at least 0, so that the GT disparity ``d_px`` (N,) falls near the centre the refining pass
+    puts the coarse answer at (within ``refine_centre_px + refine_jitter_px`` of the start)."""
+    if cfg.refine_centre_px is None:
+        return cfg.d_min
+    jitter = rng.uniform(-cfg.refine_jitter_px, cfg.refine_jitter_px, len(d_px))
+    return np.maximum(0.0, d_px - cfg.refine_centre_px + jitter)
 
 
 def build_datasets(
@@ -344,6 +383,7 @@ def train_disparity(
     if resume is not None:  # the same state-dict keys: a variant mismatch would load silently
         was = read_checkpoint(resume, FORMAT, "disparity")["config"]
         kinds = {"peak_prior": (bool, False), "uncertainty": (bool, False), "downsample": (int, 1)}
+        kinds["refine_centre_px"] = (lambda v: v if v is None else float(v), None)
         for key, (kind, default) in kinds.items():
             trained, wanted = kind(was.get(key, default)), kind(getattr(cfg, key))
             if trained != wanted:
@@ -456,4 +496,6 @@ def load_disparity(path: Path) -> DisparityNet:
     net.trained_window_us = int(config.get("window_us", 20_000))
     net.trained_d_min = float(config.get("d_min", 0.0))
     net.trained_downsample = int(config.get("downsample", 1))
+    centre = config.get("refine_centre_px")
+    net.trained_refine_centre_px = None if centre is None else float(centre)
     return net.eval()

@@ -251,6 +251,7 @@ def test_training_and_the_learned_matcher_cut_the_same_downsampled_inputs(seed5_
     image_t, xy_t, t_us, uv_t = calls[0]
     config = EvvoConfig()
     config.disparity.learned_downsample = k
+    config.disparity.learned_refine = False  # the coarse pass alone: the one trained here
     with Sequence.open(path) as seq:
         rect = seq.rectification()
         frames = seq.frames(config.data.frame_camera)
@@ -405,3 +406,151 @@ def test_committed_m3ed_fine_tuning_config_is_valid():
     assert committed["config"]["downsample"] == 3
     assert committed["config"]["data"]["seeds"] == cfg.data.seeds
     assert DEFAULT_DISPARITY["cpu"] != DEFAULT_DISPARITY_BY_FACTOR[("cpu", 3)]
+
+
+def test_refining_samples_put_the_gt_disparity_near_the_trained_centre(seed5_cache, monkeypatch):
+    """With ``refine_centre_px`` each strip starts at max(0, d - centre + u), u uniform in
+    [-jitter, jitter] per sample, for the GT disparity d of the track, and the target is d
+    from that start."""
+    import evvo.tools.train.disparity as train_module
+    from evvo.sequence.m3ed import Sequence
+    from evvo.sequence.tracks_gt import TracksGroundTruth
+    from evvo.tools.evaluate.disparity import gt_disparity_samples
+    from evvo.tools.train.disparity import build_samples
+
+    centre, jitter = 2.0, 1.0  # the seed-5 scene lies at 2-4 px
+    cfg = _seed5_config(seed5_cache, refine_centre_px=centre, refine_jitter_px=jitter)
+    path = cfg.data.simulated("disp")[0]
+    calls = []
+    real = train_module.disparity_inputs
+
+    def spy(*args, **kwargs):  # (t1_us, feature positions, d_min per feature)
+        uv = np.asarray(args[6]).copy()
+        calls.append((args[5], uv, np.broadcast_to(args[9], (len(uv),)).copy()))
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(train_module, "disparity_inputs", spy)
+    samples = build_samples(path, cfg, np.random.default_rng(0))
+    with Sequence.open(path) as seq:
+        by_time = gt_disparity_samples(
+            TracksGroundTruth(seq.paths.tracks_gt), seq.frames("ovc/left").ts_us
+        )
+    gt, d_min = [], []
+    for t, uv, start in calls:
+        uv_all, d_all = by_time[t]
+        nearest = np.argmin(np.linalg.norm(uv_all[None] - uv[:, None], axis=2), axis=1)
+        assert np.allclose(uv_all[nearest], uv)
+        gt.append(d_all[nearest])
+        d_min.append(start)
+    gt, d_min = np.concatenate(gt), np.concatenate(d_min)
+    assert len(gt) > 20 and (d_min > 0).any() and d_min.min() >= 0
+    np.testing.assert_allclose(samples.target, gt - d_min, atol=1e-4)
+    away = d_min > 0  # not clipped at the image's own disparity 0
+    u = d_min[away] - (gt[away] - centre)
+    assert np.all(np.abs(u) <= jitter + 1e-6) and u.std() > 0.5 * jitter / np.sqrt(3)
+    assert np.allclose(d_min[~away], 0) and np.all(gt[~away] - centre - jitter <= 1e-6)
+
+
+def test_training_and_the_refining_pass_cut_the_same_inputs(seed5_cache, monkeypatch, tmp_path):
+    """Without jitter or shift, a refining sample and the matcher's refining pass (the coarse
+    answer stubbed to the GT disparity) feed disparity_inputs the same full-resolution frame,
+    events, feature positions and strip starts."""
+    import evvo.frontend.disparity_learned as matcher_module
+    import evvo.tools.train.disparity as train_module
+    from evvo.config import EvvoConfig
+    from evvo.sequence.m3ed import Sequence
+    from evvo.tools.train.checkpoints import save_checkpoint
+    from evvo.tools.train.disparity import FORMAT, TrainDisparityConfig, build_samples
+
+    centre = 2.0
+    cfg = _seed5_config(seed5_cache, refine_centre_px=centre, refine_jitter_px=0.0, shift_px=0)
+    path = cfg.data.simulated("disp")[0]
+    calls = []
+    real = matcher_module.disparity_inputs
+
+    def spy(image, xy, t_us, p, t0_us, t1_us, uv, axis, sign, d_min, *args, **kwargs):
+        start = np.broadcast_to(d_min, (len(uv),)).copy()
+        calls.append((image.copy(), np.asarray(xy, np.float64), t1_us, np.array(uv), start))
+        return real(image, xy, t_us, p, t0_us, t1_us, uv, axis, sign, d_min, *args, **kwargs)
+
+    monkeypatch.setattr(train_module, "disparity_inputs", spy)
+    monkeypatch.setattr(matcher_module, "disparity_inputs", spy)
+    samples = build_samples(path, cfg, np.random.default_rng(0))
+    image_t, xy_t, t_us, uv_t, start_t = calls[0]
+    gt = samples.target[: len(uv_t)].astype(np.float64) + start_t
+    refiner = tmp_path / "refine.pt"
+    net_cfg = TrainDisparityConfig(peak_prior=True, refine_centre_px=centre, refine_jitter_px=0)
+    net = DisparityNet.from_preset("cpu", peak_prior=True)
+    save_checkpoint(refiner, net, None, net_cfg, 0, {}, None, FORMAT)
+    config = EvvoConfig()
+    config.disparity.learned_downsample = 2  # a coarse pass, then the refining one
+    config.disparity.refine_checkpoint = refiner
+    with Sequence.open(path) as seq:
+        rect = seq.rectification()
+        frames = seq.frames(config.data.frame_camera)
+        frame = frames[int(np.flatnonzero(frames.ts_us == t_us)[0])]
+        matcher = matcher_module.LearnedMatcher(seq, config, rect)
+        assert matcher.refine_net is not None
+        answer = torch.from_numpy(gt / 2 - matcher.d_min).float()  # the coarse pass: exact
+        matcher.net.predict = lambda template, strip: (answer, None)
+        matcher(frame, uv_t)
+    image_m, xy_m, _, uv_m, start_m = calls[-1]
+    np.testing.assert_array_equal(image_m, image_t)
+    np.testing.assert_allclose(uv_m, uv_t, atol=1e-9)
+    np.testing.assert_array_equal(xy_m, xy_t)
+    np.testing.assert_allclose(start_m, start_t, atol=1e-5)
+
+
+def test_refine_centre_must_leave_the_jitter_inside_the_range():
+    from evvo.tools.train.disparity import TrainDisparityConfig
+
+    with pytest.raises(ValueError, match="below 30"):
+        TrainDisparityConfig(refine_centre_px=26.0, refine_jitter_px=6.0)
+    with pytest.raises(ValueError, match="d_min 0"):
+        TrainDisparityConfig(refine_centre_px=15.0, d_min=2.0)
+    with pytest.raises(ValueError, match="full resolution"):
+        TrainDisparityConfig(refine_centre_px=15.0, downsample=3)
+    assert TrainDisparityConfig(refine_centre_px=15.0).refine_jitter_px == 6.0
+
+
+def test_committed_refine_config_is_valid():
+    """configs/train_disparity_m3ed_refine_cpu.yaml: full resolution, strips centred on the
+    GT disparity, the m3ed training seeds (no benchmark's)."""
+    from pathlib import Path
+
+    from evvo.frontend.weights import DEFAULT_DISPARITY_REFINE
+    from evvo.tools.bench.pipeline import SEEDS
+    from evvo.tools.train.checkpoints import read_checkpoint
+    from evvo.tools.train.disparity import FORMAT, _init_weights, load_train_config
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = load_train_config(root / "configs" / "train_disparity_m3ed_refine_cpu.yaml")
+    coarse = load_train_config(root / "configs" / "train_disparity_m3ed_cpu.yaml")
+    assert cfg.data.preset == "m3ed" and cfg.downsample == 1 and cfg.uncertainty
+    assert cfg.refine_centre_px is not None and cfg.data.seeds == coarse.data.seeds
+    assert not set(cfg.data.seeds) & (set(SEEDS) | set(range(300, 340)))
+    cfg.init_checkpoint = root / cfg.init_checkpoint
+    assert _init_weights(cfg).trained_refine_centre_px is None  # from a coarse network
+    committed = read_checkpoint(DEFAULT_DISPARITY_REFINE["cpu"], FORMAT, "disparity")["config"]
+    assert committed["refine_centre_px"] == cfg.refine_centre_px and committed["downsample"] == 1
+    assert committed["window_us"] == 20_000 and committed["data"]["seeds"] == cfg.data.seeds
+
+
+def test_a_refining_checkpoint_keeps_its_centre_and_resumes_only_as_one(tmp_path):
+    from evvo.errors import ConfigError
+    from evvo.tools.train.checkpoints import save_checkpoint
+    from evvo.tools.train.disparity import (
+        FORMAT,
+        TrainDisparityConfig,
+        load_disparity,
+        train_disparity,
+    )
+
+    cfg = TrainDisparityConfig(peak_prior=True, refine_centre_px=15.0)
+    path = tmp_path / "refine.pt"
+    save_checkpoint(
+        path, DisparityNet.from_preset("cpu", peak_prior=True), None, cfg, 0, {}, None, FORMAT
+    )
+    assert load_disparity(path).trained_refine_centre_px == 15.0
+    with pytest.raises(ConfigError, match="refine_centre_px=15.0"):  # before any data is built
+        train_disparity(TrainDisparityConfig(peak_prior=True), tmp_path / "run", resume=path)

@@ -1,0 +1,33 @@
+# evvo train disparity --config configs/train_disparity_m3ed_refine_cpu.yaml --out runs/train_disparity_m3ed_refine_cpu
+# The refining pass of the learned disparity at M3ED's resolution (disparity.learned_refine): the
+# committed demo network (frontend/weights/disparity_cpu.pt, uncertainty head included) fine-tuned
+# on the full-resolution rectified pair of m3ed-preset sequences (1280x720 events, 1280x800
+# frames, 1 s each, seeds 180-189 as for disparity_cpu_m3ed.pt, speeds 1/2 in turn; seed 189 held
+# out), each strip placed so that the GT disparity falls at 15 +- 6 px of the network's range
+# (then shifted +-8 px more), as the refining pass centres it on the coarse (3x) answer. Up to 12
+# GT tracks and 12 Harris corners per frame.
+preset: cpu
+init_checkpoint: frontend/weights/disparity_cpu.pt
+uncertainty: true
+downsample: 1
+refine_centre_px: 15.0
+refine_jitter_px: 6.0
+data:
+  preset: m3ed
+  duration_s: 1.0
+  seeds: [180, 181, 182, 183, 184, 185, 186, 187, 188, 189]
+  speeds: [1.0, 2.0]
+  tracks_per_frame: 12
+  corners_per_frame: 12
+window_us: 20000
+d_min: 0.0
+num_bins: 5
+peak_prior: true
+shift_px: 8
+iterations: 2000
+batch_frames: 4
+lr: 0.0005
+seed: 0
+threads: 2
+checkpoint_every: 250
+log_every: 25
