@@ -9,6 +9,7 @@ every output with :func:`save_config`.
 from __future__ import annotations
 
 import enum
+import re
 from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
@@ -17,6 +18,26 @@ import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
 
 from evvo.errors import ConfigError
+
+
+class _Loader(yaml.SafeLoader):
+    """PyYAML's safe loader, with YAML 1.2's floats: ``1e9`` and ``1E-3`` are numbers, not strings
+    (YAML 1.1 wants a dot, ``1.0e9``)."""
+
+
+_Loader.add_implicit_resolver(
+    "tag:yaml.org,2002:float",
+    re.compile(
+        r"^[-+]?(?:[0-9][0-9_]*(?:\.[0-9_]*)?|\.[0-9_]+)[eE][-+]?[0-9]+$"
+        r"|^[-+]?(?:[0-9][0-9_]*\.[0-9_]*|\.[0-9_]+)$"
+        r"|^[-+]?\.(?:inf|Inf|INF)$|^\.(?:nan|NaN|NAN)$"
+    ),
+    list("-+0123456789."),
+)
+
+
+def _load_yaml(text: str) -> Any:
+    return yaml.load(text, Loader=_Loader)  # a SafeLoader
 
 
 class _Section(BaseModel):
@@ -421,7 +442,7 @@ def _read_yaml(path: Path) -> dict[str, Any]:
     except UnicodeDecodeError:
         raise ConfigError(f"{path}: not a UTF-8 text file") from None
     try:
-        data = yaml.safe_load(text)
+        data = _load_yaml(text)
     except yaml.YAMLError as err:
         mark = getattr(err, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark is not None else ""
@@ -439,7 +460,7 @@ def _apply_override(data: dict[str, Any], override: str) -> None:
     if not sep or not key:
         raise ConfigError(f"--set '{override}': expected section.key=value")
     try:
-        value = yaml.safe_load(raw_value) if raw_value.strip() else None
+        value = _load_yaml(raw_value) if raw_value.strip() else None
     except yaml.YAMLError:
         value = raw_value
     parts = key.split(".")

@@ -31,6 +31,18 @@ def test_file_then_overrides(tmp_path):
     assert cfg.data.t0_s == 1.5 and cfg.data.t1_s == 3.0
 
 
+def test_exponent_floats_are_numbers_in_files_and_overrides(tmp_path):
+    # YAML 1.1 (PyYAML's default) reads 1e9 as a string, and the strict model refused it
+    path = tmp_path / "c.yaml"
+    path.write_text("disparity:\n  first_frame_max_rel_sigma: 2.5E-1\n")
+    assert load_config(path).disparity.first_frame_max_rel_sigma == 0.25
+    cfg = load_config(overrides=["disparity.first_frame_max_rel_sigma=1e9", "data.t0_s=1.5e0"])
+    assert cfg.disparity.first_frame_max_rel_sigma == 1e9 and cfg.data.t0_s == 1.5
+    with pytest.raises(ConfigError, match="features.max_features"):
+        load_config(overrides=["features.max_features=1e2"])  # an integer key stays an integer
+    assert load_config(overrides=["tracker.mode=klt"]).tracker.mode is TrackMode.klt
+
+
 @pytest.mark.parametrize(
     ("override", "message"),
     [
