@@ -16,7 +16,7 @@ from __future__ import annotations
 import logging
 import re
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
@@ -56,6 +56,9 @@ MAX_CONSECUTIVE_STEP_FAILURES = 20
 PRIOR_FLOOR_M_PER_S = 0.05
 PRIOR_FLOOR_DEG_PER_S = 2.0
 PRIOR_MIN_SIGMA = 1e-4  # m and rad: keeps the prior's information finite
+# steps before the run's first map that wait to be localised against it (5 s at 100 Hz): past
+# that they are given out with the motion prediction, as they came
+MAX_HELD_STEPS = 500
 
 
 @dataclass(frozen=True)
@@ -95,6 +98,18 @@ class OdometryCounts:
     landmarks_kept: int = 0  # carried into the window that replaced a failed one (not created)
     poses_fused: int = 0  # steps tracked by events alone: PnP fused with the motion prediction
     landmarks_behind: int = 0  # slid along their rays behind a camera that saw them: retired
+    steps_localised_late: int = 0  # before the first map: localised against it once it came
+
+
+@dataclass(frozen=True)
+class _HeldStep:
+    """A step before the run's first map: its pose as given then and its tracks (ids (N,),
+    undistorted pixels (N, 2) in ``camera``)."""
+
+    pose: StepPose
+    camera: str
+    track_ids: np.ndarray
+    uv_px: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -189,6 +204,11 @@ class Odometry:
         self._pnp_failures = 0  # consecutive, at steps with frame (or KLT / GT) positions
         self._step_failures = 0  # consecutive, at every step
         self._map_wait_reported = False  # an empty map's wait for enough depths, said once
+        # the steps before the run's first map (None once it exists), and the poses whose
+        # estimate is final, in time order, for :meth:`settled`
+        self._held: list[_HeldStep] | None = []
+        self._localised: list[StepPose] | None = None  # the held steps, once the first map came
+        self._settled: list[StepPose] = []
 
     @property
     def landmarks(self) -> dict[int, np.ndarray]:
@@ -283,7 +303,92 @@ class Odometry:
             source = "keyframe"
         if is_keyframe or pixel_sigma_px is None:
             self._history.add(t_us, T)
-        return StepPose(t_us, T, source, int(inliers.sum()), int(seen.sum()), is_keyframe)
+        pose = StepPose(t_us, T, source, int(inliers.sum()), int(seen.sum()), is_keyframe)
+        self._settle(pose, camera, track_ids, uv_px)
+        return pose
+
+    # --- the steps before the first map ---------------------------------------------------------
+
+    def settled(self) -> list[StepPose]:
+        """The poses final since the last call, in time order (each step once).
+
+        A step's pose is final when :meth:`process` returns it, except before the run's first
+        map: there is nothing to localise against yet, so those steps carry the motion
+        prediction (the identity) and wait. When the first map is made, each is localised by
+        PnP against it, back from the map's keyframe (:meth:`_localise_held`), so the motion
+        of the first frames is not lost (a map that starts a frame late otherwise leaves the
+        camera still until then)."""
+        out, self._settled = self._settled, []
+        return out
+
+    def release_held(self) -> list[StepPose]:
+        """At the end of a run: the poses still waiting for a first map (as given), then
+        nothing more waits."""
+        held = [h.pose for h in self._held or []]
+        self._held = None
+        return self.settled() + held
+
+    def _settle(self, pose: StepPose, camera, track_ids, uv_px) -> None:
+        if self._held is None:
+            self._settled.append(pose)
+        elif self._localised is not None:  # this step made the first map
+            self._settled += [*self._localised, pose]
+            self._held = self._localised = None
+        elif len(self._held) < MAX_HELD_STEPS:
+            self._held.append(_HeldStep(pose, camera, track_ids, uv_px))
+        else:
+            self._settled += [h.pose for h in self._held] + [pose]
+            self._held = None
+
+    def _anchor_first_map(self, new_track_ids: np.ndarray, new: NewLandmarks, T_keyframe):
+        """The run's first map (``new``, made for tracks ``new_track_ids`` at a keyframe guessed
+        at ``T_keyframe``): the held steps localised against it (:meth:`_localise_held`), and
+        the world moved so that the first of them is at the identity, as the first processed
+        pose is when the map starts with it. Returns the keyframe's guess and ``new`` in that
+        world."""
+        points = dict(zip(new_track_ids.tolist(), new.p_world, strict=True))
+        poses = self._localise_held(points, T_keyframe)
+        if not poses:
+            self._localised = []
+            return T_keyframe, new
+        A = invert_se3(poses[0].T_world_body)
+        self._localised = [replace(p, T_world_body=A @ p.T_world_body) for p in poses]
+        # the motion prediction extrapolates from measured poses only: a held step PnP could
+        # not localise leaves the history (a copied pose would say the camera stood still)
+        localised = {p.t_us: p.T_world_body for p in self._localised if p.source == "pnp"}
+        held_us = {p.t_us for p in poses}
+        self._history.poses = [
+            (t, localised.get(t, T))
+            for t, T in self._history.poses
+            if t in localised or t not in held_us
+        ]
+        self.counts.steps_localised_late += len(localised)
+        moved = NewLandmarks(
+            new.ids, transform_points(A, new.p_world), new.range_m, new.range_sigma_m
+        )
+        return A @ T_keyframe, moved
+
+    def _localise_held(self, points_by_track: dict[int, np.ndarray], T_keyframe) -> list[StepPose]:
+        """The held steps' poses by PnP against the world points (3,) of some tracks, from the
+        newest back, each guessed from the one after it (the newest from ``T_keyframe``); a step
+        PnP cannot localise keeps its successor's pose (no motion known)."""
+        poses, T_after = [], T_keyframe
+        for held in reversed(self._held or []):
+            have = np.array([t in points_by_track for t in held.track_ids.tolist()], bool)
+            T, source, n_inliers = T_after, held.pose.source, 0
+            if have.sum() >= self.config.pnp_min_inliers:
+                cam = self.cameras[held.camera]
+                points = np.array([points_by_track[t] for t in held.track_ids[have].tolist()])
+                result = solve_pnp(
+                    points, held.uv_px[have], cam.K, cam.T_body_cam, self.config, T_after
+                )
+                if result.ok and not _jump(result.T_world_body, T_after, self.config):
+                    T, source, n_inliers = result.T_world_body, "pnp", result.num_inliers
+            p = held.pose
+            poses.append(StepPose(p.t_us, T, source, n_inliers, int(have.sum()), p.is_keyframe))
+            T_after = T
+        poses.reverse()
+        return poses
 
     def _fused_with_prediction(
         self, t_us, T_pnp, T_predicted, points_world, uv_px, camera, pixel_sigma_px
@@ -343,6 +448,8 @@ class Odometry:
             new, new_idx = NewLandmarks.empty(), np.zeros(0, np.int64)
         elif len(new.ids):
             self._map_wait_reported = False
+        if len(new.ids) and self._held is not None and not self.landmarks:
+            T_guess, new = self._anchor_first_map(track_ids[new_idx], new, T_guess)
         obs = Observations(
             camera, np.concatenate([lm[use], new.ids]), np.concatenate([uv_px[use], uv_px[new_idx]])
         )

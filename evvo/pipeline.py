@@ -190,14 +190,16 @@ def run_pipeline(
                 )
                 timer.seconds["backend"] += time.perf_counter() - start
                 start = time.perf_counter()
-                trajectory.write(step.t_us * 1e-6, pose.T_world_body)
+                settled = odometry.settled()
+                for final in settled:
+                    trajectory.write(final.t_us * 1e-6, final.T_world_body)
                 if pose.is_keyframe:
                     keyframe_times[odometry.keyframes[-1][0]] = step.t_us
                     keyframes.update(keyframe_times, odometry.window.state.poses)
                     landmarks.update(odometry.landmarks)
                     keyframe_times = {k: keyframe_times[k] for k in odometry.window.state.poses}
                 if recorder is not None:
-                    recorder.log_step(step, pose, odometry)
+                    recorder.log_step(step, pose, odometry, settled)
                 timer.seconds["output"] += time.perf_counter() - start
                 elapsed = time.perf_counter() - wall
                 processed = (step.t_us - t0) * 1e-6
@@ -213,10 +215,14 @@ def run_pipeline(
             raise
         finally:
             bar.close()
+            held = odometry.release_held()  # a run that never made a map, or stopped
+            for final in held:
+                trajectory.write(final.t_us * 1e-6, final.T_world_body)
             trajectory.close()
             keyframes.close()
             landmarks.close()
             if recorder is not None:
+                recorder.log_poses(held)
                 recorder.close()
             _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_dir)
     return info

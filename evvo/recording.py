@@ -68,13 +68,20 @@ class RunRecorder:
                 static=True,
             )
 
-    def log_step(self, step, pose, odometry) -> None:
+    def log_poses(self, poses) -> None:
+        """The camera at each of ``poses`` (final ones, :meth:`Odometry.settled`), at its time:
+        a step held until the run's first map is logged when it is localised."""
+        for pose in poses:
+            self.stream.set_time("t", duration=pose.t_us * 1e-6)
+            self.stream.log("world/event_camera", _transform(self.rr, pose.T_world_body))
+            self._positions.append(pose.T_world_body[:3, 3].copy())
+
+    def log_step(self, step, pose, odometry, settled=()) -> None:
+        """One step; ``settled``: the poses final since the last step (usually this one)."""
         rr, s = self.rr, self.stream
+        self.log_poses(settled)
         s.set_time("t", duration=step.t_us * 1e-6)
-        T = pose.T_world_body
-        s.log("world/event_camera", _transform(rr, T))
-        self._positions.append(T[:3, 3].copy())
-        if step.frame is not None or pose.is_keyframe:
+        if self._positions and (step.frame is not None or pose.is_keyframe):
             s.log("world/trajectory", rr.LineStrips3D([np.array(self._positions)]))
         entity = (
             "world/event_camera/image"

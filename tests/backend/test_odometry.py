@@ -154,6 +154,54 @@ def test_frames_before_any_depth_are_no_failures():
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.1
 
 
+def test_steps_before_the_first_map_are_localised_against_it():
+    """Steps before any track has a depth wait (nothing settled); when the first map comes,
+    each is localised against it by PnP, so the motion of the first steps is not lost; the
+    first stays at the identity (world = the first processed pose); every step is given out
+    once, in time order."""
+    rng = np.random.default_rng(2)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    truth, out = {}, []
+    for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, 20, rng, 0.3):
+
+        def depth_fn(mask, z=z, known=i >= 8):
+            d = z[mask] if known else np.full(int(mask.sum()), np.nan)
+            return d, 0.01 * d
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+        truth[t_us] = T_rel
+        settled = odo.settled()
+        assert settled or i < 8, i
+        if i < 8:  # no map yet: the step carries the prediction, and waits
+            assert not settled and np.allclose(pose.T_world_body, np.eye(4))
+        out += settled
+    out += odo.release_held()
+    assert [p.t_us for p in out] == sorted(truth)
+    assert np.allclose(out[0].T_world_body, np.eye(4))
+    assert odo.counts.steps_localised_late == 8  # all of them (the first then sets the world)
+    before_map = [p for p in out if p.t_us < 8 * 20_000]
+    moved_m = np.linalg.norm(truth[7 * 20_000][:3, 3])
+    errors_m = [np.linalg.norm(p.T_world_body[:3, 3] - truth[p.t_us][:3, 3]) for p in before_map]
+    assert moved_m > 0.05 and max(errors_m) < 0.01, (moved_m, errors_m)
+    # the whole run stays in that world: the last pose is where the camera is
+    assert np.linalg.norm(out[-1].T_world_body[:3, 3] - truth[out[-1].t_us][:3, 3]) < 0.02
+    assert odo.counts.pnp_failed == 0 and not odo.failures
+
+
+def test_a_run_that_never_makes_a_map_gives_out_every_step_at_its_end():
+    rng = np.random.default_rng(2)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    steps = list(_event_camera_steps(_world_points(rng, 300), 12, rng, 0.3))
+    for _, t_us, _, ids, uv, _ in steps:
+        odo.process(t_us, "ev", ids, uv, lambda mask: (np.full(int(mask.sum()), np.nan),) * 2)
+        assert not odo.settled()
+    held = odo.release_held()
+    assert [p.t_us for p in held] == [s[1] for s in steps]
+    assert all(np.allclose(p.T_world_body, np.eye(4)) for p in held)
+    assert not odo.release_held() and not odo.settled()
+
+
 def test_a_first_map_too_small_for_pnp_waits_for_more_depths():
     """While the map is empty, a keyframe where fewer tracks than backend.pnp_min_inliers have
     a depth makes no landmark (PnP on them would fail every step after it) and reports it; the
