@@ -59,6 +59,10 @@ PRIOR_MIN_SIGMA = 1e-4  # m and rad: keeps the prior's information finite
 # steps before the run's first map that wait to be localised against it (5 s at 100 Hz): past
 # that they are given out with the motion prediction, as they came
 MAX_HELD_STEPS = 500
+# their localisation's prior: each near the pose after it, within a brisk motion (sigmas per
+# second between the two)
+HELD_PRIOR_M_PER_S = 1.0
+HELD_PRIOR_DEG_PER_S = 30.0
 
 
 @dataclass(frozen=True)
@@ -340,14 +344,14 @@ class Odometry:
             self._settled += [h.pose for h in self._held] + [pose]
             self._held = None
 
-    def _anchor_first_map(self, new_track_ids: np.ndarray, new: NewLandmarks, T_keyframe):
+    def _anchor_first_map(self, t_us, new_track_ids: np.ndarray, new: NewLandmarks, T_keyframe):
         """The run's first map (``new``, made for tracks ``new_track_ids`` at a keyframe guessed
         at ``T_keyframe``): the held steps localised against it (:meth:`_localise_held`), and
         the world moved so that the first of them is at the identity, as the first processed
         pose is when the map starts with it. Returns the keyframe's guess and ``new`` in that
         world."""
         points = dict(zip(new_track_ids.tolist(), new.p_world, strict=True))
-        poses = self._localise_held(points, T_keyframe)
+        poses = self._localise_held(points, t_us, T_keyframe)
         if not poses:
             self._localised = []
             return T_keyframe, new
@@ -368,11 +372,14 @@ class Odometry:
         )
         return A @ T_keyframe, moved
 
-    def _localise_held(self, points_by_track: dict[int, np.ndarray], T_keyframe) -> list[StepPose]:
+    def _localise_held(
+        self, points_by_track: dict[int, np.ndarray], t_keyframe_us: int, T_keyframe
+    ) -> list[StepPose]:
         """The held steps' poses by PnP against the world points (3,) of some tracks, from the
-        newest back, each guessed from the one after it (the newest from ``T_keyframe``); a step
-        PnP cannot localise keeps its successor's pose (no motion known)."""
-        poses, T_after = [], T_keyframe
+        newest back, each guessed from and fused with the one after it (the newest with the
+        keyframe's, ``T_keyframe`` at ``t_keyframe_us``); a step PnP cannot localise keeps its
+        successor's pose (no motion known)."""
+        poses, T_after, t_after_us = [], T_keyframe, t_keyframe_us
         for held in reversed(self._held or []):
             have = np.array([t in points_by_track for t in held.track_ids.tolist()], bool)
             T, source, n_inliers = T_after, held.pose.source, 0
@@ -383,10 +390,27 @@ class Odometry:
                     points, held.uv_px[have], cam.K, cam.T_body_cam, self.config, T_after
                 )
                 if result.ok and not _jump(result.T_world_body, T_after, self.config):
-                    T, source, n_inliers = result.T_world_body, "pnp", result.num_inliers
+                    # a small first map can leave PnP ill-conditioned (8 landmarks: 40 cm off
+                    # in 10 ms): the pose is fused with its successor's, with sigmas of a
+                    # brisk motion over the time between them, which only the well-determined
+                    # directions of PnP overrule
+                    dt_s = (t_after_us - held.pose.t_us) * 1e-6
+                    inl = result.inliers
+                    T = fuse_with_prior(
+                        T_after,
+                        T_after,
+                        points[inl],
+                        held.uv_px[have][inl],
+                        cam.K,
+                        cam.T_body_cam,
+                        pixel_sigma_px=self.config.pixel_sigma_px,
+                        prior_sigma_rad=np.radians(HELD_PRIOR_DEG_PER_S) * dt_s + PRIOR_MIN_SIGMA,
+                        prior_sigma_m=HELD_PRIOR_M_PER_S * dt_s + PRIOR_MIN_SIGMA,
+                    )
+                    source, n_inliers = "pnp", result.num_inliers
             p = held.pose
             poses.append(StepPose(p.t_us, T, source, n_inliers, int(have.sum()), p.is_keyframe))
-            T_after = T
+            T_after, t_after_us = T, p.t_us
         poses.reverse()
         return poses
 
@@ -449,7 +473,7 @@ class Odometry:
         elif len(new.ids):
             self._map_wait_reported = False
         if len(new.ids) and self._held is not None and not self.landmarks:
-            T_guess, new = self._anchor_first_map(track_ids[new_idx], new, T_guess)
+            T_guess, new = self._anchor_first_map(t_us, track_ids[new_idx], new, T_guess)
         obs = Observations(
             camera, np.concatenate([lm[use], new.ids]), np.concatenate([uv_px[use], uv_px[new_idx]])
         )
