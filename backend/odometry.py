@@ -329,7 +329,7 @@ class Odometry:
         """At the end of a run: the poses still waiting for a first map (as given), then
         nothing more waits."""
         held = [h.pose for h in self._held or []]
-        self._held = None
+        self._held = self._localised = None
         return self.settled() + held
 
     def _settle(self, pose: StepPose, camera, track_ids, uv_px) -> None:
@@ -393,7 +393,8 @@ class Odometry:
                     # a small first map can leave PnP ill-conditioned (8 landmarks: 40 cm off
                     # in 10 ms): the pose is fused with its successor's, with sigmas of a
                     # brisk motion over the time between them, which only the well-determined
-                    # directions of PnP overrule
+                    # directions of PnP overrule (Gauss-Newton from that pose, with PnP's
+                    # inliers: the two are a step apart, where PnP's own pose may not be)
                     dt_s = (t_after_us - held.pose.t_us) * 1e-6
                     inl = result.inliers
                     T = fuse_with_prior(
@@ -410,7 +411,9 @@ class Odometry:
                     source, n_inliers = "pnp", result.num_inliers
             p = held.pose
             poses.append(StepPose(p.t_us, T, source, n_inliers, int(have.sum()), p.is_keyframe))
-            T_after, t_after_us = T, p.t_us
+            T_after = T
+            if source == "pnp":  # a copied pose is no newer evidence: the prior's time runs on
+                t_after_us = p.t_us
         poses.reverse()
         return poses
 
