@@ -61,6 +61,15 @@ class KeyframeSink:
     def __init__(self, path: Path):
         self._writer = TumWriter(path, "keyframes: timestamp tx ty tz qx qy qz qw")
         self._pending: dict[int, tuple[int, np.ndarray]] = {}
+        self._localised: dict[int, np.ndarray] = {}  # t_us -> the pose written instead
+
+    def localised(self, poses) -> None:
+        """Keyframes (:class:`StepPose`, ``is_keyframe``) that the backend made while the run's
+        first map waited: the window holds them at the prediction, their pose is the one they
+        got once the map came (``Odometry.settled``)."""
+        for pose in poses:
+            if pose.is_keyframe:
+                self._localised[pose.t_us] = pose.T_world_body.copy()
 
     def update(self, keyframe_times: dict[int, int], poses: dict[int, np.ndarray]) -> None:
         """``poses``: keyframe index -> pose in the window now (times from ``keyframe_times``)."""
@@ -77,7 +86,7 @@ class KeyframeSink:
 
     def _write(self, k: int) -> None:
         t_us, T = self._pending.pop(k)
-        self._writer.write(t_us * 1e-6, T)
+        self._writer.write(t_us * 1e-6, self._localised.pop(t_us, T))
 
 
 def read_ply_points(path: Path) -> np.ndarray:

@@ -193,6 +193,9 @@ def run_pipeline(
                 settled = odometry.settled()
                 for final in settled:
                     trajectory.write(final.t_us * 1e-6, final.T_world_body)
+                # steps held until the first map (keyframes among them sit in the window at
+                # the prediction)
+                keyframes.localised(p for p in settled if p.t_us != step.t_us)
                 if pose.is_keyframe:
                     keyframe_times[odometry.keyframes[-1][0]] = step.t_us
                     keyframes.update(keyframe_times, odometry.window.state.poses)

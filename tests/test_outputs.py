@@ -1,0 +1,32 @@
+"""Output sinks: keyframes.tum written as keyframes leave the window."""
+
+import numpy as np
+
+from evvo.backend.geometry import se3_exp
+from evvo.backend.odometry import StepPose
+from evvo.outputs import KeyframeSink
+from evvo.tools.evaluate.trajectory import read_tum
+
+
+def test_keyframes_made_while_the_first_map_waited_get_their_localised_pose(tmp_path):
+    sink = KeyframeSink(tmp_path / "keyframes.tum")
+    identity = np.eye(4)
+    times = {0: 0, 1: 40_000, 2: 80_000}
+    sink.update({0: 0}, {0: identity})
+    sink.update({0: 0, 1: 40_000}, {0: identity, 1: identity})  # waiting: at the prediction
+    localised = se3_exp(np.array([0.0, 0.01, 0.0, 0.03, 0.0, 0.05]))
+    optimised = se3_exp(np.array([0.0, 0.0, 0.02, 0.0, 0.0, 0.1]))
+    sink.localised(
+        [
+            StepPose(40_000, localised, "pnp", 10, 10, True),
+            StepPose(50_000, optimised, "pnp", 10, 10, False),  # not a keyframe: ignored
+        ]
+    )
+    sink.update(times, {0: identity, 1: identity, 2: optimised})
+    sink.update(times, {2: optimised})  # 0 and 1 leave the window: written
+    sink.close()
+    written = read_tum(tmp_path / "keyframes.tum")
+    assert np.allclose(written.t_s, [0.0, 0.04, 0.08])
+    assert np.allclose(written.T_world_cam[0], identity)
+    assert np.allclose(written.T_world_cam[1], localised, atol=1e-6)  # not the window's
+    assert np.allclose(written.T_world_cam[2], optimised, atol=1e-6)  # the window's
