@@ -211,7 +211,6 @@ class Odometry:
         # the steps before the run's first map (None once it exists), and the poses whose
         # estimate is final, in time order, for :meth:`settled`
         self._held: list[_HeldStep] | None = []
-        self._localised: list[StepPose] | None = None  # the held steps, once the first map came
         self._settled: list[StepPose] = []
 
     @property
@@ -329,15 +328,12 @@ class Odometry:
         """At the end of a run: the poses still waiting for a first map (as given), then
         nothing more waits."""
         held = [h.pose for h in self._held or []]
-        self._held = self._localised = None
+        self._held = None
         return self.settled() + held
 
     def _settle(self, pose: StepPose, camera, track_ids, uv_px) -> None:
-        if self._held is None:
+        if self._held is None:  # (the held steps went first, when this step made the map)
             self._settled.append(pose)
-        elif self._localised is not None:  # this step made the first map
-            self._settled += [*self._localised, pose]
-            self._held = self._localised = None
         elif len(self._held) < MAX_HELD_STEPS:
             self._held.append(_HeldStep(pose, camera, track_ids, uv_px))
         else:
@@ -352,14 +348,15 @@ class Odometry:
         world."""
         points = dict(zip(new_track_ids.tolist(), new.p_world, strict=True))
         poses = self._localise_held(points, t_us, T_keyframe)
+        self._held = None  # they are settled now, before this step
         if not poses:
-            self._localised = []
             return T_keyframe, new
         A = invert_se3(poses[0].T_world_body)
-        self._localised = [replace(p, T_world_body=A @ p.T_world_body) for p in poses]
+        poses = [replace(p, T_world_body=A @ p.T_world_body) for p in poses]
+        self._settled += poses
         # the motion prediction extrapolates from measured poses only: a held step PnP could
         # not localise leaves the history (a copied pose would say the camera stood still)
-        localised = {p.t_us: p.T_world_body for p in self._localised if p.source == "pnp"}
+        localised = {p.t_us: p.T_world_body for p in poses if p.source == "pnp"}
         held_us = {p.t_us for p in poses}
         self._history.poses = [
             (t, localised.get(t, T))

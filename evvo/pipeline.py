@@ -163,6 +163,14 @@ def run_pipeline(
         if recorder is not None:
             recorder.attach(seq, config, t0)
         bar = ProgressBar(progress, (t1 - t0) * 1e-6, f"{seq.name} [{info['tracks']}]")
+
+        def emit(final_poses) -> None:
+            """Write the poses the backend has made final (:meth:`Odometry.settled`)."""
+            for final in final_poses:
+                trajectory.write(final.t_us * 1e-6, final.T_world_body)
+            if recorder is not None:
+                recorder.log_poses(final_poses)
+
         t_done = t0
         try:
             while True:
@@ -191,8 +199,7 @@ def run_pipeline(
                 timer.seconds["backend"] += time.perf_counter() - start
                 start = time.perf_counter()
                 settled = odometry.settled()
-                for final in settled:
-                    trajectory.write(final.t_us * 1e-6, final.T_world_body)
+                emit(settled)
                 # steps held until the first map (keyframes among them sit in the window at
                 # the prediction)
                 keyframes.localised(p for p in settled if p.t_us != step.t_us)
@@ -202,7 +209,7 @@ def run_pipeline(
                     landmarks.update(odometry.landmarks)
                     keyframe_times = {k: keyframe_times[k] for k in odometry.window.state.poses}
                 if recorder is not None:
-                    recorder.log_step(step, pose, odometry, settled)
+                    recorder.log_step(step, pose, odometry)
                 timer.seconds["output"] += time.perf_counter() - start
                 elapsed = time.perf_counter() - wall
                 processed = (step.t_us - t0) * 1e-6
@@ -218,14 +225,11 @@ def run_pipeline(
             raise
         finally:
             bar.close()
-            held = odometry.release_held()  # a run that never made a map, or stopped
-            for final in held:
-                trajectory.write(final.t_us * 1e-6, final.T_world_body)
+            emit(odometry.release_held())  # a run that never made a map, or stopped
             trajectory.close()
             keyframes.close()
             landmarks.close()
             if recorder is not None:
-                recorder.log_poses(held)
                 recorder.close()
             _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_dir)
     return info

@@ -76,10 +76,9 @@ class RunRecorder:
             self.stream.log("world/event_camera", _transform(self.rr, pose.T_world_body))
             self._positions.append(pose.T_world_body[:3, 3].copy())
 
-    def log_step(self, step, pose, odometry, settled=()) -> None:
-        """One step; ``settled``: the poses final since the last step (usually this one)."""
+    def log_step(self, step, pose, odometry) -> None:
+        """One step's images, tracks and landmarks (its pose: :meth:`log_poses`)."""
         rr, s = self.rr, self.stream
-        self.log_poses(settled)
         s.set_time("t", duration=step.t_us * 1e-6)
         if self._positions and (step.frame is not None or pose.is_keyframe):
             s.log("world/trajectory", rr.LineStrips3D([np.array(self._positions)]))
