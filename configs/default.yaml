@@ -11,7 +11,7 @@ data:
   fast_io: true
   rectify_alpha: 0.0
 features:
-  max_features: 64
+  max_features: null
   min_distance_px: 12.0
   quality_level: 0.01
   harris_k: 0.04
@@ -48,7 +48,7 @@ disparity:
   gt_relative_sigma: 0.01
   gt_noise_px: 0.0
   learned_sigma_px: 1.5
-  learned_sigma_scale: 1.0
+  learned_sigma_scale: 2.0
   max_sigma_px: null
   learned_downsample: null
   learned_refine: true

@@ -115,7 +115,13 @@ class DataConfig(_Section):
 class FeatureConfig(_Section):
     """Harris corners in frames."""
 
-    max_features: int = Field(64, gt=0, le=4096, description="features kept per image")
+    max_features: int | None = Field(
+        None,
+        gt=0,
+        le=4096,
+        description="features kept per image (null: by the image's width, 64 below 640 px, 96 "
+        "from 640 px; tuned on the demo preset's 320 px and M3ED's 1280 px)",
+    )
     min_distance_px: float = Field(12.0, gt=0, description="minimum distance between corners, px")
     quality_level: float = Field(0.01, gt=0, lt=1, description="Harris response relative to best")
     harris_k: float = Field(0.04, gt=0, lt=0.25, description="Harris detector free parameter")
@@ -236,10 +242,12 @@ class DisparityConfig(_Section):
         "network has no uncertainty head, px of the image it sees (learned_downsample)",
     )
     learned_sigma_scale: float = Field(
-        1.0,
+        2.0,
         gt=0,
         description="with the uncertainty head: a feature's disparity sigma is this times the "
-        "predicted error scale's standard deviation (sqrt(2) b)",
+        "predicted error scale's standard deviation (sqrt(2) b); 2 because the head's sigma is "
+        "about half the errors' spread at the pipeline's corners, so the landmark's depth is "
+        "weighed against the parallax as it deserves",
     )
     max_sigma_px: float | None = Field(
         None,

@@ -1,8 +1,9 @@
 """Harris corners in frames, spread over the image by grid bucketing.
 
 ``detect(image, config, existing)`` returns new corners at least ``min_distance_px`` from each
-other and from the ``existing`` (still tracked) features, at most ``max_features`` in all, and
-at most a fair share per grid cell so that they cover the image.
+other and from the ``existing`` (still tracked) features, at most ``max_features`` in all (by
+default by the image's width), and at most a fair share per grid cell so that they cover the
+image.
 """
 
 from __future__ import annotations
@@ -13,6 +14,20 @@ import numpy as np
 from evvo.config import FeatureConfig
 from evvo.errors import TrackingError
 
+# The default feature count by image width (``features.max_features: null``): 64 on the demo
+# preset's 320 px, 96 at M3ED's 1280 px, where 96 gave the smaller error on the tuning seeds
+# (docs/benchmarks.md, "More features and a weaker depth prior").
+WIDE_IMAGE_PX = 640
+FEATURES_NARROW, FEATURES_WIDE = 64, 96
+
+
+def max_features(config: FeatureConfig, width_px: int) -> int:
+    """The most features kept in an image ``width_px`` wide: ``config.max_features``, else
+    :data:`FEATURES_NARROW` below :data:`WIDE_IMAGE_PX` and :data:`FEATURES_WIDE` from it."""
+    if config.max_features is not None:
+        return config.max_features
+    return FEATURES_WIDE if width_px >= WIDE_IMAGE_PX else FEATURES_NARROW
+
 
 def detect(
     image: np.ndarray, config: FeatureConfig, existing: np.ndarray | None = None
@@ -21,15 +36,15 @@ def detect(
 
     Args:
         existing: (M, 2) positions of features still tracked; no new corner comes closer than
-            ``min_distance_px`` to them, and they count towards ``max_features``.
+            ``min_distance_px`` to them, and they count towards the feature count.
     """
     if image.ndim != 2 or image.dtype != np.uint8:
         raise TrackingError(f"feature detection needs an (H, W) uint8 image, got {image.shape}")
     existing = np.zeros((0, 2), np.float32) if existing is None else np.asarray(existing)
-    budget = config.max_features - len(existing)
+    h, w = image.shape
+    budget = max_features(config, w) - len(existing)
     if budget <= 0:
         return np.zeros((0, 2), np.float32)
-    h, w = image.shape
     mask = np.zeros((h, w), np.uint8)
     b = config.border_px
     mask[b : h - b, b : w - b] = 255

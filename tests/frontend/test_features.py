@@ -41,3 +41,23 @@ def test_no_texture_gives_no_corners_and_bad_input_errors():
     assert len(detect(np.full((60, 80), 128, np.uint8), cfg)) == 0
     with pytest.raises(TrackingError, match="uint8"):
         detect(np.zeros((60, 80), np.float32), cfg)
+
+
+def test_default_feature_count_follows_the_image_width():
+    """``max_features: null``: 64 corners in a narrow image (the demo preset's 320 px), 96 in a
+    wide one (M3ED's 1280 px); a set value holds at any width."""
+    rng = np.random.default_rng(0)
+
+    def texture(h, w):  # random blobs: corners everywhere, none stronger by position
+        noise = rng.integers(0, 256, (h // 8, w // 8)).astype(np.uint8)
+        return cv2.GaussianBlur(
+            cv2.resize(noise, (w, h), interpolation=cv2.INTER_NEAREST), (5, 5), 0
+        )
+
+    narrow, wide = texture(180, 320), texture(720, 1280)
+    cfg = FeatureConfig(min_distance_px=8)
+    assert cfg.max_features is None
+    assert 48 <= len(detect(narrow, cfg)) <= 64
+    assert 80 <= len(detect(wide, cfg)) <= 96
+    assert 48 <= len(detect(wide, FeatureConfig(max_features=64, min_distance_px=8))) <= 64
+    assert len(detect(narrow, cfg, existing=np.zeros((64, 2)))) == 0

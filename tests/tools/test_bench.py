@@ -158,7 +158,8 @@ def test_disparity_benchmark_reports_every_figure(tmp_path):
     ckpt = tmp_path / "d.pt"
     net = DisparityNet.from_preset("cpu", uncertainty=True)  # untrained: b = 1 px everywhere
     save_checkpoint(ckpt, net, None, TrainDisparityConfig(uncertainty=True), 0, {}, None, FORMAT)
-    cfg = load_config(None, [f"disparity.checkpoint={ckpt}", "disparity.max_sigma_px=2.0"])
+    overrides = ["disparity.max_sigma_px=2.0", "disparity.learned_sigma_scale=1"]
+    cfg = load_config(None, [f"disparity.checkpoint={ckpt}", *overrides])
     result = bd.run_disparity_benchmark(
         cfg,
         tmp_path / "cache",
