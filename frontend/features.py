@@ -16,7 +16,7 @@ from evvo.errors import TrackingError
 
 # The default feature count by image width (``features.max_features: null``): 64 on the demo
 # preset's 320 px, 96 at M3ED's 1280 px, where 96 gave the smaller error on the tuning seeds
-# (docs/benchmarks.md, "More features and a weaker depth prior").
+# (docs/benchmarks.md, "More features at M3ED's resolution, a weaker depth prior").
 WIDE_IMAGE_PX = 640
 FEATURES_NARROW, FEATURES_WIDE = 64, 96
 

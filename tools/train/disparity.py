@@ -29,6 +29,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
+from evvo.config import FeatureConfig
 from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs, downsample_image, downsampled
 from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPreset
@@ -58,6 +59,9 @@ from evvo.tools.train.tracker import TrainDataConfig
 
 log = logging.getLogger(__name__)
 FORMAT = "evvo-disparity-1"
+# Harris corners detected per training frame before ``corners_per_frame`` are picked from them:
+# the count the committed weights were trained with (the pipeline's before it kept 96 at 1280 px)
+TRAINING_CORNERS = 64
 
 
 class DisparityDataConfig(TrainDataConfig):
@@ -184,7 +188,8 @@ def build_samples(
         frame_stream = seq.frames("ovc/left")
         events = seq.events("prophesee/left")
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
-        corners = CornerDisparity(seq, rect) if cfg.data.corners_per_frame else None
+        detect = FeatureConfig(max_features=TRAINING_CORNERS)
+        corners = CornerDisparity(seq, rect, detect) if cfg.data.corners_per_frame else None
         f = cfg.downsample
 
         def in_range(d_px: np.ndarray) -> np.ndarray:  # full-resolution px

@@ -22,6 +22,7 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     depth maps, split into depth-edge and flat corners."""
     import pytest
 
+    from evvo.config import load_config
     from evvo.errors import ConfigError
     from evvo.tools.evaluate.disparity import evaluate_disparity
     from evvo.tools.simulate.config import build_config
@@ -35,5 +36,9 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     parts = corners["by_depth_edge"]
     assert parts["edge"]["num_points"] + parts["flat"]["num_points"] == corners["num_points"]
     assert parts["edge"]["num_points"] > 0 and parts["flat"]["num_points"] > 0
+    # the config's feature count is the one the corners are detected with
+    few = load_config(None, ["features.max_features=8"])
+    fewer = evaluate_disparity(str(path), None, "classical", few, points="corners")
+    assert 0 < fewer["num_points"] < corners["num_points"]
     with pytest.raises(ConfigError, match="--points"):
         evaluate_disparity(str(path), None, "classical", points="edges")
