@@ -383,9 +383,8 @@ class Odometry:
             if have.sum() >= self.config.pnp_min_inliers:
                 cam = self.cameras[held.camera]
                 points = np.array([points_by_track[t] for t in held.track_ids[have].tolist()])
-                result = solve_pnp(
-                    points, held.uv_px[have], cam.K, cam.T_body_cam, self.config, T_after
-                )
+                uv = held.uv_px[have]
+                result = solve_pnp(points, uv, cam.K, cam.T_body_cam, self.config, T_after)
                 if result.ok and not _jump(result.T_world_body, T_after, self.config):
                     # a small first map can leave PnP ill-conditioned (8 landmarks: 40 cm off
                     # in 10 ms): the pose is fused with its successor's, with sigmas of a
@@ -398,7 +397,7 @@ class Odometry:
                         T_after,
                         T_after,
                         points[inl],
-                        held.uv_px[have][inl],
+                        uv[inl],
                         cam.K,
                         cam.T_body_cam,
                         pixel_sigma_px=self.config.pixel_sigma_px,

@@ -15,7 +15,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evvo.config import DisparityMethod, EvvoConfig, FeatureConfig
+from evvo.config import DisparityMethod, EvvoConfig
 from evvo.errors import ConfigError, GroundTruthError
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
@@ -117,11 +117,10 @@ class CornerDisparity:
     disparity from the depth maps; corners without one (no surface, a depth jump at the pixel)
     are left out."""
 
-    def __init__(self, seq: Sequence, rect, features: FeatureConfig):
+    def __init__(self, seq: Sequence, rect, config: EvvoConfig):
         from evvo.frontend.depth import GTDepth, GTDisparity
 
-        config = EvvoConfig()
-        self.features = features
+        self.features = config.features
         self.gt = GTDisparity(
             GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera
         )
@@ -173,7 +172,7 @@ def evaluate_disparity(
         frames = seq.frames(config.data.frame_camera)
         samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
         matcher = matcher_class(method)(seq, config, rect)
-        corners = CornerDisparity(seq, rect, config.features) if points == "corners" else None
+        corners = CornerDisparity(seq, rect, config) if points == "corners" else None
         predicted, sigmas, reference, edge = [], [], [], []
         for t in sorted(samples):
             uv, d_gt = samples[t]

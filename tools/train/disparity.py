@@ -29,7 +29,7 @@ import numpy as np
 import torch
 from pydantic import BaseModel, ConfigDict, Field, model_validator
 
-from evvo.config import FeatureConfig
+from evvo.config import EvvoConfig, FeatureConfig
 from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs, downsample_image, downsampled
 from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPreset
@@ -188,7 +188,7 @@ def build_samples(
         frame_stream = seq.frames("ovc/left")
         events = seq.events("prophesee/left")
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
-        detect = FeatureConfig(max_features=TRAINING_CORNERS)
+        detect = EvvoConfig(features=FeatureConfig(max_features=TRAINING_CORNERS))
         corners = CornerDisparity(seq, rect, detect) if cfg.data.corners_per_frame else None
         f = cfg.downsample
 
