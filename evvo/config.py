@@ -147,8 +147,14 @@ class TrackerConfig(_Section):
     klt_fb_threshold_px: float = Field(
         1.0, gt=0, description="forward-backward check threshold, px"
     )
-    refresh_template: bool = Field(True, description="refresh templates from new frames")
     max_step_px: float = Field(15.0, gt=0, description="a step larger than this ends the track, px")
+    max_patch_shift_px: float = Field(
+        7.0,
+        ge=0,
+        description="a frame's correction (KLT, disparity refresh) moves a track but not where "
+        "the network cuts its event patches, up to this far from the track (beyond: the "
+        "patch re-centres), px; 0: patches always at the tracks",
+    )
     event_pixel_sigma_px: float = Field(
         1.5,
         gt=0,
@@ -163,11 +169,11 @@ class TrackerConfig(_Section):
     )
     max_step_motion_px: float | None = Field(
         None,
-        gt=0,
+        ge=0,
         description="fast motion: split an event window into up to 4 network steps so that "
         "each moves the tracks at most this far at the last step's median speed, but into no "
-        "more than leave about min_patch_events per median patch, px (null: one step per "
-        "window)",
+        "more than leave about min_patch_events per median patch, px (null: 1.5 for an event "
+        "image 640 px wide or more, off below; 0: one step per window)",
     )
     max_window_us: int = Field(
         40_000,

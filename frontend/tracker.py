@@ -17,14 +17,26 @@ events (or ``max_window_us`` have passed, or a frame or new tracks arrive), so a
 about as much motion as the network saw in training instead of a near-empty 10 ms patch
 (docs/benchmarks.md, "Feature tracking").
 
-Fast motion: with ``max_step_motion_px`` set, a window in which the tracks would move more than
-that (at the median speed of the last step) is split into up to ``MAX_SUBSTEPS`` equal network
-steps, so a step sees no more motion than the network saw in training, but into no more than
-leave about ``min_patch_events`` events per median patch (fast motion brings many events). The
-speed is the median motion of the last network step; it restarts at zero when a track set
-starts from nothing. ``max_step_px`` applies to each of the shorter steps.
+Fast motion: with ``max_step_motion_px`` (:func:`step_motion_limit_px`), a window in which the
+tracks would move more than that (at the median speed of the last step) is split into up to
+``MAX_SUBSTEPS`` equal network steps, so a step sees no more motion than the network saw in
+training, but into no more than leave about ``min_patch_events`` events per median patch (fast
+motion brings many events). The speed is the median motion of the last network step; it
+restarts at zero when a track set starts from nothing. ``max_step_px`` applies to each of the
+shorter steps. By default it is on for wide event images only: at M3ED's 1280 px the tracks
+move 3-6 px per 10 ms step, beyond the 128 px training images' (docs/benchmarks.md, "The
+network's first step after a frame").
 
 Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
+
+A frame's correction (KLT, a refreshed disparity) moves a track's position, not where the
+network cuts its event patches: those follow the network's own chain of positions
+(``patch_shift`` from ``uv``, up to ``max_patch_shift_px``). The network reads motion from
+its patches against the ones its recurrent state remembers: a patch re-centred on the
+corrected position jumps back by the correction, and the next step all but cancelled the
+motion (as a track's very first step, without a memory, moves it little), so every step until
+the next frame lagged about one step's motion behind (m3ed-preset seed 337, `hybrid` tracks:
+2.8 px median error after the first step, 1 px with the chain kept).
 """
 
 from __future__ import annotations
@@ -39,9 +51,21 @@ from evvo.config import TrackerConfig, TrackMode
 from evvo.errors import TrackingError
 from evvo.frontend import klt
 from evvo.frontend.events import patch_cells, sbt_max_from_cells
+from evvo.frontend.features import WIDE_IMAGE_PX
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
 
 MAX_SUBSTEPS = 4  # network steps one event window may be split into at fast motion
+# the split's default (``tracker.max_step_motion_px: null``) from WIDE_IMAGE_PX of event image
+WIDE_STEP_MOTION_PX = 1.5
+
+
+def step_motion_limit_px(config: TrackerConfig, width_px: int) -> float | None:
+    """The most image motion of one network step before a window is split, px (None: never):
+    ``config.max_step_motion_px`` (0: never), else :data:`WIDE_STEP_MOTION_PX` for an event
+    image ``width_px`` wide from :data:`~evvo.frontend.features.WIDE_IMAGE_PX`, never below."""
+    if config.max_step_motion_px is not None:
+        return config.max_step_motion_px or None
+    return WIDE_STEP_MOTION_PX if width_px >= WIDE_IMAGE_PX else None
 
 
 @dataclass
@@ -51,11 +75,19 @@ class TrackSet:
     ids: np.ndarray = field(default_factory=lambda: np.zeros(0, np.int64))
     uv: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float64))
     offset: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float64))
+    # where the network's own chain of positions is, relative to ``uv`` (N, 2) px: its patches
+    # are cut there, so a frame's correction of ``uv`` does not move them (see ``frame``)
+    patch_shift: np.ndarray = field(default_factory=lambda: np.zeros((0, 2), np.float64))
     template: tuple[torch.Tensor, torch.Tensor] | None = None
     state: TrackerState | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
+
+    @property
+    def patch_centres(self) -> np.ndarray:
+        """(N, 2) px: where the network cuts each track's event patch."""
+        return self.uv + self.patch_shift
 
 
 def templates_from_frame(image: np.ndarray, uv: np.ndarray) -> torch.Tensor:
@@ -103,6 +135,7 @@ class HybridTracker:
         self.device = next(net.parameters()).device
         self.config = config
         self.width, self.height = image_size
+        self._step_motion_limit_px = step_motion_limit_px(config, self.width)
         self.tracks = TrackSet()
         self.history: dict[int, list[tuple[int, np.ndarray]]] = {}
         self.record_history = record_history
@@ -139,6 +172,7 @@ class HybridTracker:
         t.ids = np.concatenate([t.ids, ids])
         t.uv = np.concatenate([t.uv, uv])
         t.offset = np.concatenate([t.offset, offset])
+        t.patch_shift = np.concatenate([t.patch_shift, np.zeros_like(uv)])
         for k, p, o in zip(ids.tolist(), uv, offset, strict=True):
             self._frame_positions[k] = p + o
             if self.record_history:
@@ -153,7 +187,7 @@ class HybridTracker:
             self._pending.take()
             return False
         x, y, t_us_events, p, t0_us = self._pending.join(x, y, t_us_events, p, t0_us)
-        cells = patch_cells(x, y, t.uv, PATCH, PATCH)  # counted here, filled by _advance
+        cells = patch_cells(x, y, t.patch_centres, PATCH, PATCH)  # counted here, filled later
         c = self.config
         if c.min_patch_events and t1_us - t0_us < c.max_window_us:
             if self._median_patch_events(cells) < c.min_patch_events:
@@ -169,7 +203,7 @@ class HybridTracker:
         if held is None or len(held[2]) == 0 or not len(self.tracks):
             return None
         x, y, ts, p = held
-        cells = patch_cells(x, y, self.tracks.uv, PATCH, PATCH)
+        cells = patch_cells(x, y, self.tracks.patch_centres, PATCH, PATCH)
         self._advance_split(x, y, ts, p, t0_us, t1_us, cells)
         return t1_us
 
@@ -184,11 +218,11 @@ class HybridTracker:
         median count over the steps: slow motion lengthens windows for those events, and
         splitting must not undo it). 1 when off, before any step, or when the events are not
         in time order."""
-        c = self.config
-        if c.max_step_motion_px is None or self._speed_px_per_us <= 0 or window_us <= 1:
+        c, limit_px = self.config, self._step_motion_limit_px
+        if limit_px is None or self._speed_px_per_us <= 0 or window_us <= 1:
             return 1
         motion_px = self._speed_px_per_us * window_us
-        n = int(min(np.ceil(motion_px / c.max_step_motion_px), MAX_SUBSTEPS, window_us))
+        n = int(min(np.ceil(motion_px / limit_px), MAX_SUBSTEPS, window_us))
         if n > 1 and c.min_patch_events:
             n = min(n, int(self._median_patch_events(cells) // c.min_patch_events))
         if n > 1 and np.any(np.diff(t_us_events) < 0):
@@ -209,7 +243,7 @@ class HybridTracker:
             if not len(self.tracks):
                 return
             sub = slice(int(a), int(b))
-            sub_cells = patch_cells(x[sub], y[sub], self.tracks.uv, PATCH, PATCH)
+            sub_cells = patch_cells(x[sub], y[sub], self.tracks.patch_centres, PATCH, PATCH)
             self._advance(t_us_events[sub], p[sub], int(ta), int(tb), sub_cells)
 
     @torch.no_grad()
@@ -259,7 +293,15 @@ class HybridTracker:
             offset = np.asarray(offset_fn(frame_uv), np.float64).reshape(-1, 2)
             known = np.isfinite(offset).all(axis=1)
             t.offset = np.where(known[:, None], offset, t.offset)
+        centres = t.patch_centres
         t.uv = frame_uv - t.offset
+        # the network's patches stay on its own chain of positions: re-centred on the
+        # corrected ones, its first step sees the content jump back by the correction (its
+        # recurrent state remembers the old patches) and all but cancels the motion, so
+        # every step until the next frame lagged by about one step's motion
+        shift = centres - t.uv
+        far = np.linalg.norm(shift, axis=1) > self.config.max_patch_shift_px
+        t.patch_shift = np.where(far[:, None], 0.0, shift)
         self._record(t_us, replace=True)
         self._frame = image
         self._frame_positions = {int(k): p.copy() for k, p in zip(t.ids, frame_uv, strict=True)}
@@ -286,6 +328,7 @@ class HybridTracker:
             return
         keep = torch.from_numpy(ok).to(self.device)
         t.ids, t.uv, t.offset = t.ids[ok], t.uv[ok], t.offset[ok]
+        t.patch_shift = t.patch_shift[ok]
         t.template = tuple(a[keep] for a in t.template)
         if t.state is not None:
             t.state = t.state.select(keep)

@@ -46,6 +46,43 @@ def test_tracker_state_follows_added_and_dropped_tracks():
         HybridTracker(net, TrackerConfig(mode=TrackMode.klt), (64, 48))
 
 
+def test_a_frame_correction_moves_a_track_but_not_its_patch(monkeypatch):
+    """A frame's correction of a track (here a disparity refresh: a new offset) moves the
+    track, not where the network cuts its event patches (the network's own chain, which its
+    recurrent state remembers), up to tracker.max_patch_shift_px; further, or with 0, the
+    patch re-centres on the track. A network step moves both alike."""
+    import evvo.frontend.tracker as tracker_module
+
+    frame = (np.random.default_rng(0).random((48, 64)) * 255).astype(np.uint8)
+    start = np.array([[20.0, 20.0], [30.0, 25.0]])
+    new_offset = np.array([[-3.0, 0.0], [-10.0, 0.0]])  # the tracks move +3 and +10 px in u
+    moved = start - new_offset
+    cut_at = []
+    cells = tracker_module.patch_cells
+
+    def spy(x, y, centres, *args):
+        cut_at.append(np.array(centres, copy=True))
+        return cells(x, y, centres, *args)
+
+    monkeypatch.setattr(tracker_module, "patch_cells", spy)
+    for limit, centres in [(7.0, [start[0], moved[1]]), (0.0, moved)]:
+        torch.manual_seed(0)
+        config = TrackerConfig(
+            mode=TrackMode.events, max_step_px=1e9, min_patch_events=0, max_patch_shift_px=limit
+        )
+        tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (64, 48))
+        tracker.add(np.array([0, 1]), start, frame, 0)
+        tracker.frame(frame, 10_000, lambda uv, o=new_offset: o)
+        np.testing.assert_allclose(tracker.tracks.uv, moved)
+        np.testing.assert_allclose(tracker.tracks.patch_centres, centres)
+        cut_at.clear()
+        tracker.step(*_sparse_window(np.random.default_rng(1), 10_000, centre=(25, 22)))
+        np.testing.assert_allclose(cut_at[0], centres)  # the step's patches
+        step = tracker.tracks.uv - moved
+        assert np.abs(step).max() > 0
+        np.testing.assert_allclose(tracker.tracks.patch_centres, np.array(centres) + step)
+
+
 def _sparse_window(rng, t0_us, n=20, centre=(32, 24)):
     """n events near ``centre`` in [t0_us, t0_us + 10 ms), time-ordered."""
     x = np.clip(rng.normal(centre[0], 4, n), 0, 63).astype(np.uint16)
@@ -97,6 +134,16 @@ def test_every_window_steps_without_the_event_threshold():
     for k in range(3):
         tracker.step(*_sparse_window(rng, 10_000 * k))
     assert [t for t, _ in tracker.history[0]] == [0, 10_000, 20_000, 30_000]
+
+
+def test_fast_motion_split_is_on_by_default_for_wide_event_images_only():
+    from evvo.frontend.tracker import WIDE_STEP_MOTION_PX, step_motion_limit_px
+
+    default = TrackerConfig()
+    assert step_motion_limit_px(default, 1280) == WIDE_STEP_MOTION_PX
+    assert step_motion_limit_px(default, 320) is None
+    assert step_motion_limit_px(TrackerConfig(max_step_motion_px=0), 1280) is None
+    assert step_motion_limit_px(TrackerConfig(max_step_motion_px=2.5), 320) == 2.5
 
 
 def test_fast_motion_splits_a_window_into_shorter_network_steps(monkeypatch):
