@@ -135,7 +135,6 @@ class HybridTracker:
         self.device = next(net.parameters()).device
         self.config = config
         self.width, self.height = image_size
-        self._step_motion_limit_px = step_motion_limit_px(config, self.width)
         self.tracks = TrackSet()
         self.history: dict[int, list[tuple[int, np.ndarray]]] = {}
         self.record_history = record_history
@@ -218,7 +217,7 @@ class HybridTracker:
         median count over the steps: slow motion lengthens windows for those events, and
         splitting must not undo it). 1 when off, before any step, or when the events are not
         in time order."""
-        c, limit_px = self.config, self._step_motion_limit_px
+        c, limit_px = self.config, step_motion_limit_px(self.config, self.width)
         if limit_px is None or self._speed_px_per_us <= 0 or window_us <= 1:
             return 1
         motion_px = self._speed_px_per_us * window_us
@@ -300,7 +299,7 @@ class HybridTracker:
         # recurrent state remembers the old patches) and all but cancels the motion, so
         # every step until the next frame lagged by about one step's motion
         shift = centres - t.uv
-        far = np.linalg.norm(shift, axis=1) > self.config.max_patch_shift_px
+        far = ~(np.linalg.norm(shift, axis=1) <= self.config.max_patch_shift_px)  # NaN: far
         t.patch_shift = np.where(far[:, None], 0.0, shift)
         self._record(t_us, replace=True)
         self._frame = image

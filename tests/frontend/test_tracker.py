@@ -81,6 +81,20 @@ def test_a_frame_correction_moves_a_track_but_not_its_patch(monkeypatch):
         step = tracker.tracks.uv - moved
         assert np.abs(step).max() > 0
         np.testing.assert_allclose(tracker.tracks.patch_centres, np.array(centres) + step)
+    # the limit is on the chain's whole distance: two corrections of +3 and +5 px take track
+    # 0's patch 8 px behind, and it re-centres, while track 1's +2 and +3 px stay within; a
+    # dropped track takes its shift along, and a new one starts with none
+    config = TrackerConfig(mode=TrackMode.events, max_step_px=1e9, min_patch_events=0)
+    tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (64, 48))
+    tracker.add(np.array([0, 1]), start, frame, 0)
+    tracker.frame(frame, 10_000, lambda uv: np.array([[-3.0, 0.0], [-2.0, 0.0]]))
+    np.testing.assert_allclose(tracker.tracks.patch_shift, [[-3.0, 0.0], [-2.0, 0.0]])
+    tracker.frame(frame, 20_000, lambda uv: np.array([[-8.0, 0.0], [-5.0, 0.0]]))
+    np.testing.assert_allclose(tracker.tracks.patch_shift, [[0.0, 0.0], [-5.0, 0.0]])
+    tracker._keep(np.array([False, True]))
+    np.testing.assert_allclose(tracker.tracks.patch_shift, [[-5.0, 0.0]])
+    tracker.add(np.array([2]), np.array([[40.0, 30.0]]), frame, 20_000)
+    np.testing.assert_allclose(tracker.tracks.patch_shift, [[-5.0, 0.0], [0.0, 0.0]])
 
 
 def _sparse_window(rng, t0_us, n=20, centre=(32, 24)):
@@ -141,6 +155,8 @@ def test_fast_motion_split_is_on_by_default_for_wide_event_images_only():
 
     default = TrackerConfig()
     assert step_motion_limit_px(default, 1280) == WIDE_STEP_MOTION_PX
+    assert step_motion_limit_px(default, 640) == WIDE_STEP_MOTION_PX
+    assert step_motion_limit_px(default, 639) is None
     assert step_motion_limit_px(default, 320) is None
     assert step_motion_limit_px(TrackerConfig(max_step_motion_px=0), 1280) is None
     assert step_motion_limit_px(TrackerConfig(max_step_motion_px=2.5), 320) == 2.5
