@@ -28,7 +28,7 @@ tracker:
   klt_window_px: 21
   klt_fb_threshold_px: 1.0
   max_step_px: 15.0
-  max_patch_shift_px: 7.0
+  max_patch_shift_px: null
   event_pixel_sigma_px: 1.5
   min_patch_events: 100
   max_step_motion_px: null

@@ -148,12 +148,13 @@ class TrackerConfig(_Section):
         1.0, gt=0, description="forward-backward check threshold, px"
     )
     max_step_px: float = Field(15.0, gt=0, description="a step larger than this ends the track, px")
-    max_patch_shift_px: float = Field(
-        7.0,
+    max_patch_shift_px: float | None = Field(
+        None,
         ge=0,
         description="a frame's correction (KLT, disparity refresh) moves a track but not where "
         "the network cuts its event patches, up to this far from the track (beyond: the "
-        "patch re-centres), px; 0: patches always at the tracks",
+        "patch re-centres), px (null: 7 for an event image 640 px wide or more, 0 below); 0: "
+        "patches always at the tracks",
     )
     event_pixel_sigma_px: float = Field(
         1.5,

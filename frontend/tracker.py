@@ -31,7 +31,8 @@ Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
 
 A frame's correction (KLT, a refreshed disparity) moves a track's position, not where the
 network cuts its event patches: those follow the network's own chain of positions
-(``patch_shift`` from ``uv``, up to ``max_patch_shift_px``). The network reads motion from
+(``patch_shift`` from ``uv``, up to ``max_patch_shift_px``, :func:`patch_shift_limit_px`: by
+default on for wide event images only). The network reads motion from
 its patches against the ones its recurrent state remembers: a patch re-centred on the
 corrected position jumps back by the correction, and the next step all but cancelled the
 motion (as a track's very first step, without a memory, moves it little), so every step until
@@ -55,8 +56,19 @@ from evvo.frontend.features import WIDE_IMAGE_PX
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
 
 MAX_SUBSTEPS = 4  # network steps one event window may be split into at fast motion
-# the split's default (``tracker.max_step_motion_px: null``) from WIDE_IMAGE_PX of event image
+# the defaults of ``tracker.max_step_motion_px`` and ``tracker.max_patch_shift_px`` (null) from
+# WIDE_IMAGE_PX of event image (below: no split, patches always at the tracks)
 WIDE_STEP_MOTION_PX = 1.5
+WIDE_PATCH_SHIFT_PX = 7.0
+
+
+def patch_shift_limit_px(config: TrackerConfig, width_px: int) -> float:
+    """How far from a track its patch may stay on the network's chain, px (0: never):
+    ``config.max_patch_shift_px``, else :data:`WIDE_PATCH_SHIFT_PX` for an event image
+    ``width_px`` wide from :data:`~evvo.frontend.features.WIDE_IMAGE_PX`, 0 below."""
+    if config.max_patch_shift_px is not None:
+        return config.max_patch_shift_px
+    return WIDE_PATCH_SHIFT_PX if width_px >= WIDE_IMAGE_PX else 0.0
 
 
 def step_motion_limit_px(config: TrackerConfig, width_px: int) -> float | None:
@@ -299,7 +311,8 @@ class HybridTracker:
         # recurrent state remembers the old patches) and all but cancels the motion, so
         # every step until the next frame lagged by about one step's motion
         shift = centres - t.uv
-        far = ~(np.linalg.norm(shift, axis=1) <= self.config.max_patch_shift_px)  # NaN: far
+        limit_px = patch_shift_limit_px(self.config, self.width)
+        far = ~(np.linalg.norm(shift, axis=1) <= limit_px)  # NaN: far
         t.patch_shift = np.where(far[:, None], 0.0, shift)
         self._record(t_us, replace=True)
         self._frame = image

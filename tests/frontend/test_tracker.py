@@ -84,7 +84,9 @@ def test_a_frame_correction_moves_a_track_but_not_its_patch(monkeypatch):
     # the limit is on the chain's whole distance: two corrections of +3 and +5 px take track
     # 0's patch 8 px behind, and it re-centres, while track 1's +2 and +3 px stay within; a
     # dropped track takes its shift along, and a new one starts with none
-    config = TrackerConfig(mode=TrackMode.events, max_step_px=1e9, min_patch_events=0)
+    config = TrackerConfig(
+        mode=TrackMode.events, max_step_px=1e9, min_patch_events=0, max_patch_shift_px=7.0
+    )
     tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (64, 48))
     tracker.add(np.array([0, 1]), start, frame, 0)
     tracker.frame(frame, 10_000, lambda uv: np.array([[-3.0, 0.0], [-2.0, 0.0]]))
@@ -150,10 +152,19 @@ def test_every_window_steps_without_the_event_threshold():
     assert [t for t, _ in tracker.history[0]] == [0, 10_000, 20_000, 30_000]
 
 
-def test_fast_motion_split_is_on_by_default_for_wide_event_images_only():
-    from evvo.frontend.tracker import WIDE_STEP_MOTION_PX, step_motion_limit_px
+def test_split_and_patch_chain_are_on_by_default_for_wide_event_images_only():
+    from evvo.frontend.tracker import (
+        WIDE_PATCH_SHIFT_PX,
+        WIDE_STEP_MOTION_PX,
+        patch_shift_limit_px,
+        step_motion_limit_px,
+    )
 
     default = TrackerConfig()
+    assert patch_shift_limit_px(default, 640) == WIDE_PATCH_SHIFT_PX
+    assert patch_shift_limit_px(default, 639) == 0.0
+    assert patch_shift_limit_px(TrackerConfig(max_patch_shift_px=0), 1280) == 0.0
+    assert patch_shift_limit_px(TrackerConfig(max_patch_shift_px=3), 320) == 3.0
     assert step_motion_limit_px(default, 1280) == WIDE_STEP_MOTION_PX
     assert step_motion_limit_px(default, 640) == WIDE_STEP_MOTION_PX
     assert step_motion_limit_px(default, 639) is None
