@@ -31,13 +31,13 @@ Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
 
 A frame's correction (KLT, a refreshed disparity) moves a track's position, not where the
 network cuts its event patches: those follow the network's own chain of positions
-(``patch_shift`` from ``uv``, up to ``max_patch_shift_px``, :func:`patch_shift_limit_px`: by
-default on for wide event images only). The network reads motion from
-its patches against the ones its recurrent state remembers: a patch re-centred on the
-corrected position jumps back by the correction, and the next step all but cancelled the
-motion (as a track's very first step, without a memory, moves it little), so every step until
-the next frame lagged about one step's motion behind (m3ed-preset seed 337, `hybrid` tracks:
-2.8 px median error after the first step, 1 px with the chain kept).
+(``patch_shift`` from ``uv``, up to ``max_patch_shift_px``, :func:`patch_shift_limit_px`; by
+default on for wide event images only). The network reads motion from its patches against the
+ones its recurrent state remembers: a patch re-centred on the corrected position jumps back by
+the correction, and the next step all but cancelled the motion (as a track's very first step,
+without a memory, moves it little), so every step until the next frame lagged about one step's
+motion behind (m3ed-preset seed 337, `hybrid` tracks: 2.8 px median error after the first
+step, 1 px with the chain kept).
 """
 
 from __future__ import annotations
