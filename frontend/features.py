@@ -21,12 +21,18 @@ WIDE_IMAGE_PX = 640
 FEATURES_NARROW, FEATURES_WIDE = 64, 96
 
 
+def by_image_width(value, width_px: int, narrow, wide):
+    """A setting whose ``null`` default follows the image's width: ``value`` when set, else
+    ``narrow`` below :data:`WIDE_IMAGE_PX` and ``wide`` from it."""
+    if value is not None:
+        return value
+    return wide if width_px >= WIDE_IMAGE_PX else narrow
+
+
 def max_features(config: FeatureConfig, width_px: int) -> int:
     """The most features kept in an image ``width_px`` wide: ``config.max_features``, else
     :data:`FEATURES_NARROW` below :data:`WIDE_IMAGE_PX` and :data:`FEATURES_WIDE` from it."""
-    if config.max_features is not None:
-        return config.max_features
-    return FEATURES_WIDE if width_px >= WIDE_IMAGE_PX else FEATURES_NARROW
+    return by_image_width(config.max_features, width_px, FEATURES_NARROW, FEATURES_WIDE)
 
 
 def detect(

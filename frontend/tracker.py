@@ -52,7 +52,7 @@ from evvo.config import TrackerConfig, TrackMode
 from evvo.errors import TrackingError
 from evvo.frontend import klt
 from evvo.frontend.events import patch_cells, sbt_max_from_cells
-from evvo.frontend.features import WIDE_IMAGE_PX
+from evvo.frontend.features import by_image_width
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
 
 MAX_SUBSTEPS = 4  # network steps one event window may be split into at fast motion
@@ -66,18 +66,15 @@ def patch_shift_limit_px(config: TrackerConfig, width_px: int) -> float:
     """How far from a track its patch may stay on the network's chain, px (0: never):
     ``config.max_patch_shift_px``, else :data:`WIDE_PATCH_SHIFT_PX` for an event image
     ``width_px`` wide from :data:`~evvo.frontend.features.WIDE_IMAGE_PX`, 0 below."""
-    if config.max_patch_shift_px is not None:
-        return config.max_patch_shift_px
-    return WIDE_PATCH_SHIFT_PX if width_px >= WIDE_IMAGE_PX else 0.0
+    return by_image_width(config.max_patch_shift_px, width_px, 0.0, WIDE_PATCH_SHIFT_PX)
 
 
 def step_motion_limit_px(config: TrackerConfig, width_px: int) -> float | None:
     """The most image motion of one network step before a window is split, px (None: never):
     ``config.max_step_motion_px`` (0: never), else :data:`WIDE_STEP_MOTION_PX` for an event
     image ``width_px`` wide from :data:`~evvo.frontend.features.WIDE_IMAGE_PX`, never below."""
-    if config.max_step_motion_px is not None:
-        return config.max_step_motion_px or None
-    return WIDE_STEP_MOTION_PX if width_px >= WIDE_IMAGE_PX else None
+    limit_px = by_image_width(config.max_step_motion_px, width_px, 0.0, WIDE_STEP_MOTION_PX)
+    return limit_px or None
 
 
 @dataclass
