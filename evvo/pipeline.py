@@ -23,6 +23,7 @@ from evvo.backend.smoother import PinholeCamera
 from evvo.config import DisparityMethod, EvvoConfig, TrackMode, config_to_dict
 from evvo.errors import ConfigError, EvvoError, SequenceError
 from evvo.frontend.depth import depth_source
+from evvo.frontend.features import max_features
 from evvo.frontend.track_sources import track_steps
 from evvo.outputs import KeyframeSink, LandmarkSink
 from evvo.progress import ProgressBar
@@ -119,6 +120,32 @@ def network_weights(seq: Sequence, config: EvvoConfig) -> dict[str, str]:
     return out
 
 
+def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
+    """The values the image-width ``null`` defaults take on this sequence (``run.json``'s
+    ``resolved``): the feature count in the image features are detected in (the frame camera's
+    for ``klt``, the tracker's plane for the network modes; ``gt`` tracks detect none) and the
+    tracker's step-motion split and patch-chain limits, px (0: off)."""
+    ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
+    mode = config.tracker.mode
+    if mode == TrackMode.klt:
+        return {
+            "features.max_features": max_features(
+                config.features, seq.calibration(fr_cam).resolution[0]
+            )
+        }
+    if mode not in (TrackMode.events, TrackMode.hybrid):
+        return {}
+    from evvo.frontend.rig_tracker import tracker_plane_size
+    from evvo.frontend.tracker import patch_shift_limit_px, step_motion_limit_px
+
+    width = tracker_plane_size(seq, ev_cam, fr_cam, config.data.rectify_alpha)[0]
+    return {
+        "features.max_features": max_features(config.features, width),
+        "tracker.max_step_motion_px": step_motion_limit_px(config.tracker, width) or 0.0,
+        "tracker.max_patch_shift_px": patch_shift_limit_px(config.tracker, width),
+    }
+
+
 def run_pipeline(
     sequence: str,
     config: EvvoConfig,
@@ -146,6 +173,7 @@ def run_pipeline(
     with Sequence.open(sequence, data_root) as seq:
         info["sequence"] = _sequence_key(sequence, seq)
         info["weights"] = network_weights(seq, config)
+        info["resolved"] = width_defaults(seq, config)
         if sequence.startswith("m3ed/"):
             info["data_root"] = str(seq.paths.data.parent.parent.resolve())
         t0, t1 = time_span_us(seq, config)

@@ -42,6 +42,18 @@ class NewCorners:
         return NewCorners(np.zeros((0, 2)))
 
 
+def tracker_plane_size(
+    seq: Sequence, event_camera: str, frame_camera: str, rectify_alpha: float = 0.0
+) -> tuple[int, int]:
+    """(width, height) px of the image plane the tracker works in: the frame camera's on an
+    aligned rig, the rectified pair's on a side-by-side one."""
+    if seq.is_aligned_rig(event_camera, frame_camera):
+        size = seq.calibration(frame_camera).resolution
+    else:
+        size = seq.rectification(event_camera, frame_camera, rectify_alpha).size
+    return int(size[0]), int(size[1])
+
+
 class RigTracker:
     """Feeds frames and event windows to a :class:`HybridTracker` in the right image planes."""
 
@@ -58,13 +70,11 @@ class RigTracker:
     ):
         self.aligned = seq.is_aligned_rig(event_camera, frame_camera)
         self.rect = None
-        if self.aligned:
-            size = seq.calibration(frame_camera).resolution
-        else:
+        if not self.aligned:
             self.rect = seq.rectification(event_camera, frame_camera, rectify_alpha)
-            size = self.rect.size
             if disparity is None:
                 raise ValueError("the side-by-side rig needs a disparity source")
+        size = tracker_plane_size(seq, event_camera, frame_camera, rectify_alpha)
         self.disparity = disparity
         self.tracker = HybridTracker(net, config, size, record_history)
         self.event_calib = seq.calibration(event_camera)

@@ -73,6 +73,11 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     assert set(info["weights"]) == ({"tracker"} if tracks == "hybrid" else set())
     # only the event network's steps between frames are fused with the motion prediction
     assert (info["counts"]["poses_fused"] > 0) == (tracks == "hybrid"), info["counts"]
+    # the values the image-width defaults took: the narrow ones on tiny's 128 px images
+    narrow = {"features.max_features": 64}
+    if tracks == "hybrid":
+        narrow |= {"tracker.max_step_motion_px": 0.0, "tracker.max_patch_shift_px": 0.0}
+    assert info["resolved"] == ({} if tracks == "gt" else narrow), info["resolved"]
     ev = runner.invoke(
         app,
         [
@@ -397,3 +402,43 @@ def test_run_json_names_the_disparity_weights_of_the_downsampling_factor(sim_roo
     assert weights("disparity.learned_downsample=3", explicit)["disparity"] == str(
         DEFAULT_DISPARITY["cpu"]
     )
+
+
+def test_width_defaults_are_the_values_used_at_each_image_width():
+    """run.json's ``resolved``: the wide values from 640 px, the narrow ones below, a set value
+    as set; klt detects in the frame camera's image, gt tracks detect nothing."""
+    from types import SimpleNamespace
+
+    from evvo.config import load_config
+    from evvo.pipeline import width_defaults
+
+    class AlignedRig:  # the tracker works in the frame camera's plane
+        def __init__(self, width_px):
+            self.width_px = width_px
+
+        def is_aligned_rig(self, event_camera, frame_camera):
+            return True
+
+        def calibration(self, name):
+            return SimpleNamespace(resolution=(self.width_px, self.width_px // 2))
+
+    hybrid = load_config(None, ["tracker.mode=hybrid"])
+    assert width_defaults(AlignedRig(1280), hybrid) == {
+        "features.max_features": 96,
+        "tracker.max_step_motion_px": 1.5,
+        "tracker.max_patch_shift_px": 7.0,
+    }
+    assert width_defaults(AlignedRig(639), hybrid) == {
+        "features.max_features": 64,
+        "tracker.max_step_motion_px": 0.0,
+        "tracker.max_patch_shift_px": 0.0,
+    }
+    chosen = load_config(
+        None, ["tracker.mode=events", "tracker.max_patch_shift_px=3", "features.max_features=10"]
+    )
+    assert width_defaults(AlignedRig(1280), chosen)["tracker.max_patch_shift_px"] == 3.0
+    assert width_defaults(AlignedRig(1280), chosen)["features.max_features"] == 10
+    assert width_defaults(AlignedRig(1280), load_config(None, ["tracker.mode=klt"])) == {
+        "features.max_features": 96
+    }
+    assert width_defaults(AlignedRig(1280), load_config(None, ["tracker.mode=gt"])) == {}
