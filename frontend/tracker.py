@@ -7,10 +7,12 @@ events share pixels, and the disparity along the epipolar axis in a rectified si
 
 Between frames the network advances every active feature at each event window (``window_us``);
 in ``hybrid`` mode, when a frame arrives, pyramidal KLT refines each feature from the previous
-frame, once starting at the event prediction and once without it, each with a forward-backward
-check; the confirmed result with the smaller forward-backward error is kept, and a feature KLT
-cannot confirm keeps its event prediction. ``events`` mode uses the network only. A track ends
-when it leaves the image or a step exceeds ``max_step_px``.
+frame, starting at the event prediction, with a forward-backward check; where that fails,
+plain pyramidal KLT (from no motion) tries, with the same check, and a feature neither
+confirms keeps its event prediction. Plain KLT does not compete with the guided result: on a
+repeating texture it locks on the nearest copy and passes the check as well as the right
+match. ``events`` mode uses the network only. A track ends when it leaves the image or a step
+exceeds ``max_step_px``.
 
 Slow motion: a network step waits until the median feature patch holds ``min_patch_events``
 events (or ``max_window_us`` have passed, or a frame or new tracks arrive), so a step sees
@@ -287,16 +289,18 @@ class HybridTracker:
         frame_uv = t.uv + t.offset
         if self.config.mode == TrackMode.hybrid and self._frame is not None:
             previous = np.array([self._position_at_last_frame(k) for k in t.ids])
-            # KLT from the event prediction, and plain pyramidal KLT; where both pass the
-            # forward-backward check the smaller error wins, where neither does the event
-            # prediction stays.
-            guided, ok_g, fb_g = klt.track(
-                self._frame, image, previous, self.config, initial=frame_uv
-            )
-            plain, ok_p, fb_p = klt.track(self._frame, image, previous, self.config)
-            use_plain = ok_p & (~ok_g | (fb_p < fb_g))
-            refined = np.where(use_plain[:, None], plain, guided).astype(np.float64)
-            frame_uv = np.where((ok_g | ok_p)[:, None], refined, frame_uv)
+            # KLT from the event prediction; plain pyramidal KLT (from no motion) only where
+            # that fails its forward-backward check; where neither passes, the event
+            # prediction stays. On a repeating texture plain KLT locks on the nearest copy
+            # and passes the check as well as the right match does, so the check cannot choose
+            # between the two (docs/benchmarks.md, "KLT at frames")
+            refined, ok, _ = klt.track(self._frame, image, previous, self.config, initial=frame_uv)
+            retry = np.flatnonzero(~ok)
+            if len(retry):
+                plain, ok_p, _ = klt.track(self._frame, image, previous[retry], self.config)
+                refined[retry[ok_p]] = plain[ok_p]
+                ok[retry[ok_p]] = True
+            frame_uv = np.where(ok[:, None], refined.astype(np.float64), frame_uv)
         if offset_fn is not None:
             offset = np.asarray(offset_fn(frame_uv), np.float64).reshape(-1, 2)
             known = np.isfinite(offset).all(axis=1)

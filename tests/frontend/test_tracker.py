@@ -99,6 +99,33 @@ def test_a_frame_correction_moves_a_track_but_not_its_patch(monkeypatch):
     np.testing.assert_allclose(tracker.tracks.patch_shift, [[-5.0, 0.0], [0.0, 0.0]])
 
 
+def test_klt_at_a_frame_keeps_the_event_prediction_on_a_repeating_texture():
+    """On a texture that repeats every 36 px, moved 20 px between frames, plain pyramidal KLT
+    (from no motion) locks on the copy 16 px the other way, and its forward-backward error is
+    as small as the right match's. The frame's refinement starts from the event prediction,
+    and plain KLT only stands in where that fails."""
+    import cv2
+
+    from evvo.frontend import klt
+
+    rng = np.random.default_rng(0)
+    tile = cv2.GaussianBlur((rng.random((36, 36)) * 255).astype(np.float32), (0, 0), 2.0)
+    first = cv2.normalize(np.tile(tile, (6, 6)), None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    second = np.roll(first, 20, axis=1)  # the scene moves +20 px in u
+    start = np.array([[80.0, 80.0], [120.0, 100.0], [100.0, 140.0]])
+    config = TrackerConfig(mode=TrackMode.hybrid, max_patch_shift_px=0.0)
+    plain, ok, fb = klt.track(first, second, start, config)
+    assert ok.all() and fb.max() < 0.05
+    np.testing.assert_allclose(plain - start, [[-16.0, 0.0]] * 3, atol=0.1)  # the wrong copy
+
+    tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (216, 216))
+    tracker.add(np.array([0, 1, 2]), start, first, 0)
+    tracker.frame(first, 0)
+    tracker.tracks.uv = start + [[19.0, 0.5], [21.0, -0.5], [20.5, 0.0]]  # the network's guess
+    tracker.frame(second, 40_000)
+    np.testing.assert_allclose(tracker.tracks.uv - start, [[20.0, 0.0]] * 3, atol=0.1)
+
+
 def _sparse_window(rng, t0_us, n=20, centre=(32, 24)):
     """n events near ``centre`` in [t0_us, t0_us + 10 ms), time-ordered."""
     x = np.clip(rng.normal(centre[0], 4, n), 0, 63).astype(np.uint16)
