@@ -121,7 +121,8 @@ def test_klt_at_a_frame_keeps_the_event_prediction_on_a_repeating_texture():
     tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (216, 216))
     tracker.add(np.array([0, 1, 2]), start, first, 0)
     tracker.frame(first, 0)
-    tracker.tracks.uv = start + [[19.0, 0.5], [21.0, -0.5], [20.5, 0.0]]  # the network's guess
+    guess = np.array([[19.0, 0.5], [21.0, -0.5], [20.5, 0.0]])  # the network's motion
+    tracker.tracks.uv = start + guess
     tracker.frame(second, 40_000)
     np.testing.assert_allclose(tracker.tracks.uv - start, [[20.0, 0.0]] * 3, atol=0.1)
 
