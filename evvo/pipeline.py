@@ -121,8 +121,9 @@ def network_weights(seq: Sequence, config: EvvoConfig) -> dict[str, str]:
 
 
 def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
-    """The values the image-width ``null`` defaults take on this sequence (``run.json``'s
-    ``resolved``): the feature count in the image features are detected in (the frame camera's
+    """The values in effect for the width-dependent settings on this sequence (``run.json``'s
+    ``effective``): the config's value or, where it is ``null``, the image-width default: the
+    feature count in the image features are detected in (the frame camera's
     for ``klt``, the tracker's plane for the network modes; ``gt`` tracks detect none) and the
     tracker's step-motion split and patch-chain limits, px (0: off)."""
     ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
@@ -173,7 +174,10 @@ def run_pipeline(
     with Sequence.open(sequence, data_root) as seq:
         info["sequence"] = _sequence_key(sequence, seq)
         info["weights"] = network_weights(seq, config)
-        info["resolved"] = width_defaults(seq, config)
+        try:  # a rig that cannot be rectified fails below, inside the loop, with run.json
+            info["effective"] = width_defaults(seq, config)
+        except EvvoError:
+            info["effective"] = {}
         if sequence.startswith("m3ed/"):
             info["data_root"] = str(seq.paths.data.parent.parent.resolve())
         t0, t1 = time_span_us(seq, config)

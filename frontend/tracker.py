@@ -293,7 +293,7 @@ class HybridTracker:
             # that fails its forward-backward check; where neither passes, the event
             # prediction stays. On a repeating texture plain KLT locks on the nearest copy
             # and passes the check as well as the right match does, so the check cannot choose
-            # between the two (docs/benchmarks.md, "KLT at frames")
+            # between the two (docs/benchmarks.md, "KLT at frames").
             refined, ok, _ = klt.track(self._frame, image, previous, self.config, initial=frame_uv)
             retry = np.flatnonzero(~ok)
             if len(retry):

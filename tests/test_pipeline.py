@@ -77,7 +77,7 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     narrow = {"features.max_features": 64}
     if tracks == "hybrid":
         narrow |= {"tracker.max_step_motion_px": 0.0, "tracker.max_patch_shift_px": 0.0}
-    assert info["resolved"] == ({} if tracks == "gt" else narrow), info["resolved"]
+    assert info["effective"] == ({} if tracks == "gt" else narrow), info["effective"]
     ev = runner.invoke(
         app,
         [
@@ -405,40 +405,48 @@ def test_run_json_names_the_disparity_weights_of_the_downsampling_factor(sim_roo
 
 
 def test_width_defaults_are_the_values_used_at_each_image_width():
-    """run.json's ``resolved``: the wide values from 640 px, the narrow ones below, a set value
-    as set; klt detects in the frame camera's image, gt tracks detect nothing."""
+    """run.json's ``effective``: the wide values from 640 px, the narrow ones below, a set value
+    as set; the width is that of the image features are detected in: the frame camera's for
+    klt and on an aligned rig, the rectified pair's on a side-by-side one; gt tracks detect
+    nothing."""
     from types import SimpleNamespace
 
     from evvo.config import load_config
     from evvo.pipeline import width_defaults
 
-    class AlignedRig:  # the tracker works in the frame camera's plane
-        def __init__(self, width_px):
-            self.width_px = width_px
+    class Rig:
+        def __init__(self, frame_px, event_px, rectified_px=None):
+            self.width_px = {"ovc/left": frame_px, "prophesee/left": event_px}
+            self.rectified_px = rectified_px
 
         def is_aligned_rig(self, event_camera, frame_camera):
-            return True
+            return self.rectified_px is None
 
         def calibration(self, name):
-            return SimpleNamespace(resolution=(self.width_px, self.width_px // 2))
+            return SimpleNamespace(resolution=(self.width_px[name], 400))
 
-    hybrid = load_config(None, ["tracker.mode=hybrid"])
-    assert width_defaults(AlignedRig(1280), hybrid) == {
+        def rectification(self, event_camera, frame_camera, alpha):
+            return SimpleNamespace(size=(self.rectified_px, 400))
+
+    wide = {
         "features.max_features": 96,
         "tracker.max_step_motion_px": 1.5,
         "tracker.max_patch_shift_px": 7.0,
     }
-    assert width_defaults(AlignedRig(639), hybrid) == {
+    narrow = {
         "features.max_features": 64,
         "tracker.max_step_motion_px": 0.0,
         "tracker.max_patch_shift_px": 0.0,
     }
-    chosen = load_config(
-        None, ["tracker.mode=events", "tracker.max_patch_shift_px=3", "features.max_features=10"]
-    )
-    assert width_defaults(AlignedRig(1280), chosen)["tracker.max_patch_shift_px"] == 3.0
-    assert width_defaults(AlignedRig(1280), chosen)["features.max_features"] == 10
-    assert width_defaults(AlignedRig(1280), load_config(None, ["tracker.mode=klt"])) == {
-        "features.max_features": 96
-    }
-    assert width_defaults(AlignedRig(1280), load_config(None, ["tracker.mode=gt"])) == {}
+    hybrid = load_config(None, ["tracker.mode=hybrid"])
+    assert width_defaults(Rig(1280, 320), hybrid) == wide  # aligned: the frame camera's plane
+    assert width_defaults(Rig(639, 1280), hybrid) == narrow
+    assert width_defaults(Rig(320, 320, rectified_px=1280), hybrid) == wide  # side by side
+    assert width_defaults(Rig(1280, 1280, rectified_px=600), hybrid) == narrow
+    sets = ["tracker.mode=events", "tracker.max_patch_shift_px=3", "features.max_features=10"]
+    chosen = width_defaults(Rig(1280, 1280), load_config(None, sets))
+    assert chosen["tracker.max_patch_shift_px"] == 3.0 and chosen["features.max_features"] == 10
+    klt = load_config(None, ["tracker.mode=klt"])
+    assert width_defaults(Rig(1280, 320, rectified_px=320), klt) == {"features.max_features": 96}
+    assert width_defaults(Rig(320, 1280), klt) == {"features.max_features": 64}
+    assert width_defaults(Rig(1280, 1280), load_config(None, ["tracker.mode=gt"])) == {}

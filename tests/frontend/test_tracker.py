@@ -99,11 +99,11 @@ def test_a_frame_correction_moves_a_track_but_not_its_patch(monkeypatch):
     np.testing.assert_allclose(tracker.tracks.patch_shift, [[-5.0, 0.0], [0.0, 0.0]])
 
 
-def test_klt_at_a_frame_keeps_the_event_prediction_on_a_repeating_texture():
+def test_klt_at_a_frame_keeps_the_event_prediction_on_a_repeating_texture(monkeypatch):
     """On a texture that repeats every 36 px, moved 20 px between frames, plain pyramidal KLT
     (from no motion) locks on the copy 16 px the other way, and its forward-backward error is
-    as small as the right match's. The frame's refinement starts from the event prediction,
-    and plain KLT only stands in where that fails."""
+    as small as the right match's. The frame's refinement starts from the event prediction;
+    plain KLT runs only for the tracks where that fails (here a prediction 150 px off)."""
     import cv2
 
     from evvo.frontend import klt
@@ -118,13 +118,26 @@ def test_klt_at_a_frame_keeps_the_event_prediction_on_a_repeating_texture():
     assert ok.all() and fb.max() < 0.05
     np.testing.assert_allclose(plain - start, [[-16.0, 0.0]] * 3, atol=0.1)  # the wrong copy
 
+    calls = []
+    track = klt.track
+
+    def spy(prev, nxt, points, config, initial=None):
+        calls.append((len(points), initial is not None))
+        return track(prev, nxt, points, config, initial)
+
+    monkeypatch.setattr(klt, "track", spy)
     tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (216, 216))
     tracker.add(np.array([0, 1, 2]), start, first, 0)
     tracker.frame(first, 0)
-    guess = np.array([[19.0, 0.5], [21.0, -0.5], [20.5, 0.0]])  # the network's motion
+    guess = np.array([[19.0, 0.5], [150.0, 0.0], [20.5, 0.0]])  # the network's motion
     tracker.tracks.uv = start + guess
+    calls.clear()
     tracker.frame(second, 40_000)
-    np.testing.assert_allclose(tracker.tracks.uv - start, [[20.0, 0.0]] * 3, atol=0.1)
+    # guided KLT for all three, plain KLT for the one whose guided KLT failed (it finds the copy)
+    assert calls == [(3, True), (1, False)]
+    np.testing.assert_allclose(
+        tracker.tracks.uv - start, [[20.0, 0.0], [-16.0, 0.0], [20.0, 0.0]], atol=0.1
+    )
 
 
 def _sparse_window(rng, t0_us, n=20, centre=(32, 24)):
