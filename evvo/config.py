@@ -54,6 +54,11 @@ class TrackMode(str, enum.Enum):
     events = "events"  # learned event tracker only
     gt = "gt"  # simulator ground-truth tracks
 
+    @property
+    def uses_network(self) -> bool:
+        """Whether the learned event tracker runs (``events``, ``hybrid``)."""
+        return self in (TrackMode.events, TrackMode.hybrid)
+
 
 class DisparityMethod(str, enum.Enum):
     learned = "learned"

@@ -101,7 +101,7 @@ def network_weights(seq: Sequence, config: EvvoConfig) -> dict[str, str]:
     network modes, the learned disparity's (chosen by its downsampling factor) on a
     side-by-side rig, and its refining network's on a downsampled pair."""
     out = {}
-    if config.tracker.mode in (TrackMode.events, TrackMode.hybrid):
+    if config.tracker.mode.uses_network:
         from evvo.frontend.weights import tracker_weights_path
 
         out["tracker"] = str(tracker_weights_path(config.tracker))
@@ -134,7 +134,7 @@ def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
                 config.features, seq.calibration(fr_cam).resolution[0]
             )
         }
-    if mode not in (TrackMode.events, TrackMode.hybrid):
+    if not mode.uses_network:
         return {}
     from evvo.frontend.rig_tracker import tracker_plane_size
     from evvo.frontend.tracker import patch_shift_limit_px, step_motion_limit_px

@@ -132,7 +132,7 @@ class HybridTracker:
     ):
         """``record_history``: keep every track's positions in ``history`` (for evaluation;
         the pipeline reads ``tracks`` at each step instead, so memory stays bounded)."""
-        if config.mode not in (TrackMode.events, TrackMode.hybrid):
+        if not config.mode.uses_network:
             raise TrackingError(
                 f"HybridTracker runs events or hybrid mode, not {config.mode.value}"
             )
