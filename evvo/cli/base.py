@@ -104,6 +104,8 @@ TracksOpt = Annotated[
 DisparityOpt = Annotated[
     str | None, typer.Option("--disparity", help="learned | classical | gt (default: config)")
 ]
+T0Opt = Annotated[float | None, typer.Option("--t0", help="first processed time, s from the start")]
+T1Opt = Annotated[float | None, typer.Option("--t1", help="last processed time, s from the start")]
 
 
 def run_config(

@@ -15,6 +15,8 @@ from evvo.cli.base import (
     JsonOpt,
     SequenceOpt,
     SetOpt,
+    T0Opt,
+    T1Opt,
     TracksOpt,
     app,
     handle_errors,
@@ -181,25 +183,68 @@ def eval_batch(
 @handle_errors
 def eval_tracks(
     sequence: SequenceOpt,
-    tracks: Annotated[str, typer.Option("--tracks", help="hybrid | klt | events")] = "klt",
+    tracks: Annotated[
+        str, typer.Option("--tracks", help="hybrid | klt | events (with --pipeline also gt)")
+    ] = "klt",
+    pipeline: Annotated[
+        bool,
+        typer.Option(
+            "--pipeline",
+            help="judge the pipeline's own tracks (its corners, every step, both cameras) "
+            "against the exact projections of their points, instead of the GT tracks",
+        ),
+    ] = False,
+    disparity: DisparityOpt = None,
+    t0: T0Opt = None,
+    t1: T1Opt = None,
+    slip_px: Annotated[
+        float, typer.Option("--slip-px", help="--pipeline: error growth in one step that is a slip")
+    ] = 3.0,
     data_root: DataRootOpt = None,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
     out: Annotated[
-        Path | None, typer.Option("--out", help="write tracks.txt (id t x y) and metrics.json")
+        Path | None,
+        typer.Option(
+            "--out",
+            help="write tracks.txt (id t x y) and metrics.json (--pipeline: track_errors.csv)",
+        ),
     ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Feature-tracking metrics of the paper (feature age, inlier ratio, expected FA) against
     the simulator's GT tracks, for KLT, the learned event tracker or both (hybrid), on either
     rig: KLT in the frame camera; the network modes in the event camera's pixels (rectified on
-    a side-by-side rig, where a track is judged only while the event camera sees it)."""
+    a side-by-side rig, where a track is judged only while the event camera sees it).
+
+    With --pipeline: the tracks `evvo run` uses, each against the exact projection of the 3D
+    point it started on (simulated sequences): error, share within 1 / 3 px, slips, per camera.
+    """
     from evvo.config import load_config
     from evvo.errors import ConfigError
+
+    allowed = ("hybrid", "klt", "events", "gt") if pipeline else ("hybrid", "klt", "events")
+    if tracks not in allowed:
+        raise ConfigError(f"--tracks '{tracks}': choose {', '.join(allowed)}")
+    if pipeline:
+        _eval_pipeline_tracks(
+            sequence,
+            tracks,
+            disparity,
+            t0,
+            t1,
+            slip_px,
+            data_root,
+            config_file,
+            overrides,
+            out,
+            json_out,
+        )
+        return
+    if disparity is not None or t0 is not None or t1 is not None:
+        raise ConfigError("--disparity, --t0 and --t1 go with --pipeline")
     from evvo.tools.evaluate.tracking import evaluate_tracks
 
-    if tracks not in ("hybrid", "klt", "events"):
-        raise ConfigError(f"--tracks '{tracks}': choose hybrid, klt or events")
     cfg = load_config(config_file, overrides or [])
     result = evaluate_tracks(sequence, data_root, tracks, cfg.tracker, cfg.data.window_us, out)
     if json_out:
@@ -211,6 +256,35 @@ def eval_tracks(
         f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px); zero "
         f"motion: expected feature age {result['zero_motion_expected_feature_age']:.3f}"
     )
+
+
+def _eval_pipeline_tracks(
+    sequence, tracks, disparity, t0, t1, slip_px, data_root, config_file, overrides, out, json_out
+) -> None:
+    import sys
+
+    from evvo.tools.evaluate.pipeline_tracks import evaluate_pipeline_tracks
+
+    cfg = run_config(config_file, overrides or [], tracks, disparity, t0, t1)
+    show_bar = cfg.output.progress and not json_out and sys.stderr.isatty()
+    result = evaluate_pipeline_tracks(sequence, cfg, data_root, out, slip_px, show_bar)
+    if json_out:
+        print_json(result)
+        return
+    typer.echo(
+        f"{result['num_tracks']} tracks of `evvo run --tracks {tracks}` on {result['sequence']} "
+        f"({result['t0_s']:.2f}-{result['t1_s']:.2f} s; {result['num_tracks_without_depth']} "
+        f"more without GT depth at their start, not judged):"
+    )
+    for name, s in [("all", result), *result["per_camera"].items()]:
+        if not s["num_observations"]:
+            continue
+        typer.echo(
+            f"  {name}: {s['num_observations']} observations, error median "
+            f"{s['median_error_px']:.2f} px, p90 {s['p90_error_px']:.2f} px, within 1 px "
+            f"{s['within_1px']:.3f}, within 3 px {s['within_3px']:.3f}, {s['num_slips']} slips "
+            f"(> {slip_px:g} px in one step)"
+        )
 
 
 @app.command(name="eval-disparity")

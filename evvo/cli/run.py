@@ -15,6 +15,8 @@ from evvo.cli.base import (
     JsonOpt,
     SequenceOpt,
     SetOpt,
+    T0Opt,
+    T1Opt,
     TracksOpt,
     app,
     handle_errors,
@@ -33,12 +35,8 @@ def run(
     out: Annotated[
         Path | None, typer.Option("--out", "-o", help="output folder (default runs/<name>)")
     ] = None,
-    t0: Annotated[
-        float | None, typer.Option("--t0", help="first processed time, s from the start")
-    ] = None,
-    t1: Annotated[
-        float | None, typer.Option("--t1", help="last processed time, s from the start")
-    ] = None,
+    t0: T0Opt = None,
+    t1: T1Opt = None,
     tracks: TracksOpt = None,
     disparity: DisparityOpt = None,
     rerun_file: Annotated[

@@ -17,9 +17,10 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from evvo.errors import EvvoError
+from evvo.errors import EvvoError, SequenceError
 from evvo.progress import ProgressBar
 from evvo.sequence.events import EventStream
+from evvo.sequence.naming import paths_for
 from evvo.sequence.rectify import rectify_pair
 from evvo.sequence.writer import M3EDWriter, write_pose_gt
 from evvo.tools.simulate.config import RigKind, SimulationConfig
@@ -73,13 +74,29 @@ class SimulationResult:
         }
 
 
+def simulation_rngs(cfg: SimulationConfig) -> list[np.random.Generator]:
+    """The simulation's random streams, from its seed: scene, motion, sensor, frames, events."""
+    return [np.random.default_rng(s) for s in np.random.SeedSequence(cfg.seed).spawn(5)]
+
+
+def recorded_motion(data_file: Path) -> SinusoidMotion:
+    """The exact motion of the rig a simulated sequence was made with, from its
+    ``<name>_simulation.json`` (beside ``data_file``): ``poses(t_us)`` is ``T_world_cam`` of the
+    event camera (left) at any time, us since the simulation's start (the first GT pose)."""
+    path = Path(data_file).parent / f"{paths_for(Path(data_file)).name}_simulation.json"
+    try:
+        cfg = SimulationConfig.model_validate(json.loads(path.read_text())["config"])
+    except FileNotFoundError:
+        raise SequenceError(f"{path}: missing (made by evvo simulate only)") from None
+    except (OSError, ValueError, KeyError) as err:
+        raise SequenceError(f"{path}: not a simulation record ({type(err).__name__})") from None
+    return SinusoidMotion.random(simulation_rngs(cfg)[1], cfg.motion)
+
+
 class _Simulation:
     def __init__(self, cfg: SimulationConfig):
         self.cfg = cfg
-        seeds = np.random.SeedSequence(cfg.seed).spawn(5)
-        rng_scene, rng_motion, rng_sensor, self._rng_frames, seq_events = (
-            np.random.default_rng(s) for s in seeds
-        )
+        rng_scene, rng_motion, rng_sensor, self._rng_frames, seq_events = simulation_rngs(cfg)
         self.scene = random_scene(rng_scene, cfg.num_objects)
         self.event_calib, self.frame_calib = build_rig(cfg.rig)
         self.motion = SinusoidMotion.random(rng_motion, cfg.motion)

@@ -1,0 +1,102 @@
+"""`evvo eval-tracks --pipeline`: the pipeline's tracks against the exact projections."""
+
+import csv
+import json
+
+import numpy as np
+import pytest
+from typer.testing import CliRunner
+
+from evvo.cli import app
+from evvo.cli.base import run_config
+from evvo.errors import GroundTruthError, SequenceError
+from evvo.tools.evaluate.pipeline_tracks import TrackErrors, evaluate_pipeline_tracks
+
+runner = CliRunner()
+
+
+@pytest.fixture(scope="module")
+def sim_root(tmp_path_factory):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    root = tmp_path_factory.mktemp("tracksim")
+    simulate(build_config("tiny", name="side", seed=5, duration_s=0.4), root)
+    return root
+
+
+def _evaluate(sim_root, tracks, out=None, disparity="gt"):
+    cfg = run_config(None, ["output.progress=false"], tracks, disparity)
+    return evaluate_pipeline_tracks("m3ed/side", cfg, sim_root, out)
+
+
+def test_gt_tracks_sit_on_their_points(sim_root):
+    result = _evaluate(sim_root, "gt")
+    assert result["num_tracks"] > 10
+    assert set(result["per_camera"]) == {"ovc/left", "prophesee/left"}
+    for stats in result["per_camera"].values():
+        assert stats["num_observations"] > 100
+        assert stats["p90_error_px"] < 1e-3  # the same points, the same exact poses
+        assert stats["num_slips"] == 0
+    assert result["num_tracks_with_slip"] == 0
+
+
+def test_klt_tracks_are_judged_and_written(sim_root, tmp_path):
+    result = _evaluate(sim_root, "klt", tmp_path)
+    frame = result["per_camera"]["ovc/left"]
+    assert set(result["per_camera"]) == {"ovc/left"}  # klt: frames only
+    assert 0 < frame["median_error_px"] < 1.0, frame  # a clean-ish tiny scene, slow motion
+    assert frame["within_3px"] > 0.8
+    ages = [row[1] for row in frame["median_error_px_by_age_s"]]
+    assert ages == sorted(ages)
+    rows = list(csv.DictReader(open(tmp_path / "track_errors.csv")))
+    assert len(rows) == result["num_observations"]
+    errors = np.array([float(r["error_px"]) for r in rows])
+    assert np.median(errors) == pytest.approx(result["median_error_px"], abs=1e-3)
+    assert json.loads((tmp_path / "metrics.json").read_text()) == result
+
+
+def test_a_jump_is_a_slip_slow_drift_is_not():
+    errors = TrackErrors(slip_px=3.0)
+    ids = np.array([1, 2])
+    for t_us, e in enumerate([(0.0, 0.0), (1.0, 0.5), (2.0, 4.0), (2.5, 4.2)]):
+        errors.add(t_us, "cam", ids, np.zeros((2, 2)), np.array(e), np.full(2, t_us))
+    errors.add(9, "other", ids, np.zeros((2, 2)), np.array([50.0, 50.0]), np.full(2, 9))
+    assert errors.slips == {"cam": 1, "other": 0}  # 0.5 -> 4.0 on track 2; first steps: none
+    assert errors.tracks_with_slip == {2}
+    summary = errors.summary("cam")
+    assert summary["num_observations"] == 8 and summary["num_slips"] == 1
+    assert summary["within_1px"] == pytest.approx(4 / 8)
+
+
+def test_a_sequence_without_its_simulation_record_is_refused(sim_root, tmp_path):
+    import shutil
+
+    root = tmp_path / "copy"
+    shutil.copytree(sim_root, root)
+    record = root / "side" / "side_simulation.json"
+    sim = json.loads(record.read_text())
+    sim["config"]["seed"] += 1  # another motion than the one the files were made with
+    record.write_text(json.dumps(sim))
+    with pytest.raises(GroundTruthError, match="differ from its simulation record"):
+        _evaluate(root, "gt")
+    record.unlink()
+    with pytest.raises(SequenceError, match="side_simulation.json: missing"):
+        _evaluate(root, "gt")
+    result = runner.invoke(
+        app, ["eval-tracks", "-s", "m3ed/side", "--data-root", str(root), "--pipeline"]
+    )
+    assert result.exit_code != 0
+    assert "side_simulation.json: missing" in result.output
+
+
+def test_cli_prints_per_camera_lines_and_refuses_pipeline_options_alone(sim_root):
+    args = ["eval-tracks", "-s", "m3ed/side", "--data-root", str(sim_root)]
+    result = runner.invoke(app, [*args, "--pipeline", "--tracks", "gt", "--t1", "0.2"])
+    assert result.exit_code == 0, result.output
+    assert "ovc/left:" in result.output and "prophesee/left:" in result.output
+    assert "0.00-0.19 s" in result.output or "0.00-0.20 s" in result.output
+    result = runner.invoke(app, [*args, "--disparity", "gt"])
+    assert result.exit_code != 0 and "go with --pipeline" in result.output
+    result = runner.invoke(app, [*args, "--tracks", "gt"])
+    assert result.exit_code != 0 and "choose hybrid, klt, events" in result.output
