@@ -55,7 +55,7 @@ disparity:
   refine_checkpoint: null
   classical_sigma_px: 0.5
   classical_patch_px: 21
-  event_window_us: 20000
+  event_window_us: null
   min_strip_events: 0
   max_event_window_us: 80000
   classical_min_score: 0.3

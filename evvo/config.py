@@ -290,8 +290,13 @@ class DisparityConfig(_Section):
         0.5, gt=0, description="disparity noise of the classical matcher (its depth), px"
     )
     classical_patch_px: int = Field(21, ge=5, le=127, description="classical ZNCC patch side, px")
-    event_window_us: int = Field(
-        20_000, gt=0, description="events before the frame that disparity is matched in, us"
+    event_window_us: int | None = Field(
+        None,
+        gt=0,
+        description="classical: events before the frame that disparity is matched in, us "
+        "(null: 20000 below 640 px of rectified width, 2000 from it, where the image moves more "
+        "pixels in the same time; docs/benchmarks.md); learned: only for weights that do not "
+        "record their trained window",
     )
     min_strip_events: int = Field(
         0,

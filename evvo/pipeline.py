@@ -124,27 +124,35 @@ def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
     """The values in effect for the width-dependent settings on this sequence (``run.json``'s
     ``effective``): the config's value or, where it is ``null``, the image-width default: the
     feature count in the image features are detected in (the frame camera's
-    for ``klt``, the tracker's plane for the network modes; ``gt`` tracks detect none) and the
-    tracker's step-motion split and patch-chain limits, px (0: off)."""
+    for ``klt``, the tracker's plane for the network modes; ``gt`` tracks detect none), the
+    tracker's step-motion split and patch-chain limits, px (0: off), and the classical
+    disparity's event window, us (the rectified pair's width; with ``classical`` disparity on a
+    side-by-side rig only)."""
     ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
     mode = config.tracker.mode
+    effective: dict = {}
     if mode == TrackMode.klt:
-        return {
-            "features.max_features": max_features(
-                config.features, seq.calibration(fr_cam).resolution[0]
-            )
-        }
-    if not mode.uses_network:
-        return {}
-    from evvo.frontend.rig_tracker import tracker_plane_size
-    from evvo.frontend.tracker import patch_shift_limit_px, step_motion_limit_px
+        width = seq.calibration(fr_cam).resolution[0]
+        effective["features.max_features"] = max_features(config.features, width)
+    elif mode.uses_network:
+        from evvo.frontend.rig_tracker import tracker_plane_size
+        from evvo.frontend.tracker import patch_shift_limit_px, step_motion_limit_px
 
-    width = tracker_plane_size(seq, ev_cam, fr_cam, config.data.rectify_alpha)[0]
-    return {
-        "features.max_features": max_features(config.features, width),
-        "tracker.max_step_motion_px": step_motion_limit_px(config.tracker, width) or 0.0,
-        "tracker.max_patch_shift_px": patch_shift_limit_px(config.tracker, width),
-    }
+        width = tracker_plane_size(seq, ev_cam, fr_cam, config.data.rectify_alpha)[0]
+        effective.update(
+            {
+                "features.max_features": max_features(config.features, width),
+                "tracker.max_step_motion_px": step_motion_limit_px(config.tracker, width) or 0.0,
+                "tracker.max_patch_shift_px": patch_shift_limit_px(config.tracker, width),
+            }
+        )
+    classical = config.disparity.method == DisparityMethod.classical
+    if classical and not seq.is_aligned_rig(ev_cam, fr_cam):
+        from evvo.frontend.disparity_classical import event_window_us
+
+        rect = seq.rectification(ev_cam, fr_cam, config.data.rectify_alpha)
+        effective["disparity.event_window_us"] = event_window_us(config.disparity, rect.size[0])
+    return effective
 
 
 def run_pipeline(

@@ -122,8 +122,11 @@ class ClassicalMatcher:
     """Disparity of features at a frame from the frame and the events around it (ZNCC)."""
 
     def __init__(self, seq: Sequence, config: EvvoConfig, rect):
+        from evvo.frontend.disparity_classical import event_window_us
+
         self.rect = rect
         self.config = config.disparity
+        self.window_us = event_window_us(self.config, rect.size[0])
         self.events = seq.events(config.data.event_camera)
         self._cache: tuple[int, np.ndarray, np.ndarray] | None = None
 
@@ -136,7 +139,7 @@ class ClassicalMatcher:
         )
 
         if self._cache is None or self._cache[0] != frame.t_us:
-            w = self.events.read(max(0, frame.t_us - self.config.event_window_us), frame.t_us)
+            w = self.events.read(max(0, frame.t_us - self.window_us), frame.t_us)
             xy = self.rect.event.rectify_events(w.x, w.y)
             grad = gradient_image(self.rect.frame.rectify_image(frame.image))
             self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))

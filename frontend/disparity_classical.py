@@ -14,7 +14,24 @@ import cv2
 import numpy as np
 
 from evvo.config import DisparityConfig
+from evvo.frontend.features import by_image_width
 from evvo.sequence.rectify import DisparityAxis, StereoRectification
+
+# the default of ``disparity.event_window_us`` (null) below / from WIDE_IMAGE_PX of rectified
+# width: at M3ED's 1280 px the image moves about four times as many pixels in the same time,
+# and 20 ms of events smear an edge over several pixels (docs/benchmarks.md, "Classical
+# disparity: a shorter event window at M3ED's resolution")
+NARROW_EVENT_WINDOW_US = 20_000
+WIDE_EVENT_WINDOW_US = 2_000
+
+
+def event_window_us(config: DisparityConfig, width_px: int) -> int:
+    """The event window before a frame the classical matcher uses, us: ``config.event_window_us``,
+    else :data:`NARROW_EVENT_WINDOW_US` for a rectified pair ``width_px`` wide below
+    :data:`~evvo.frontend.features.WIDE_IMAGE_PX`, :data:`WIDE_EVENT_WINDOW_US` from it."""
+    return by_image_width(
+        config.event_window_us, width_px, NARROW_EVENT_WINDOW_US, WIDE_EVENT_WINDOW_US
+    )
 
 
 def gradient_image(frame_rect: np.ndarray) -> np.ndarray:

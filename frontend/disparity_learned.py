@@ -173,6 +173,7 @@ class LearnedMatcher:
     """
 
     def __init__(self, seq, config, rect):
+        from evvo.frontend.disparity_classical import NARROW_EVENT_WINDOW_US
         from evvo.frontend.weights import (
             inference_device,
             load_disparity_weights,
@@ -185,7 +186,10 @@ class LearnedMatcher:
         self.device = inference_device(config.tracker)
         self.downsample = downsample_factor(rect.focal_px, self.config.learned_downsample)
         self.net = load_disparity_weights(config.disparity, self.device, self.downsample)
-        self.window_us = getattr(self.net, "trained_window_us", self.config.event_window_us)
+        # weights that do not record their window predate the record: trained on 20 ms
+        self.window_us = getattr(self.net, "trained_window_us", None) or (
+            self.config.event_window_us or NARROW_EVENT_WINDOW_US
+        )
         self.d_min = getattr(self.net, "trained_d_min", 0.0)  # px of the image the net sees
         self.events = seq.events(config.data.event_camera)
         trained = getattr(self.net, "trained_downsample", 1)

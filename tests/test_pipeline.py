@@ -77,7 +77,10 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     narrow = {"features.max_features": 64}
     if tracks == "hybrid":
         narrow |= {"tracker.max_step_motion_px": 0.0, "tracker.max_patch_shift_px": 0.0}
-    assert info["effective"] == ({} if tracks == "gt" else narrow), info["effective"]
+    narrow = {} if tracks == "gt" else narrow
+    if disparity == "classical":
+        narrow |= {"disparity.event_window_us": 20000}
+    assert info["effective"] == narrow, info["effective"]
     ev = runner.invoke(
         app,
         [
@@ -438,7 +441,7 @@ def test_width_defaults_are_the_values_used_at_each_image_width():
         "tracker.max_step_motion_px": 0.0,
         "tracker.max_patch_shift_px": 0.0,
     }
-    hybrid = load_config(None, ["tracker.mode=hybrid"])
+    hybrid = load_config(None, ["tracker.mode=hybrid", "disparity.method=learned"])
     assert width_defaults(Rig(1280, 320), hybrid) == wide  # aligned: the frame camera's plane
     assert width_defaults(Rig(639, 1280), hybrid) == narrow
     assert width_defaults(Rig(320, 320, rectified_px=1280), hybrid) == wide  # side by side
@@ -446,7 +449,20 @@ def test_width_defaults_are_the_values_used_at_each_image_width():
     sets = ["tracker.mode=events", "tracker.max_patch_shift_px=3", "features.max_features=10"]
     chosen = width_defaults(Rig(1280, 1280), load_config(None, sets))
     assert chosen["tracker.max_patch_shift_px"] == 3.0 and chosen["features.max_features"] == 10
-    klt = load_config(None, ["tracker.mode=klt"])
+    klt = load_config(None, ["tracker.mode=klt", "disparity.method=learned"])
     assert width_defaults(Rig(1280, 320, rectified_px=320), klt) == {"features.max_features": 96}
     assert width_defaults(Rig(320, 1280), klt) == {"features.max_features": 64}
     assert width_defaults(Rig(1280, 1280), load_config(None, ["tracker.mode=gt"])) == {}
+    # the classical matcher's event window follows the rectified pair's width (side by side)
+    classical = load_config(None, ["tracker.mode=gt", "disparity.method=classical"])
+    assert width_defaults(Rig(320, 320, rectified_px=1280), classical) == {
+        "disparity.event_window_us": 2000
+    }
+    assert width_defaults(Rig(1280, 1280, rectified_px=600), classical) == {
+        "disparity.event_window_us": 20000
+    }
+    assert width_defaults(Rig(1280, 1280), classical) == {}  # aligned: no disparity
+    chosen = width_defaults(
+        Rig(320, 320, rectified_px=1280), load_config(None, ["disparity.event_window_us=7000"])
+    )
+    assert chosen == {"features.max_features": 64, "disparity.event_window_us": 7000}

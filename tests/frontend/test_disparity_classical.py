@@ -58,3 +58,38 @@ def test_eval_disparity_classical_and_errors(tmp_path):
     al = simulate(build_config("tiny", name="a", seed=7, duration_s=0.1, rig="aligned"), tmp_path)
     bad = runner.invoke(app, ["eval-disparity", "-s", str(al.data_path)])
     assert bad.exit_code == 2 and "aligned rig" in bad.stderr
+
+
+@pytest.mark.parametrize(
+    ("width_px", "sets", "window_us"),
+    [(320, {}, 20_000), (1280, {}, 2_000), (1280, {"event_window_us": 7_000}, 7_000)],
+)
+def test_matcher_reads_the_event_window_of_its_image_width(width_px, sets, window_us):
+    """At M3ED's 1280 px the image moves four times as many pixels as at 320 px: the default
+    window before the frame is shorter there; a set value is used as set."""
+    from types import SimpleNamespace
+
+    from evvo.config import EvvoConfig
+    from evvo.frontend.depth import ClassicalMatcher
+
+    reads = []
+
+    class Events:
+        def read(self, t0_us, t1_us):
+            reads.append((t0_us, t1_us))
+            return SimpleNamespace(x=np.zeros(0), y=np.zeros(0))
+
+    seq = SimpleNamespace(events=lambda name: Events())
+    rect = SimpleNamespace(
+        size=(width_px, 100),
+        axis=DisparityAxis.v,
+        disparity_sign=1,
+        event=SimpleNamespace(rectify_events=lambda x, y: np.zeros((0, 2))),
+        frame=SimpleNamespace(rectify_image=lambda image: image),
+    )
+    config = EvvoConfig(disparity=DisparityConfig(**sets))
+    matcher = ClassicalMatcher(seq, config, rect)
+    frame = SimpleNamespace(t_us=1_000_000, image=np.full((100, width_px), 128, np.uint8))
+    d, sigma = matcher(frame, np.zeros((0, 2)))
+    assert len(d) == len(sigma) == 0
+    assert reads == [(1_000_000 - window_us, 1_000_000)]
