@@ -27,12 +27,15 @@ SURFACE_TOLERANCE = 0.02  # relative: a crossing off the surface is a depth edge
 class GTDepth:
     """GT depth per feature: from the GT tracks when given, else from the GT depth maps."""
 
-    def __init__(self, seq: Sequence, config: EvvoConfig):
+    def __init__(self, seq: Sequence, config: EvvoConfig, poses=None):
+        """``poses``: the poses to move rays into the depth maps with, an object with
+        ``interpolate(t_us)`` and ``covers(t_us)`` like :class:`PoseGroundTruth` (default: the
+        sequence's GT poses; ``eval-tracks --pipeline`` passes the simulation's exact ones)."""
         self.seq = seq
         self.relative_sigma = config.disparity.gt_relative_sigma
         self.event_camera = config.data.event_camera
         self._depth = seq.depth_gt
-        self._poses = seq.pose_gt
+        self._poses = seq.pose_gt if poses is None else poses
         self._cache: tuple[int, np.ndarray] | None = None
 
     def __call__(self, step: TrackStep, mask: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Annotated
+from typing import TYPE_CHECKING, Annotated
 
 import typer
 
@@ -30,6 +30,9 @@ AlignOpt = Annotated[
 MaxDiffOpt = Annotated[
     float, typer.Option("--max-diff", help="largest stamp difference for association, s")
 ]
+if TYPE_CHECKING:
+    from evvo.config import EvvoConfig
+
 RpeDeltaOpt = Annotated[float, typer.Option("--rpe-delta", help="RPE pair distance")]
 RpeUnitOpt = Annotated[str, typer.Option("--rpe-unit", help="RPE delta unit: frames | m | s")]
 
@@ -184,8 +187,12 @@ def eval_batch(
 def eval_tracks(
     sequence: SequenceOpt,
     tracks: Annotated[
-        str, typer.Option("--tracks", help="hybrid | klt | events (with --pipeline also gt)")
-    ] = "klt",
+        str | None,
+        typer.Option(
+            "--tracks",
+            help="hybrid | klt | events (default klt); with --pipeline also gt (default: config)",
+        ),
+    ] = None,
     pipeline: Annotated[
         bool,
         typer.Option(
@@ -198,8 +205,11 @@ def eval_tracks(
     t0: T0Opt = None,
     t1: T1Opt = None,
     slip_px: Annotated[
-        float, typer.Option("--slip-px", help="--pipeline: error growth in one step that is a slip")
-    ] = 3.0,
+        float | None,
+        typer.Option(
+            "--slip-px", min=0.0, help="--pipeline: error growth in one step that is a slip (3)"
+        ),
+    ] = None,
     data_root: DataRootOpt = None,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
@@ -224,25 +234,16 @@ def eval_tracks(
     from evvo.errors import ConfigError
 
     allowed = ("hybrid", "klt", "events", "gt") if pipeline else ("hybrid", "klt", "events")
-    if tracks not in allowed:
+    if tracks is not None and tracks not in allowed:
         raise ConfigError(f"--tracks '{tracks}': choose {', '.join(allowed)}")
     if pipeline:
-        _eval_pipeline_tracks(
-            sequence,
-            tracks,
-            disparity,
-            t0,
-            t1,
-            slip_px,
-            data_root,
-            config_file,
-            overrides,
-            out,
-            json_out,
-        )
+        cfg = run_config(config_file, overrides or [], tracks, disparity, t0, t1)
+        slip_px = 3.0 if slip_px is None else slip_px
+        _eval_pipeline_tracks(sequence, cfg, data_root, out, slip_px, json_out)
         return
-    if disparity is not None or t0 is not None or t1 is not None:
-        raise ConfigError("--disparity, --t0 and --t1 go with --pipeline")
+    if disparity is not None or t0 is not None or t1 is not None or slip_px is not None:
+        raise ConfigError("--disparity, --t0, --t1 and --slip-px go with --pipeline")
+    tracks = tracks or "klt"
     from evvo.tools.evaluate.tracking import evaluate_tracks
 
     cfg = load_config(config_file, overrides or [])
@@ -259,23 +260,30 @@ def eval_tracks(
 
 
 def _eval_pipeline_tracks(
-    sequence, tracks, disparity, t0, t1, slip_px, data_root, config_file, overrides, out, json_out
+    sequence: str,
+    cfg: EvvoConfig,
+    data_root: Path | None,
+    out: Path | None,
+    slip_px: float,
+    json_out: bool,
 ) -> None:
     import sys
 
     from evvo.tools.evaluate.pipeline_tracks import evaluate_pipeline_tracks
 
-    cfg = run_config(config_file, overrides or [], tracks, disparity, t0, t1)
     show_bar = cfg.output.progress and not json_out and sys.stderr.isatty()
     result = evaluate_pipeline_tracks(sequence, cfg, data_root, out, slip_px, show_bar)
     if json_out:
         print_json(result)
         return
+    tracks = result["tracks"]
     typer.echo(
         f"{result['num_tracks']} tracks of `evvo run --tracks {tracks}` on {result['sequence']} "
         f"({result['t0_s']:.2f}-{result['t1_s']:.2f} s; {result['num_tracks_without_depth']} "
         f"more without GT depth at their start, not judged):"
     )
+    if not result["num_observations"]:
+        typer.echo("  no observation after the tracks' first steps")
     for name, s in [("all", result), *result["per_camera"].items()]:
         if not s["num_observations"]:
             continue

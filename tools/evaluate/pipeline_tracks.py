@@ -15,30 +15,29 @@ pixel has no GT depth (off the maps, on a depth edge) is not judged.
 
 A *slip* is a step where a track's error grew by more than ``slip_px`` since its previous step
 in the same camera: a jump (a wrong match at a frame, a period of a repeating texture), not
-slow drift.
+slow drift. Statistics and the CSV start at each track's second step: at its first the error
+is 0 by construction.
 """
 
 from __future__ import annotations
 
 import csv
 import json
-import logging
 from pathlib import Path
 
 import numpy as np
 
-from evvo.backend.geometry import transform_points
+from evvo.backend.geometry import pixel_rays, reprojection_error_px, transform_points
 from evvo.config import EvvoConfig
 from evvo.errors import GroundTruthError
 from evvo.frontend.depth import GTDepth
 from evvo.frontend.track_sources import track_steps
 from evvo.pipeline import rig_cameras, time_span_us
 from evvo.progress import ProgressBar
-from evvo.sequence.calib import invert_se3, undistort_points
+from evvo.sequence.calib import undistort_points
 from evvo.sequence.m3ed import Sequence
+from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.run import recorded_motion
-
-log = logging.getLogger(__name__)
 
 AGE_BINS_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, float("inf"))
 ERRORS_CSV = "track_errors.csv"
@@ -46,7 +45,7 @@ MOTION_TOLERANCE_M = 1e-4
 
 
 class TrackErrors:
-    """Per-observation errors of the tracks (appended step by step, arrays at the end)."""
+    """Per-observation errors of the tracks, appended step by step."""
 
     def __init__(self, slip_px: float):
         self.slip_px = slip_px
@@ -55,13 +54,24 @@ class TrackErrors:
         self.slips: dict[str, int] = {}
         self.tracks_with_slip: set[int] = set()
 
-    def add(self, t_us: int, camera: str, ids, uv, error, age_us) -> None:
+    def add(
+        self,
+        t_us: int,
+        camera: str,
+        ids: np.ndarray,
+        uv_px: np.ndarray,
+        error_px: np.ndarray,
+        age_us: np.ndarray,
+    ) -> None:
+        """One step of ``camera``: track ids (N,), undistorted positions (N, 2) px, errors (N,)
+        px and ages (N,) us (0: the track's first step, counted in no statistic)."""
         previous = np.array([self._last.get((camera, int(k)), np.nan) for k in ids])
-        slipped = error - previous > self.slip_px  # NaN (first step): no slip
+        slipped = error_px - previous > self.slip_px  # NaN (first step here): no slip
         self.slips[camera] = self.slips.get(camera, 0) + int(slipped.sum())
         self.tracks_with_slip.update(int(k) for k in ids[slipped])
-        self._last.update(((camera, int(k)), float(e)) for k, e in zip(ids, error, strict=True))
-        self.rows.append((t_us, camera, ids, uv, error, age_us))
+        self._last.update(((camera, int(k)), float(e)) for k, e in zip(ids, error_px, strict=True))
+        later = age_us > 0
+        self.rows.append((t_us, camera, ids[later], uv_px[later], error_px[later], age_us[later]))
 
     def summary(self, camera: str | None = None) -> dict:
         rows = [r for r in self.rows if camera is None or r[1] == camera]
@@ -88,36 +98,53 @@ class TrackErrors:
         return out
 
     def write_csv(self, path: Path, t_origin_us: int) -> None:
+        """Every counted observation; times in s from ``t_origin_us``."""
         with open(path, "w", newline="") as f:
             w = csv.writer(f)
             w.writerow(["t_s", "camera", "track_id", "u_px", "v_px", "error_px", "age_s"])
             for t_us, camera, ids, uv, error, age_us in self.rows:
                 t_s = f"{(t_us - t_origin_us) * 1e-6:.6f}"
                 for k, (u, v), e, a in zip(ids, uv, error, age_us, strict=True):
-                    w.writerow([t_s, camera, int(k), f"{u:.3f}", f"{v:.3f}", f"{e:.4f}", a * 1e-6])
+                    uve = [f"{u:.3f}", f"{v:.3f}", f"{e:.4f}"]
+                    w.writerow([t_s, camera, int(k), *uve, f"{a * 1e-6:.6f}"])
+
+
+class _ExactPoses:
+    """The simulation's motion with the interface of the GT poses (for :class:`GTDepth`)."""
+
+    def __init__(self, motion: SinusoidMotion, origin_us: int):
+        self.motion, self.origin_us = motion, origin_us
+
+    def interpolate(self, t_us) -> np.ndarray:
+        return self.motion.poses((np.atleast_1d(t_us) - self.origin_us).astype(np.float64))
+
+    def covers(self, t_us) -> np.ndarray:
+        return np.ones(np.shape(np.atleast_1d(t_us)), bool)
 
 
 def evaluate_pipeline_tracks(
     sequence: str,
     config: EvvoConfig,
-    data_root=None,
+    data_root: Path | str | None = None,
     out_dir: Path | None = None,
     slip_px: float = 3.0,
     progress: bool = False,
 ) -> dict:
     """Errors of the pipeline's tracks against the exact projections of their points.
 
-    Returns the summary (overall and per camera); with ``out_dir`` also writes it as
-    ``metrics.json`` and every observation to ``track_errors.csv``.
+    Returns the summary (overall and per camera; times in s from the sequence's start); with
+    ``out_dir`` also writes it as ``metrics.json`` and the observations to ``track_errors.csv``.
     """
     with Sequence.open(sequence, data_root) as seq:
         pose_gt = seq.pose_gt
         if pose_gt is None or seq.depth_gt is None:
             raise GroundTruthError(f"{seq.name}: --pipeline needs the GT poses and depth maps")
         motion = recorded_motion(seq.paths.data)
-        origin_us = int(pose_gt.t_us[0])
-        exact = motion.poses((pose_gt.t_us - origin_us).astype(np.float64))
-        off_m = float(np.abs(exact[:, :3, 3] - pose_gt.T_world_cam[:, :3, 3]).max())
+        origin_us = int(pose_gt.t_us[0])  # the simulation's t = 0
+        exact = _ExactPoses(motion, origin_us)
+        off_m = float(
+            np.abs(exact.interpolate(pose_gt.t_us)[:, :3, 3] - pose_gt.T_world_cam[:, :3, 3]).max()
+        )
         if off_m > MOTION_TOLERANCE_M:
             raise GroundTruthError(
                 f"{seq.name}: the GT poses differ from its simulation record by {off_m:.3g} m "
@@ -125,7 +152,10 @@ def evaluate_pipeline_tracks(
             )
         cameras = rig_cameras(seq, config)
         calib = {name: seq.calibration(name) for name in cameras}
-        depth = GTDepth(seq, config)
+        # the motion is the left event camera's (the simulator's body)
+        T_left_cam = {name: seq.transform("prophesee/left", name) for name in cameras}
+        depth = GTDepth(seq, config, poses=exact)
+        start_us = seq.time_range_us()[0]
         t0, t1 = time_span_us(seq, config)
         errors = TrackErrors(slip_px)
         points_world: dict[int, np.ndarray] = {}  # track id -> (3,), NaN: not judged
@@ -134,29 +164,20 @@ def evaluate_pipeline_tracks(
         t_done = t0
         try:
             for step in track_steps(seq, config, t0, t1):
-                cam = cameras[step.camera]
-                uv = undistort_points(
-                    step.uv_px, calib[step.camera].K, calib[step.camera].distortion, P=cam.K
-                )
-                T_world_cam = motion.pose(float(step.t_us - origin_us)) @ cam.T_body_cam
+                K = cameras[step.camera].K
+                uv = undistort_points(step.uv_px, K, calib[step.camera].distortion, P=K)
+                T_world_cam = exact.interpolate(step.t_us)[0] @ T_left_cam[step.camera]
                 new = np.array([int(k) not in points_world for k in step.ids], bool)
                 if new.any():
                     z, _ = depth(step, new)
-                    rays = (
-                        np.column_stack([uv[new], np.ones(int(new.sum()))]) @ np.linalg.inv(cam.K).T
-                    )
-                    p_world = transform_points(T_world_cam, rays * z[:, None])
+                    p_world = transform_points(T_world_cam, pixel_rays(K, uv[new]) * z[:, None])
                     for k, p in zip(step.ids[new], p_world, strict=True):
                         points_world[int(k)] = p
                         first_us[int(k)] = step.t_us
                 p_world = np.array([points_world[int(k)] for k in step.ids]).reshape(-1, 3)
                 judged = np.isfinite(p_world).all(axis=1)
-                p_cam = transform_points(invert_se3(T_world_cam), p_world[judged])
-                with np.errstate(invalid="ignore", divide="ignore"):
-                    proj = p_cam[:, :2] / p_cam[:, 2:3] @ cam.K[:2, :2].T + cam.K[:2, 2]
-                error = np.linalg.norm(proj - uv[judged], axis=1)
-                error[p_cam[:, 2] <= 0] = np.nan  # behind the camera: not judged
-                keep = np.isfinite(error)
+                error = reprojection_error_px(K, T_world_cam, p_world[judged], uv[judged])
+                keep = np.isfinite(error)  # inf: behind the camera, not judged
                 ids = step.ids[judged][keep]
                 age_us = np.array([step.t_us - first_us[int(k)] for k in ids], np.int64)
                 errors.add(step.t_us, step.camera, ids, uv[judged][keep], error[keep], age_us)
@@ -168,8 +189,8 @@ def evaluate_pipeline_tracks(
     result = {
         "sequence": seq.name,
         "tracks": config.tracker.mode.value,
-        "t0_s": (t0 - origin_us) * 1e-6,
-        "t1_s": (t_done - origin_us) * 1e-6,
+        "t0_s": (t0 - start_us) * 1e-6,
+        "t1_s": (t_done - start_us) * 1e-6,
         "slip_px": slip_px,
         "num_tracks": len(judged_ids),
         "num_tracks_without_depth": len(points_world) - len(judged_ids),
@@ -180,6 +201,6 @@ def evaluate_pipeline_tracks(
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
-        errors.write_csv(out_dir / ERRORS_CSV, origin_us)
+        errors.write_csv(out_dir / ERRORS_CSV, start_us)
         (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result

@@ -47,13 +47,44 @@ def test_klt_tracks_are_judged_and_written(sim_root, tmp_path):
     assert set(result["per_camera"]) == {"ovc/left"}  # klt: frames only
     assert 0 < frame["median_error_px"] < 1.0, frame  # a clean-ish tiny scene, slow motion
     assert frame["within_3px"] > 0.8
-    ages = [row[1] for row in frame["median_error_px_by_age_s"]]
-    assert ages == sorted(ages)
+    by_age = frame["median_error_px_by_age_s"]
+    assert sum(row[2] for row in by_age) == frame["num_observations"]
+    assert by_age[0][0] == 0.0 and by_age[0][1] <= 0.05
     rows = list(csv.DictReader(open(tmp_path / "track_errors.csv")))
     assert len(rows) == result["num_observations"]
     errors = np.array([float(r["error_px"]) for r in rows])
     assert np.median(errors) == pytest.approx(result["median_error_px"], abs=1e-3)
     assert json.loads((tmp_path / "metrics.json").read_text()) == result
+
+
+def test_points_from_the_depth_maps_sit_on_the_gt_tracks(sim_root, monkeypatch):
+    """The path every tracker but gt takes: the point from the GT depth maps at the track's
+    first pixel (moved with the exact poses), not the GT track's own depth."""
+    import dataclasses
+
+    from evvo.tools.evaluate import pipeline_tracks
+
+    steps = pipeline_tracks.track_steps
+
+    def without_depth(*args):
+        for step in steps(*args):
+            yield dataclasses.replace(step, depth_m=None)
+
+    monkeypatch.setattr(pipeline_tracks, "track_steps", without_depth)
+    result = _evaluate(sim_root, "gt")
+    assert result["num_tracks"] > 10
+    assert result["num_tracks_without_depth"] < result["num_tracks"]  # depth edges: not judged
+    assert result["p90_error_px"] < 0.05, result  # the depth maps' sampling, nothing more
+
+
+def test_no_observation_after_the_first_steps(sim_root):
+    cfg = run_config(None, ["output.progress=false"], "gt", "gt", None, 0.001)
+    result = evaluate_pipeline_tracks("m3ed/side", cfg, sim_root)
+    assert result["num_observations"] == 0 and "median_error_px" not in result
+    args = ["eval-tracks", "-s", "m3ed/side", "--data-root", str(sim_root), "--pipeline"]
+    out = runner.invoke(app, [*args, "--tracks", "gt", "--t1", "0.001"])
+    assert out.exit_code == 0, out.output
+    assert "no observation after the tracks' first steps" in out.output
 
 
 def test_a_jump_is_a_slip_slow_drift_is_not():
@@ -64,9 +95,9 @@ def test_a_jump_is_a_slip_slow_drift_is_not():
     errors.add(9, "other", ids, np.zeros((2, 2)), np.array([50.0, 50.0]), np.full(2, 9))
     assert errors.slips == {"cam": 1, "other": 0}  # 0.5 -> 4.0 on track 2; first steps: none
     assert errors.tracks_with_slip == {2}
-    summary = errors.summary("cam")
-    assert summary["num_observations"] == 8 and summary["num_slips"] == 1
-    assert summary["within_1px"] == pytest.approx(4 / 8)
+    summary = errors.summary("cam")  # the first step (age 0, error 0 by construction): out
+    assert summary["num_observations"] == 6 and summary["num_slips"] == 1
+    assert summary["within_1px"] == pytest.approx(2 / 6)
 
 
 def test_a_sequence_without_its_simulation_record_is_refused(sim_root, tmp_path):
@@ -96,7 +127,8 @@ def test_cli_prints_per_camera_lines_and_refuses_pipeline_options_alone(sim_root
     assert result.exit_code == 0, result.output
     assert "ovc/left:" in result.output and "prophesee/left:" in result.output
     assert "0.00-0.19 s" in result.output or "0.00-0.20 s" in result.output
-    result = runner.invoke(app, [*args, "--disparity", "gt"])
-    assert result.exit_code != 0 and "go with --pipeline" in result.output
+    for extra in (["--disparity", "gt"], ["--slip-px", "2"], ["--t1", "0.2"]):
+        result = runner.invoke(app, [*args, *extra])
+        assert result.exit_code != 0 and "go with --pipeline" in result.output
     result = runner.invoke(app, [*args, "--tracks", "gt"])
     assert result.exit_code != 0 and "choose hybrid, klt, events" in result.output
