@@ -41,6 +41,7 @@ from evvo.tools.simulate.run import recorded_motion
 
 AGE_BINS_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, float("inf"))
 ERRORS_CSV = "track_errors.csv"
+PLOT_NAME = "track_errors.png"
 MOTION_TOLERANCE_M = 1e-4
 
 
@@ -122,6 +123,41 @@ class _ExactPoses:
         return np.ones(np.shape(np.atleast_1d(t_us)), bool)
 
 
+def plot_track_errors(errors: TrackErrors, path: Path, title: str, t_origin_us: int) -> Path:
+    """Per camera over time: the median and p90 of the step's errors (log scale), the tracks
+    judged at each step, and the slips."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, (err_ax, n_ax) = plt.subplots(
+        2, 1, figsize=(10, 6), sharex=True, constrained_layout=True, height_ratios=(2, 1)
+    )
+    for k, camera in enumerate(sorted(errors.slips)):
+        rows = [r for r in errors.rows if r[1] == camera and len(r[4])]
+        if not rows:
+            continue
+        t_s = np.array([(r[0] - t_origin_us) * 1e-6 for r in rows])
+        median = np.array([np.median(r[4]) for r in rows])
+        p90 = np.array([np.percentile(r[4], 90) for r in rows])
+        err_ax.plot(t_s, np.maximum(median, 1e-3), f"C{k}-", label=f"{camera} median")
+        err_ax.plot(t_s, np.maximum(p90, 1e-3), f"C{k}--", label=f"{camera} p90")
+        label = f"{camera} ({errors.slips[camera]} slips)"
+        n_ax.plot(t_s, [len(r[4]) for r in rows], f"C{k}-", label=label)
+    err_ax.set_yscale("log")
+    err_ax.set_ylabel("error to the exact projection [px]")
+    err_ax.axhline(1.0, color="0.6", lw=0.8)
+    err_ax.legend(fontsize="small", ncol=2)
+    err_ax.set_title(title)
+    n_ax.set_ylabel("tracks judged")
+    n_ax.set_xlabel("time [s]")
+    n_ax.legend(fontsize="small")
+    fig.savefig(path, dpi=100)
+    plt.close(fig)
+    return path
+
+
 def evaluate_pipeline_tracks(
     sequence: str,
     config: EvvoConfig,
@@ -133,7 +169,8 @@ def evaluate_pipeline_tracks(
     """Errors of the pipeline's tracks against the exact projections of their points.
 
     Returns the summary (overall and per camera; times in s from the sequence's start); with
-    ``out_dir`` also writes it as ``metrics.json`` and the observations to ``track_errors.csv``.
+    ``out_dir`` also writes it as ``metrics.json``, the observations to ``track_errors.csv``
+    and a plot of the errors over time, ``track_errors.png``.
     """
     with Sequence.open(sequence, data_root) as seq:
         pose_gt = seq.pose_gt
@@ -202,5 +239,7 @@ def evaluate_pipeline_tracks(
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)
         errors.write_csv(out_dir / ERRORS_CSV, start_us)
+        title = f"{seq.name}: {config.tracker.mode.value} tracks"
+        plot_track_errors(errors, out_dir / PLOT_NAME, title, start_us)
         (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result

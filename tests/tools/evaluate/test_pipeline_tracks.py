@@ -55,6 +55,7 @@ def test_klt_tracks_are_judged_and_written(sim_root, tmp_path):
     errors = np.array([float(r["error_px"]) for r in rows])
     assert np.median(errors) == pytest.approx(result["median_error_px"], abs=1e-3)
     assert json.loads((tmp_path / "metrics.json").read_text()) == result
+    assert (tmp_path / "track_errors.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
 def test_points_from_the_depth_maps_sit_on_the_gt_tracks(sim_root, monkeypatch):
