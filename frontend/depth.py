@@ -22,6 +22,8 @@ from evvo.sequence.m3ed import Sequence
 
 CANDIDATES_M = np.geomspace(0.2, 200.0, 160)
 SURFACE_TOLERANCE = 0.02  # relative: a crossing off the surface is a depth edge
+# the camera of the GT depth maps and GT poses (M3ED's layout), whichever event camera runs
+MAP_CAMERA = "prophesee/left"
 
 
 class GTDepth:
@@ -33,7 +35,6 @@ class GTDepth:
         sequence's GT poses; ``eval-tracks --pipeline`` passes the simulation's exact ones)."""
         self.seq = seq
         self.relative_sigma = config.disparity.gt_relative_sigma
-        self.event_camera = config.data.event_camera
         self._depth = seq.depth_gt
         self._poses = seq.pose_gt if poses is None else poses
         self._cache: tuple[int, np.ndarray] | None = None
@@ -54,7 +55,7 @@ class GTDepth:
             )
         if len(uv_px) == 0:
             return np.zeros(0)
-        ev = self.seq.calibration(self.event_camera)
+        ev = self.seq.calibration(MAP_CAMERA)
         cam = self.seq.calibration(camera)
         k = self._depth.index_nearest(t_us)
         t_map = int(self._depth.t_us[k])
@@ -64,7 +65,7 @@ class GTDepth:
             self._cache = (k, self._depth[k])
         depth_map = self._cache[1]
         T_world_ev_t, T_world_ev_map = self._poses.interpolate(np.array([t_us, t_map]))
-        T_ev_cam = self.seq.transform(self.event_camera, camera)
+        T_ev_cam = self.seq.transform(MAP_CAMERA, camera)
         T_map_cam = invert_se3(T_world_ev_map) @ T_world_ev_t @ T_ev_cam
         rays = np.column_stack([cam.unproject(uv_px), np.ones(len(uv_px))])  # (N, 3), z = 1
         n, m = len(rays), len(CANDIDATES_M)
