@@ -28,7 +28,7 @@ from pathlib import Path
 import numpy as np
 
 from evvo.backend.geometry import pixel_rays, reprojection_error_px, transform_points
-from evvo.config import EvvoConfig
+from evvo.config import EvvoConfig, TrackMode
 from evvo.errors import GroundTruthError
 from evvo.frontend.depth import GTDepth
 from evvo.frontend.track_sources import track_steps
@@ -174,8 +174,13 @@ def evaluate_pipeline_tracks(
     """
     with Sequence.open(sequence, data_root) as seq:
         pose_gt = seq.pose_gt
-        if pose_gt is None or seq.depth_gt is None:
-            raise GroundTruthError(f"{seq.name}: --pipeline needs the GT poses and depth maps")
+        if pose_gt is None:
+            raise GroundTruthError(f"{seq.name}: --pipeline needs the GT poses")
+        if seq.depth_gt is None and config.tracker.mode != TrackMode.gt:
+            raise GroundTruthError(
+                f"{seq.name}: --pipeline needs the GT depth maps ({seq.paths.depth_gt.name}) "
+                "for the points of tracks other than gt"
+            )
         motion = recorded_motion(seq.paths.data)
         origin_us = int(pose_gt.t_us[0])  # the simulation's t = 0
         exact = _ExactPoses(motion, origin_us)

@@ -101,7 +101,7 @@ def test_a_jump_is_a_slip_slow_drift_is_not():
     assert summary["within_1px"] == pytest.approx(2 / 6)
 
 
-def test_a_sequence_without_its_simulation_record_is_refused(sim_root, tmp_path):
+def test_a_wrong_or_missing_simulation_record_or_depth_is_refused(sim_root, tmp_path):
     import shutil
 
     root = tmp_path / "copy"
@@ -112,12 +112,18 @@ def test_a_sequence_without_its_simulation_record_is_refused(sim_root, tmp_path)
     record.write_text(json.dumps(sim))
     with pytest.raises(GroundTruthError, match="differ from its simulation record"):
         _evaluate(root, "gt")
+    record.write_text(
+        json.dumps({**sim, "config": {**sim["config"], "seed": sim["config"]["seed"] - 1}})
+    )
+    (root / "side" / "side_depth_gt.h5").unlink()  # gt tracks bring their own depth
+    assert _evaluate(root, "gt")["num_tracks"] > 10
+    with pytest.raises(GroundTruthError, match="needs the GT depth maps"):
+        _evaluate(root, "klt")
     record.unlink()
     with pytest.raises(SequenceError, match="side_simulation.json: missing"):
         _evaluate(root, "gt")
-    result = runner.invoke(
-        app, ["eval-tracks", "-s", "m3ed/side", "--data-root", str(root), "--pipeline"]
-    )
+    args = ["eval-tracks", "-s", "m3ed/side", "--data-root", str(root), "--pipeline"]
+    result = runner.invoke(app, [*args, "--tracks", "gt"])
     assert result.exit_code != 0
     assert "side_simulation.json: missing" in result.output
 
