@@ -24,15 +24,15 @@ from evvo.cli.base import (
     run_config,
 )
 
+if TYPE_CHECKING:
+    from evvo.config import EvvoConfig
+
 AlignOpt = Annotated[
     str, typer.Option("--align", help="se3 | sim3 | none | origin (first pose onto first GT pose)")
 ]
 MaxDiffOpt = Annotated[
     float, typer.Option("--max-diff", help="largest stamp difference for association, s")
 ]
-if TYPE_CHECKING:
-    from evvo.config import EvvoConfig
-
 RpeDeltaOpt = Annotated[float, typer.Option("--rpe-delta", help="RPE pair distance")]
 RpeUnitOpt = Annotated[str, typer.Option("--rpe-unit", help="RPE delta unit: frames | m | s")]
 
@@ -217,7 +217,8 @@ def eval_tracks(
         Path | None,
         typer.Option(
             "--out",
-            help="write tracks.txt (id t x y) and metrics.json (--pipeline: track_errors.csv)",
+            help="write tracks.txt (id t x y) and metrics.json (--pipeline: metrics.json, "
+            "track_errors.csv and track_errors.png)",
         ),
     ] = None,
     json_out: JsonOpt = False,

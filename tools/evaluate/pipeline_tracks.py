@@ -30,9 +30,9 @@ import numpy as np
 from evvo.backend.geometry import pixel_rays, reprojection_error_px, transform_points
 from evvo.config import EvvoConfig, TrackMode
 from evvo.errors import GroundTruthError
-from evvo.frontend.depth import GTDepth
+from evvo.frontend.depth import MAP_CAMERA, GTDepth
 from evvo.frontend.track_sources import track_steps
-from evvo.pipeline import rig_cameras, time_span_us
+from evvo.pipeline import time_span_us
 from evvo.progress import ProgressBar
 from evvo.sequence.calib import undistort_points
 from evvo.sequence.m3ed import Sequence
@@ -192,10 +192,10 @@ def evaluate_pipeline_tracks(
                 f"{seq.name}: the GT poses differ from its simulation record by {off_m:.3g} m "
                 "(made by another simulator version?)"
             )
-        cameras = rig_cameras(seq, config)
+        cameras = (config.data.event_camera, config.data.frame_camera)
         calib = {name: seq.calibration(name) for name in cameras}
-        # the motion is the left event camera's (the simulator's body)
-        T_left_cam = {name: seq.transform("prophesee/left", name) for name in cameras}
+        # the motion is the left event camera's (the simulator's body, the GT poses' camera)
+        T_left_cam = {name: seq.transform(MAP_CAMERA, name) for name in cameras}
         depth = GTDepth(seq, config, poses=exact)
         start_us = seq.time_range_us()[0]
         t0, t1 = time_span_us(seq, config)
@@ -206,7 +206,7 @@ def evaluate_pipeline_tracks(
         t_done = t0
         try:
             for step in track_steps(seq, config, t0, t1):
-                K = cameras[step.camera].K
+                K = calib[step.camera].K
                 uv = undistort_points(step.uv_px, K, calib[step.camera].distortion, P=K)
                 T_world_cam = exact.interpolate(step.t_us)[0] @ T_left_cam[step.camera]
                 new = np.array([int(k) not in points_world for k in step.ids], bool)
