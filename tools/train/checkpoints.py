@@ -1,10 +1,13 @@
-"""What the training commands share: YAML configs, checkpoints, resume and the metrics CSV."""
+"""What the training commands share: YAML configs, checkpoints, resume, the metrics CSV and the
+summary a run ends with."""
 
 from __future__ import annotations
 
 import csv
 import json
 import pickle
+import time
+from collections.abc import Callable
 from pathlib import Path
 from typing import TypeVar
 
@@ -14,6 +17,8 @@ import yaml
 from pydantic import BaseModel, ValidationError
 
 from evvo.errors import ConfigError
+from evvo.frontend.nets.tracker_net import count_parameters
+from evvo.tools.distributed.ddp import ddp_summary, weights_digest
 
 M = TypeVar("M", bound=BaseModel)
 
@@ -60,6 +65,38 @@ def save_checkpoint(
         },
         path,
     )
+
+
+def finish_training(
+    ctx,
+    net,
+    cfg: BaseModel,
+    out_dir: Path,
+    weights_name: str,
+    fmt: str,
+    started_s: float,
+    counts: dict,
+    validate: Callable[[], dict],
+) -> dict:
+    """What both trainers end with: the summary (iterations, wall time since ``started_s``,
+    parameters, the data ``counts`` (already gathered over the ranks), validation on rank 0, the
+    config, and on a distributed run whether the ranks ended in sync), written by rank 0 with
+    the final weights ``out_dir / weights_name`` and ``summary.json``. Every rank calls it."""
+    digests = ctx.gather(weights_digest(net))
+    summary = {
+        "iterations": cfg.iterations,
+        "wall_s": time.perf_counter() - started_s,
+        "parameters": count_parameters(net),
+        **counts,
+        "validation": validate() if ctx.is_main else None,
+        "config": json.loads(cfg.model_dump_json()),
+    }
+    if ctx.active:
+        summary["ddp"] = ddp_summary(ctx, digests)
+    if ctx.is_main:
+        save_checkpoint(out_dir / weights_name, net, None, cfg, cfg.iterations, summary, None, fmt)
+        (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
+    return summary
 
 
 def read_checkpoint(path: Path, fmt: str, what: str) -> dict:

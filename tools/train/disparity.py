@@ -18,7 +18,6 @@ continues.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from dataclasses import dataclass
@@ -33,14 +32,11 @@ from evvo.config import EvvoConfig, FeatureConfig
 from evvo.errors import ConfigError, TrackingError
 from evvo.frontend.disparity_learned import disparity_inputs, downsample_image, downsampled
 from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPreset
-from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
 from evvo.tools.distributed.ddp import (
     DistContext,
-    ddp_summary,
     training_device,
-    weights_digest,
 )
 from evvo.tools.evaluate.disparity import (
     CornerDisparity,
@@ -50,6 +46,7 @@ from evvo.tools.evaluate.disparity import (
 )
 from evvo.tools.train.checkpoints import (
     MetricsLog,
+    finish_training,
     load_yaml_model,
     read_checkpoint,
     resume_from,
@@ -442,23 +439,17 @@ def train_disparity(
             if ctx.is_main and ((it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1):
                 save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, FORMAT)
     num_samples = sum(ctx.gather(len(train.target)))
-    digests = ctx.gather(weights_digest(net))
-    validation = validate(net, held_out, cfg) if ctx.is_main else None
-    summary = {
-        "iterations": cfg.iterations,
-        "wall_s": time.perf_counter() - started,
-        "parameters": count_parameters(net),
-        "num_train_samples": num_samples,
-        "validation": validation,
-        "config": json.loads(cfg.model_dump_json()),
-    }
-    if ctx.active:
-        summary["ddp"] = ddp_summary(ctx, digests)
-    if not ctx.is_main:
-        return summary
-    save_checkpoint(out_dir / "disparity.pt", net, None, cfg, cfg.iterations, summary, None, FORMAT)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return finish_training(
+        ctx,
+        net,
+        cfg,
+        out_dir,
+        "disparity.pt",
+        FORMAT,
+        started,
+        {"num_train_samples": num_samples},
+        lambda: validate(net, held_out, cfg),
+    )
 
 
 @torch.no_grad()

@@ -11,7 +11,6 @@ the optimiser, the config and metrics; ``--resume`` continues from one.
 
 from __future__ import annotations
 
-import json
 import logging
 import time
 from pathlib import Path
@@ -23,18 +22,17 @@ from pydantic import BaseModel, ConfigDict, Field, model_validator
 
 from evvo.errors import TrackingError
 from evvo.frontend.events import sbt_max_patches
-from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset, count_parameters
+from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset
 from evvo.sequence.calib import invert_se3
 from evvo.tools.distributed.ddp import (
     DistContext,
-    ddp_summary,
     training_device,
-    weights_digest,
 )
 from evvo.tools.simulate.config import RigKind, build_config
 from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.checkpoints import (
     MetricsLog,
+    finish_training,
     load_yaml_model,
     read_checkpoint,
     resume_from,
@@ -386,23 +384,17 @@ def train_tracker(
             if ctx.is_main and ((it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1):
                 save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng)
     num_tracks = sum(ctx.gather(sum(s.num_tracks for s in train_set)))
-    digests = ctx.gather(weights_digest(net))
-    validation = validate(net, held_out, cfg) if ctx.is_main else None
-    summary = {
-        "iterations": cfg.iterations,
-        "wall_s": time.perf_counter() - started,
-        "parameters": count_parameters(net),
-        "num_train_tracks": num_tracks,
-        "validation": validation,
-        "config": json.loads(cfg.model_dump_json()),
-    }
-    if ctx.active:
-        summary["ddp"] = ddp_summary(ctx, digests)
-    if not ctx.is_main:
-        return summary
-    save_checkpoint(out_dir / "tracker.pt", net, None, cfg, cfg.iterations, summary)
-    (out_dir / "summary.json").write_text(json.dumps(summary, indent=2))
-    return summary
+    return finish_training(
+        ctx,
+        net,
+        cfg,
+        out_dir,
+        "tracker.pt",
+        FORMAT,
+        started,
+        {"num_train_tracks": num_tracks},
+        lambda: validate(net, held_out, cfg),
+    )
 
 
 @torch.no_grad()
