@@ -13,7 +13,7 @@ data:
 features:
   max_features: null
   min_distance_px: 12.0
-  quality_level: 0.01
+  quality_level: null
   harris_k: 0.04
   grid_cols: 4
   grid_rows: 3

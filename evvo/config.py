@@ -128,7 +128,14 @@ class FeatureConfig(_Section):
         "from 640 px; tuned on the demo preset's 320 px and M3ED's 1280 px)",
     )
     min_distance_px: float = Field(12.0, gt=0, description="minimum distance between corners, px")
-    quality_level: float = Field(0.01, gt=0, lt=1, description="Harris response relative to best")
+    quality_level: float | None = Field(
+        None,
+        gt=0,
+        lt=1,
+        description="weakest Harris response kept, relative to the image's strongest (null: by "
+        "the image's width, 0.01 below 640 px, 1e-4 from 640 px, where 0.01 left blurred regions "
+        "beside sharp ones without a corner; tuned on the demo preset and M3ED's 1280 px)",
+    )
     harris_k: float = Field(0.04, gt=0, lt=0.25, description="Harris detector free parameter")
     grid_cols: int = Field(4, gt=0, le=64, description="bucketing grid columns")
     grid_rows: int = Field(3, gt=0, le=64, description="bucketing grid rows")

@@ -23,7 +23,7 @@ from evvo.backend.smoother import PinholeCamera
 from evvo.config import DisparityMethod, EvvoConfig, TrackMode, config_to_dict
 from evvo.errors import ConfigError, EvvoError, SequenceError
 from evvo.frontend.depth import depth_source
-from evvo.frontend.features import max_features
+from evvo.frontend.features import max_features, quality_level
 from evvo.frontend.track_sources import track_steps
 from evvo.outputs import KeyframeSink, LandmarkSink
 from evvo.progress import ProgressBar
@@ -123,7 +123,7 @@ def network_weights(seq: Sequence, config: EvvoConfig) -> dict[str, str]:
 def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
     """The values in effect for the width-dependent settings on this sequence (``run.json``'s
     ``effective``): the config's value or, where it is ``null``, the image-width default: the
-    feature count in the image features are detected in (the frame camera's
+    feature count and Harris quality level in the image features are detected in (the frame camera's
     for ``klt``, the tracker's plane for the network modes; ``gt`` tracks detect none), the
     tracker's step-motion split and patch-chain limits, px (0: off), and the classical
     disparity's event window, us (the rectified pair's width; with ``classical`` disparity on a
@@ -134,6 +134,7 @@ def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
     if mode == TrackMode.klt:
         width = seq.calibration(fr_cam).resolution[0]
         effective["features.max_features"] = max_features(config.features, width)
+        effective["features.quality_level"] = quality_level(config.features, width)
     elif mode.uses_network:
         from evvo.frontend.rig_tracker import tracker_plane_size
         from evvo.frontend.tracker import patch_shift_limit_px, step_motion_limit_px
@@ -142,6 +143,7 @@ def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
         effective.update(
             {
                 "features.max_features": max_features(config.features, width),
+                "features.quality_level": quality_level(config.features, width),
                 "tracker.max_step_motion_px": step_motion_limit_px(config.tracker, width) or 0.0,
                 "tracker.max_patch_shift_px": patch_shift_limit_px(config.tracker, width),
             }

@@ -19,6 +19,11 @@ from evvo.errors import TrackingError
 # (docs/benchmarks.md, "More features at M3ED's resolution, a weaker depth prior").
 WIDE_IMAGE_PX = 640
 FEATURES_NARROW, FEATURES_WIDE = 64, 96
+# Harris quality levels below / from WIDE_IMAGE_PX: a blurred region's gradients per pixel fall
+# with the resolution, its Harris response with their fourth power, sharp edges' do not; at
+# 1280 px 0.01 of the strongest corner left defocused textures without a corner
+# (docs/benchmarks.md, "Corners in blurred regions")
+QUALITY_NARROW, QUALITY_WIDE = 0.01, 1e-4
 
 
 def by_image_width(value, width_px: int, narrow, wide):
@@ -33,6 +38,13 @@ def max_features(config: FeatureConfig, width_px: int) -> int:
     """The most features kept in an image ``width_px`` wide: ``config.max_features``, else
     :data:`FEATURES_NARROW` below :data:`WIDE_IMAGE_PX` and :data:`FEATURES_WIDE` from it."""
     return by_image_width(config.max_features, width_px, FEATURES_NARROW, FEATURES_WIDE)
+
+
+def quality_level(config: FeatureConfig, width_px: int) -> float:
+    """The weakest Harris response kept, relative to the image's strongest:
+    ``config.quality_level``, else :data:`QUALITY_NARROW` below :data:`WIDE_IMAGE_PX` and
+    :data:`QUALITY_WIDE` from it."""
+    return by_image_width(config.quality_level, width_px, QUALITY_NARROW, QUALITY_WIDE)
 
 
 def detect(
@@ -60,7 +72,7 @@ def detect(
     corners = cv2.goodFeaturesToTrack(
         image,
         maxCorners=budget * 4,
-        qualityLevel=config.quality_level,
+        qualityLevel=quality_level(config, w),
         minDistance=config.min_distance_px,
         mask=mask,
         blockSize=5,

@@ -74,7 +74,7 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     # only the event network's steps between frames are fused with the motion prediction
     assert (info["counts"]["poses_fused"] > 0) == (tracks == "hybrid"), info["counts"]
     # the values the image-width defaults took: the narrow ones on tiny's 128 px images
-    narrow = {"features.max_features": 64}
+    narrow = {"features.max_features": 64, "features.quality_level": 0.01}
     if tracks == "hybrid":
         narrow |= {"tracker.max_step_motion_px": 0.0, "tracker.max_patch_shift_px": 0.0}
     narrow = {} if tracks == "gt" else narrow
@@ -433,11 +433,13 @@ def test_width_defaults_are_the_values_used_at_each_image_width():
 
     wide = {
         "features.max_features": 96,
+        "features.quality_level": 1e-4,
         "tracker.max_step_motion_px": 1.5,
         "tracker.max_patch_shift_px": 7.0,
     }
     narrow = {
         "features.max_features": 64,
+        "features.quality_level": 0.01,
         "tracker.max_step_motion_px": 0.0,
         "tracker.max_patch_shift_px": 0.0,
     }
@@ -447,11 +449,20 @@ def test_width_defaults_are_the_values_used_at_each_image_width():
     assert width_defaults(Rig(320, 320, rectified_px=1280), hybrid) == wide  # side by side
     assert width_defaults(Rig(1280, 1280, rectified_px=600), hybrid) == narrow
     sets = ["tracker.mode=events", "tracker.max_patch_shift_px=3", "features.max_features=10"]
-    chosen = width_defaults(Rig(1280, 1280), load_config(None, sets))
+    chosen = width_defaults(
+        Rig(1280, 1280), load_config(None, [*sets, "features.quality_level=0.02"])
+    )
     assert chosen["tracker.max_patch_shift_px"] == 3.0 and chosen["features.max_features"] == 10
+    assert chosen["features.quality_level"] == 0.02
     klt = load_config(None, ["tracker.mode=klt", "disparity.method=learned"])
-    assert width_defaults(Rig(1280, 320, rectified_px=320), klt) == {"features.max_features": 96}
-    assert width_defaults(Rig(320, 1280), klt) == {"features.max_features": 64}
+    assert width_defaults(Rig(1280, 320, rectified_px=320), klt) == {
+        "features.max_features": 96,
+        "features.quality_level": 1e-4,
+    }
+    assert width_defaults(Rig(320, 1280), klt) == {
+        "features.max_features": 64,
+        "features.quality_level": 0.01,
+    }
     assert width_defaults(Rig(1280, 1280), load_config(None, ["tracker.mode=gt"])) == {}
     # the classical matcher's event window follows the rectified pair's width (side by side)
     classical = load_config(None, ["tracker.mode=gt", "disparity.method=classical"])
@@ -465,4 +476,8 @@ def test_width_defaults_are_the_values_used_at_each_image_width():
     chosen = width_defaults(
         Rig(320, 320, rectified_px=1280), load_config(None, ["disparity.event_window_us=7000"])
     )
-    assert chosen == {"features.max_features": 64, "disparity.event_window_us": 7000}
+    assert chosen == {
+        "features.max_features": 64,
+        "features.quality_level": 0.01,
+        "disparity.event_window_us": 7000,
+    }

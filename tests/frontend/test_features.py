@@ -4,7 +4,7 @@ import pytest
 
 from evvo.config import FeatureConfig
 from evvo.errors import TrackingError
-from evvo.frontend.features import detect
+from evvo.frontend.features import detect, quality_level
 
 
 def _checker(h=120, w=160, cell=10):
@@ -61,3 +61,25 @@ def test_default_feature_count_follows_the_image_width():
     assert 80 <= len(detect(wide, cfg)) <= 96
     assert 48 <= len(detect(wide, FeatureConfig(max_features=64, min_distance_px=8))) <= 64
     assert len(detect(narrow, cfg, existing=np.zeros((64, 2)))) == 0
+
+
+def test_a_blurred_half_still_gets_corners_in_a_wide_image():
+    """Harris's quality threshold is relative to the image's strongest corner: with sharp,
+    high-contrast corners in one half of a 640 px image and a blurred, weaker texture in the
+    other (on the `m3ed` preset: a defocused poster behind sharp objects), 0.01 left the blurred
+    half without a corner, so every track crowded into the sharp half; from 640 px the default
+    (1e-4) keeps corners in both. Below 640 px the default stays 0.01."""
+    yy, xx = np.mgrid[0:240, 0:640]
+    checker = ((xx // 40) + (yy // 40)) % 2
+    sharp = (checker * 230 + 10).astype(np.float32)
+    soft = cv2.GaussianBlur((checker * 120 + 70).astype(np.float32), (0, 0), 2)
+    img = np.where(xx < 320, sharp, soft).astype(np.uint8)
+    cfg = FeatureConfig(max_features=48, min_distance_px=8, grid_cols=4, grid_rows=3)
+    assert cfg.quality_level is None
+    pts = detect(img, cfg)
+    assert (pts[:, 0] > 340).sum() >= 8, "corners in the blurred half"
+    assert (pts[:, 0] < 300).sum() >= 8
+    old = detect(img, cfg.model_copy(update={"quality_level": 0.01}))
+    assert (old[:, 0] > 340).sum() == 0  # what 0.01 gives
+    assert quality_level(cfg, 639) == 0.01 and quality_level(cfg, 640) == 1e-4
+    assert quality_level(cfg.model_copy(update={"quality_level": 0.05}), 1280) == 0.05

@@ -59,6 +59,8 @@ FORMAT = "evvo-disparity-1"
 # Harris corners detected per training frame before ``corners_per_frame`` are picked from them:
 # the count the committed weights were trained with (the pipeline's before it kept 96 at 1280 px)
 TRAINING_CORNERS = 64
+# the corners' quality level the committed weights were trained with (the pipeline's default then)
+TRAINING_QUALITY_LEVEL = 0.01
 
 
 class DisparityDataConfig(TrainDataConfig):
@@ -185,7 +187,11 @@ def build_samples(
         frame_stream = seq.frames("ovc/left")
         events = seq.events("prophesee/left")
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
-        detect = EvvoConfig(features=FeatureConfig(max_features=TRAINING_CORNERS))
+        detect = EvvoConfig(
+            features=FeatureConfig(
+                max_features=TRAINING_CORNERS, quality_level=TRAINING_QUALITY_LEVEL
+            )
+        )
         corners = CornerDisparity(seq, rect, detect) if cfg.data.corners_per_frame else None
         f = cfg.downsample
 
