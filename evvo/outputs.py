@@ -4,15 +4,71 @@
 - ``keyframes.tum``: each keyframe's final estimate, written when it leaves the window;
 - ``landmarks.ply``: each landmark's final position, kept in a side file while the run goes on
   and turned into a binary PLY at the end.
+
+:func:`output_lock` keeps a second run from writing into the same folder at the same time (the
+two would interleave their streamed files).
 """
 
 from __future__ import annotations
 
+import os
+from collections.abc import Iterator
+from contextlib import contextmanager
 from pathlib import Path
 
 import numpy as np
 
+from evvo.errors import ConfigError
 from evvo.tools.evaluate.trajectory import TumWriter
+
+LOCK = ".evvo-run.lock"
+
+
+@contextmanager
+def output_lock(out_dir: Path) -> Iterator[None]:
+    """Hold ``out_dir`` for one run: a lock file with this process's id, removed at the end. A
+    folder another live run holds is a one-line :class:`ConfigError`; a lock whose process is
+    gone (a run that was killed) is taken over."""
+    path = out_dir / LOCK
+    for _ in range(2):
+        try:
+            fd = os.open(path, os.O_CREAT | os.O_EXCL | os.O_WRONLY)
+        except FileExistsError:
+            holder = _lock_holder(path)
+            if holder is not None:
+                raise ConfigError(
+                    f"{out_dir}: another evvo run (pid {holder}) is writing there; "
+                    f"use another --out, or remove {LOCK} if no run is"
+                ) from None
+            path.unlink(missing_ok=True)  # its run is gone
+            continue
+        os.write(fd, f"{os.getpid()}\n".encode())
+        os.close(fd)
+        break
+    else:
+        raise ConfigError(f"{out_dir}: cannot take {LOCK}")
+    try:
+        yield
+    finally:
+        path.unlink(missing_ok=True)
+
+
+def _lock_holder(path: Path) -> int | str | None:
+    """The live process holding a lock file (its id, or "unknown" while it is being written),
+    None when its process is gone."""
+    try:
+        pid = int(path.read_text().strip())
+    except FileNotFoundError:
+        return None
+    except (OSError, ValueError):
+        return "unknown"  # just created, not yet written
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return None
+    except PermissionError:
+        pass  # alive, another user's
+    return pid
 
 
 class LandmarkSink:

@@ -25,7 +25,7 @@ from evvo.errors import ConfigError, EvvoError, SequenceError
 from evvo.frontend.depth import depth_source
 from evvo.frontend.features import max_features, quality_level
 from evvo.frontend.track_sources import track_steps
-from evvo.outputs import KeyframeSink, LandmarkSink
+from evvo.outputs import KeyframeSink, LandmarkSink, output_lock
 from evvo.progress import ProgressBar
 from evvo.resources import library_versions, peak_rss_mb
 from evvo.sequence.calib import undistort_points
@@ -165,12 +165,18 @@ def run_pipeline(
     progress: bool = False,
     recorder=None,
 ) -> dict:
-    """Run the whole pipeline on one sequence; returns the content of ``run.json``."""
+    """Run the whole pipeline on one sequence; returns the content of ``run.json``. The output
+    folder is held for the run (:func:`~evvo.outputs.output_lock`)."""
     out_dir = Path(out_dir)
     try:
         out_dir.mkdir(parents=True, exist_ok=True)
     except OSError as err:
         raise ConfigError(f"{out_dir}: cannot create the output folder ({err.strerror})") from None
+    with output_lock(out_dir):
+        return _run(sequence, config, out_dir, data_root, progress, recorder)
+
+
+def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict:
     wall = time.perf_counter()
     info: dict = {
         "status": "running",

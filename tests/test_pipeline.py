@@ -481,3 +481,31 @@ def test_width_defaults_are_the_values_used_at_each_image_width():
         "features.quality_level": 0.01,
         "disparity.event_window_us": 7000,
     }
+
+
+def test_a_second_run_into_the_same_folder_is_refused(sim_root, tmp_path):
+    """Two runs writing one --out at once would interleave their streamed files: while a live
+    process holds the folder's lock the run is a one-line error (nothing written); a lock left
+    by a process that is gone is taken over, and released at the end."""
+    import subprocess
+    import sys
+
+    from evvo.outputs import LOCK
+
+    out = tmp_path / "o"
+    out.mkdir()
+    (out / LOCK).write_text(f"{os.getpid()}\n")  # this test's process: alive
+    result = _run(sim_root, out, "--tracks", "gt", "--disparity", "gt")
+    assert result.exit_code == 2, result.output
+    assert "another evvo run" in result.stderr and "Traceback" not in result.output
+    assert not (out / "trajectory.tum").exists()
+    gone = subprocess.run(
+        [sys.executable, "-c", "import os; print(os.getpid())"],
+        text=True,
+        capture_output=True,
+        check=True,
+    ).stdout.strip()
+    (out / LOCK).write_text(f"{gone}\n")  # a process that has exited
+    result = _run(sim_root, out, "--tracks", "gt", "--disparity", "gt")
+    assert result.exit_code == 0, result.output
+    assert (out / "trajectory.tum").exists() and not (out / LOCK).exists()
