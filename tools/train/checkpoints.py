@@ -78,17 +78,19 @@ def finish_training(
     counts: dict,
     validate: Callable[[], dict],
 ) -> dict:
-    """What both trainers end with: the summary (iterations, wall time since ``started_s``,
-    parameters, the data ``counts`` (already gathered over the ranks), validation on rank 0, the
-    config, and on a distributed run whether the ranks ended in sync), written by rank 0 with
-    the final weights ``out_dir / weights_name`` and ``summary.json``. Every rank calls it."""
+    """What both trainers end with: the summary (iterations; wall time in s since
+    ``started_s``, a ``time.perf_counter()`` reading, validation included; parameters; the data
+    ``counts``, already gathered over the ranks; validation on rank 0; the config; on a
+    distributed run, whether the ranks ended in sync), written by rank 0 with the final weights
+    ``out_dir / weights_name`` and ``summary.json``. Every rank calls it."""
     digests = ctx.gather(weights_digest(net))
+    validation = validate() if ctx.is_main else None  # inside the wall time, as before
     summary = {
         "iterations": cfg.iterations,
         "wall_s": time.perf_counter() - started_s,
         "parameters": count_parameters(net),
         **counts,
-        "validation": validate() if ctx.is_main else None,
+        "validation": validation,
         "config": json.loads(cfg.model_dump_json()),
     }
     if ctx.active:
