@@ -133,21 +133,20 @@ def width_defaults(seq: Sequence, config: EvvoConfig) -> dict:
     effective: dict = {}
     if mode == TrackMode.klt:
         width = seq.calibration(fr_cam).resolution[0]
-        effective["features.max_features"] = max_features(config.features, width)
-        effective["features.quality_level"] = quality_level(config.features, width)
     elif mode.uses_network:
         from evvo.frontend.rig_tracker import tracker_plane_size
-        from evvo.frontend.tracker import patch_shift_limit_px, step_motion_limit_px
 
         width = tracker_plane_size(seq, ev_cam, fr_cam, config.data.rectify_alpha)[0]
-        effective.update(
-            {
-                "features.max_features": max_features(config.features, width),
-                "features.quality_level": quality_level(config.features, width),
-                "tracker.max_step_motion_px": step_motion_limit_px(config.tracker, width) or 0.0,
-                "tracker.max_patch_shift_px": patch_shift_limit_px(config.tracker, width),
-            }
-        )
+    else:
+        width = None  # gt tracks detect no features
+    if width is not None:
+        effective["features.max_features"] = max_features(config.features, width)
+        effective["features.quality_level"] = quality_level(config.features, width)
+    if mode.uses_network:
+        from evvo.frontend.tracker import patch_shift_limit_px, step_motion_limit_px
+
+        effective["tracker.max_step_motion_px"] = step_motion_limit_px(config.tracker, width) or 0.0
+        effective["tracker.max_patch_shift_px"] = patch_shift_limit_px(config.tracker, width)
     classical = config.disparity.method == DisparityMethod.classical
     if classical and not seq.is_aligned_rig(ev_cam, fr_cam):
         from evvo.frontend.disparity_classical import event_window_us

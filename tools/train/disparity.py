@@ -34,10 +34,7 @@ from evvo.frontend.disparity_learned import disparity_inputs, downsample_image, 
 from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPreset
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
-from evvo.tools.distributed.ddp import (
-    DistContext,
-    training_device,
-)
+from evvo.tools.distributed.ddp import DistContext, training_device
 from evvo.tools.evaluate.disparity import (
     CornerDisparity,
     disparity_metrics,

@@ -24,10 +24,7 @@ from evvo.errors import TrackingError
 from evvo.frontend.events import sbt_max_patches
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset
 from evvo.sequence.calib import invert_se3
-from evvo.tools.distributed.ddp import (
-    DistContext,
-    training_device,
-)
+from evvo.tools.distributed.ddp import DistContext, training_device
 from evvo.tools.simulate.config import RigKind, build_config
 from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.checkpoints import (
