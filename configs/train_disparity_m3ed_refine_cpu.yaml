@@ -2,10 +2,11 @@
 # The refining pass of the learned disparity at M3ED's resolution (disparity.learned_refine): the
 # committed demo network (frontend/weights/disparity_cpu.pt, uncertainty head included) fine-tuned
 # on the full-resolution rectified pair of m3ed-preset sequences (1280x720 events, 1280x800
-# frames, 1 s each, seeds 180-189 as for disparity_cpu_m3ed.pt, speeds 1/2 in turn; seed 189 held
+# frames, 1 s each, seeds 180-199 as for disparity_cpu_m3ed.pt, speeds 1/2 in turn; seed 199 held
 # out), each strip placed so that the GT disparity falls at 15 +- 6 px of the network's range
 # (then shifted +-8 px more), as the refining pass centres it on the coarse (3x) answer. Up to 12
-# GT tracks and 12 Harris corners per frame.
+# GT tracks and 12 Harris corners per frame, the corners detected as the pipeline does at
+# 1280 px (corner_quality_level null: features.quality_level 1e-4 there).
 preset: cpu
 init_checkpoint: frontend/weights/disparity_cpu.pt
 uncertainty: true
@@ -15,10 +16,11 @@ refine_jitter_px: 6.0
 data:
   preset: m3ed
   duration_s: 1.0
-  seeds: [180, 181, 182, 183, 184, 185, 186, 187, 188, 189]
+  seeds: [180, 181, 182, 183, 184, 185, 186, 187, 188, 189, 190, 191, 192, 193, 194, 195, 196, 197, 198, 199]
   speeds: [1.0, 2.0]
   tracks_per_frame: 12
   corners_per_frame: 12
+  corner_quality_level: null
 window_us: 20000
 d_min: 0.0
 num_bins: 5

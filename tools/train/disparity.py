@@ -56,7 +56,8 @@ FORMAT = "evvo-disparity-1"
 # Harris corners detected per training frame before ``corners_per_frame`` are picked from them:
 # the count the committed weights were trained with (the pipeline's before it kept 96 at 1280 px)
 TRAINING_CORNERS = 64
-# the corners' quality level the committed weights were trained with (the pipeline's default then)
+# the corners' quality level of the training configs that do not set one (the pipeline's
+# default when the first weights were trained)
 TRAINING_QUALITY_LEVEL = 0.01
 
 
@@ -72,6 +73,13 @@ class DisparityDataConfig(TrainDataConfig):
         ge=0,
         description="also up to this many Harris corners per frame (the pipeline's features, "
         "often on depth edges), GT disparity from the depth maps",
+    )
+    corner_quality_level: float | None = Field(
+        TRAINING_QUALITY_LEVEL,
+        gt=0,
+        lt=1,
+        description="the corners' Harris quality level (features.quality_level); null: the "
+        "pipeline's default for the image's width",
     )
 
 
@@ -186,7 +194,7 @@ def build_samples(
         by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
         detect = EvvoConfig(
             features=FeatureConfig(
-                max_features=TRAINING_CORNERS, quality_level=TRAINING_QUALITY_LEVEL
+                max_features=TRAINING_CORNERS, quality_level=cfg.data.corner_quality_level
             )
         )
         corners = CornerDisparity(seq, rect, detect) if cfg.data.corners_per_frame else None

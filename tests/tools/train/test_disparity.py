@@ -193,6 +193,33 @@ def test_corner_samples_carry_the_gt_disparity_of_their_pixel(seed5_cache):
         np.testing.assert_allclose(mixed.target[corners], gt.at("frame", uv, t), atol=0.05)
 
 
+def test_corner_quality_level_reaches_the_detector(seed5_cache):
+    """``data.corner_quality_level`` is the Harris quality level of the training corners: a
+    strict one leaves fewer corner samples; by default it is the level the committed weights
+    were trained with; null takes the pipeline's rule by image width."""
+    from pathlib import Path
+
+    from evvo.tools.train.disparity import (
+        TRAINING_QUALITY_LEVEL,
+        build_samples,
+        load_train_config,
+    )
+
+    base = _seed5_config(seed5_cache)
+    assert base.data.corner_quality_level == TRAINING_QUALITY_LEVEL
+    path = base.data.simulated("disp")[0]
+    counts = {}
+    for level in (1e-4, 0.9):
+        cfg = base.model_copy(deep=True)
+        cfg.data.corners_per_frame = 6
+        cfg.data.corner_quality_level = level
+        counts[level] = len(build_samples(path, cfg, np.random.default_rng(0)).target)
+    assert counts[0.9] < counts[1e-4]
+    root = Path(__file__).resolve().parents[3]
+    for name in ("train_disparity_m3ed_cpu.yaml", "train_disparity_m3ed_refine_cpu.yaml"):
+        assert load_train_config(root / "configs" / name).data.corner_quality_level is None
+
+
 def test_downsampled_samples_are_cut_from_the_pair_the_pipeline_downsamples(seed5_cache):
     """With ``downsample`` k the samples come from the rectified pair downsampled as the
     pipeline's learned matcher does: each template sits at the track's downsampled position and
@@ -398,7 +425,7 @@ def test_committed_m3ed_fine_tuning_config_is_valid():
         earlier |= set(
             load_train_config(root / "configs" / f"train_disparity_{name}.yaml").data.seeds
         )
-    benchmarks = set(SEEDS) | set(range(300, 340))  # held-out and tuning sequences of docs/
+    benchmarks = set(SEEDS) | set(range(300, 370))  # held-out, tuning and fresh sequences of docs/
     assert not set(cfg.data.seeds) & (earlier | benchmarks)
     cfg.init_checkpoint = root / cfg.init_checkpoint
     assert _init_weights(cfg).trained_downsample == 1  # it starts from the demo-scale weights
@@ -528,7 +555,7 @@ def test_committed_refine_config_is_valid():
     coarse = load_train_config(root / "configs" / "train_disparity_m3ed_cpu.yaml")
     assert cfg.data.preset == "m3ed" and cfg.downsample == 1 and cfg.uncertainty
     assert cfg.refine_centre_px is not None and cfg.data.seeds == coarse.data.seeds
-    assert not set(cfg.data.seeds) & (set(SEEDS) | set(range(300, 340)))
+    assert not set(cfg.data.seeds) & (set(SEEDS) | set(range(300, 370)))
     cfg.init_checkpoint = root / cfg.init_checkpoint
     assert _init_weights(cfg).trained_refine_centre_px is None  # from a coarse network
     committed = read_checkpoint(DEFAULT_DISPARITY_REFINE["cpu"], FORMAT, "disparity")["config"]
