@@ -11,6 +11,8 @@ from evvo.frontend.nets.disparity_net import PRESETS, DisparityNet, DisparityPre
 from evvo.sequence.rectify import DisparityAxis
 
 STRIP = 62  # the cpu preset's event rows: twice its 31 px template
+# the held-out, tuning and fresh sequences of docs/ (no training may use their seeds)
+DOCS_SEEDS = set(range(300, 370))
 
 
 @pytest.fixture(scope="module")
@@ -425,7 +427,7 @@ def test_committed_m3ed_fine_tuning_config_is_valid():
         earlier |= set(
             load_train_config(root / "configs" / f"train_disparity_{name}.yaml").data.seeds
         )
-    benchmarks = set(SEEDS) | set(range(300, 370))  # held-out, tuning and fresh sequences of docs/
+    benchmarks = set(SEEDS) | DOCS_SEEDS
     assert not set(cfg.data.seeds) & (earlier | benchmarks)
     cfg.init_checkpoint = root / cfg.init_checkpoint
     assert _init_weights(cfg).trained_downsample == 1  # it starts from the demo-scale weights
@@ -555,7 +557,7 @@ def test_committed_refine_config_is_valid():
     coarse = load_train_config(root / "configs" / "train_disparity_m3ed_cpu.yaml")
     assert cfg.data.preset == "m3ed" and cfg.downsample == 1 and cfg.uncertainty
     assert cfg.refine_centre_px is not None and cfg.data.seeds == coarse.data.seeds
-    assert not set(cfg.data.seeds) & (set(SEEDS) | set(range(300, 370)))
+    assert not set(cfg.data.seeds) & (set(SEEDS) | DOCS_SEEDS)
     cfg.init_checkpoint = root / cfg.init_checkpoint
     assert _init_weights(cfg).trained_refine_centre_px is None  # from a coarse network
     committed = read_checkpoint(DEFAULT_DISPARITY_REFINE["cpu"], FORMAT, "disparity")["config"]
