@@ -351,3 +351,15 @@ def eval_disparity(
             f"  sigma <= {k['max_sigma_px']:g} px (kept by the pipeline): {k['share']:.2f} of "
             f"the points, {kept}"
         )
+    rows = result["by_gt_disparity"]
+    if rows:
+        sigma = all("sigma_median_px" in r for r in rows)
+        typer.echo(
+            "  by GT disparity (px): points, MAE, bias, 4PE" + (", median sigma" if sigma else "")
+        )
+        for r in rows:
+            line = (
+                f"    [{r['gt_from_px']:g}, {r['gt_to_px']:g}): {r['num_points']:6d} "
+                f"{r['mae_px']:6.2f} {r['bias_px']:+6.2f} {r['pe4']:5.3f}"
+            )
+            typer.echo(line + (f" {r['sigma_median_px']:6.2f}" if sigma else ""))

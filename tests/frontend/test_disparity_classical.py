@@ -53,6 +53,13 @@ def test_eval_disparity_classical_and_errors(tmp_path):
     assert m["num_points"] > 30 and 0.5 < m["coverage"] <= 1
     assert np.isfinite(m["mae_px"]) and m["rmse_px"] >= m["mae_px"]  # quality: the benchmark
     assert json.loads((tmp_path / "metrics.json").read_text()) == m
+    # the text report: the headline, then one line per GT-disparity bin
+    text = runner.invoke(app, ["eval-disparity", "-s", str(sbs)])
+    assert text.exit_code == 0, text.output
+    assert f"on {m['num_points']} points" in text.stdout and "by GT disparity" in text.stdout
+    bins = [line for line in text.stdout.splitlines() if line.startswith("    [")]
+    assert len(bins) == len(m["by_gt_disparity"]) > 0
+    assert "median sigma" not in text.stdout  # the classical matcher's sigma is a constant
     bad = runner.invoke(app, ["eval-disparity", "-s", str(sbs), "--disparity", "gt"])
     assert bad.exit_code == 2 and "choose learned or classical" in bad.stderr
     al = simulate(build_config("tiny", name="a", seed=7, duration_s=0.1, rig="aligned"), tmp_path)

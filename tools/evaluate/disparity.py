@@ -66,12 +66,18 @@ def scale_metrics(scale_px: np.ndarray, abs_error_px: np.ndarray, name: str = "s
     return out
 
 
-def errors_by_disparity(predicted: np.ndarray, gt: np.ndarray, bin_px: float = 5.0) -> list[dict]:
+def errors_by_disparity(
+    predicted: np.ndarray, gt: np.ndarray, bin_px: float = 5.0, sigma_px: np.ndarray | None = None
+) -> list[dict]:
     """Where the errors are: per GT-disparity bin [lo, lo + bin_px), the points with a
-    prediction, MAE and bias (mean signed error, px): a regression towards the common
-    disparities shows as a positive bias at small and a negative one at large disparities."""
+    prediction, MAE, bias (mean signed error, px) and 4PE (share off by more than 4 px): a
+    regression towards the common disparities shows as a positive bias at small and a negative
+    one at large disparities, gross mismatches (a match on another surface) as a large 4PE.
+    With the predictions' sigmas ``sigma_px`` (N,), also their median per bin
+    (``sigma_median_px``): whether the uncertainty flags the bin's errors."""
     valid = np.isfinite(predicted)
     predicted, gt = predicted[valid], gt[valid]
+    sigma = None if sigma_px is None else np.asarray(sigma_px, np.float64)[valid]
     if len(gt) == 0:
         return []
     rows = []
@@ -79,15 +85,17 @@ def errors_by_disparity(predicted: np.ndarray, gt: np.ndarray, bin_px: float = 5
         m = (gt >= lo) & (gt < lo + bin_px)
         if m.any():
             signed = predicted[m] - gt[m]
-            rows.append(
-                {
-                    "gt_from_px": float(lo),
-                    "gt_to_px": float(lo + bin_px),
-                    "num_points": int(m.sum()),
-                    "mae_px": float(np.abs(signed).mean()),
-                    "bias_px": float(signed.mean()),
-                }
-            )
+            row = {
+                "gt_from_px": float(lo),
+                "gt_to_px": float(lo + bin_px),
+                "num_points": int(m.sum()),
+                "mae_px": float(np.abs(signed).mean()),
+                "bias_px": float(signed.mean()),
+                "pe4": float((np.abs(signed) > 4).mean()),
+            }
+            if sigma is not None and np.isfinite(sigma[m]).any():
+                row["sigma_median_px"] = float(np.nanmedian(sigma[m]))
+            rows.append(row)
     return rows
 
 
@@ -187,11 +195,15 @@ def evaluate_disparity(
         raise GroundTruthError(f"{sequence}: no GT track visible in both cameras at a frame")
     predicted, reference = np.concatenate(predicted), np.concatenate(reference)
     sigma = np.concatenate(sigmas)
+    valid = np.isfinite(predicted) & np.isfinite(sigma)
+    per_feature = valid.any() and np.ptp(sigma[valid]) > 0  # the uncertainty head's sigma
     result = disparity_metrics(predicted, reference)
     result.update(
         disparity=method.value,
         points=points,
-        by_gt_disparity=errors_by_disparity(predicted, reference),
+        by_gt_disparity=errors_by_disparity(
+            predicted, reference, sigma_px=sigma if per_feature else None
+        ),
         gt_disparity_range_px=[float(np.min(reference)), float(np.max(reference))],
     )
     if corners is not None:
@@ -203,8 +215,7 @@ def evaluate_disparity(
             }
             for name, m in (("edge", edge), ("flat", ~edge))
         }
-    valid = np.isfinite(predicted) & np.isfinite(sigma)
-    if valid.any() and np.ptp(sigma[valid]) > 0:  # a per-feature sigma (uncertainty head)
+    if per_feature:
         result["uncertainty"] = scale_metrics(
             sigma[valid], np.abs(predicted[valid] - reference[valid]), name="sigma"
         )

@@ -14,7 +14,13 @@ def test_metrics_and_errors_by_disparity_on_hand_made_points():
     assert [(r["gt_from_px"], r["num_points"]) for r in rows] == [(0.0, 2), (5.0, 2), (10.0, 1)]
     assert np.isclose(rows[0]["bias_px"], 0.75) and np.isclose(rows[1]["bias_px"], -3.5)
     assert np.isclose(rows[1]["mae_px"], 3.5) and np.isclose(rows[2]["mae_px"], 0.5)
+    assert [r["pe4"] for r in rows] == [0.0, 0.5, 0.0]  # the -6 px mismatch at 8 px
+    assert all("sigma_median_px" not in r for r in rows)
     assert errors_by_disparity(np.full(3, np.nan), gt[:3]) == []
+    # with sigmas: their median per bin, over the points with a prediction
+    sigma = np.array([1.0, 3.0, 99.0, 0.5, 4.5, np.nan])
+    rows = errors_by_disparity(pred, gt, bin_px=5.0, sigma_px=sigma)
+    assert [r.get("sigma_median_px") for r in rows] == [2.0, 2.5, None]
 
 
 def test_evaluation_at_the_pipelines_corners(tmp_path):
