@@ -73,6 +73,15 @@ def eval_(
     out: Annotated[
         Path | None, typer.Option("--out", help="write report.json, report.md, trajectory.png")
     ] = None,
+    common: Annotated[
+        Path | None,
+        typer.Option(
+            "--common",
+            help="another estimate (TUM): evaluate only at the GT stamps where it has a pose "
+            "too, to compare two runs at the same times (e.g. 100 Hz hybrid poses with 25 Hz "
+            "klt ones)",
+        ),
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """ATE / RPE of a trajectory against ground truth, as evo computes them."""
@@ -80,7 +89,7 @@ def eval_(
     from evvo.tools.evaluate.report import format_table
 
     options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
-    evaluation = evaluate_files(est, gt, sequence, data_root, **options)
+    evaluation = evaluate_files(est, gt, sequence, data_root, **options, common_path=common)
     if out is not None:
         result = write_outputs(evaluation, out, title=sequence or est.stem)
     else:

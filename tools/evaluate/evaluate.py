@@ -13,6 +13,7 @@ from evvo.errors import EvvoError
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
 from evvo.tools.evaluate.align import AlignMode
+from evvo.tools.evaluate.associate import matching_indices
 from evvo.tools.evaluate.metrics import DeltaUnit, Evaluation, evaluate
 from evvo.tools.evaluate.report import write_report
 from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError, read_tum
@@ -70,22 +71,40 @@ def evaluate_files(
     max_diff_s: float = 0.01,
     rpe_delta: float = 1.0,
     rpe_unit: DeltaUnit = DeltaUnit.s,
+    common_path: Path | None = None,
 ) -> Evaluation:
-    """Evaluate a TUM estimate against a TUM reference or a sequence's GT."""
+    """Evaluate a TUM estimate against a TUM reference or a sequence's GT; with
+    ``common_path``, only at the reference stamps where that other estimate is evaluated too
+    (two runs at the same times, e.g. 100 Hz `hybrid` poses against 25 Hz `klt` ones)."""
     if (gt_path is None) == (sequence is None):
         raise TrajectoryError("give exactly one of --gt FILE.tum and --sequence SEQ")
     est = read_tum(est_path, name=str(est_path))
+    other = read_tum(common_path, name=str(common_path)) if common_path is not None else None
     if gt_path is not None:
         ref = read_tum(gt_path, name=str(gt_path))
+        if other is not None:  # the estimate's poses nearest the stamps both match
+            stamps = ref.t_s
+            for traj in (est, other):  # the reference stamp nearest each of its poses
+                stamps = stamps[np.unique(matching_indices(traj.t_s, stamps, max_diff_s)[1])]
+            est = est.subset(np.unique(matching_indices(stamps, est.t_s, max_diff_s)[1]))
     else:
         # at the GT's own stamps: interpolating a 10 Hz GT to a 100 Hz estimate would add
         # the GT's interpolation error; the estimate is interpolated over max_diff at most
         ref = reference_from_sequence(sequence, data_root, est)
-        est = estimate_at(est, ref.t_s, max_diff_s)
-        if len(est) == 0:
+        stamps = ref.t_s
+        if other is not None:
+            stamps = estimate_at(other, stamps, max_diff_s).t_s
+        est = estimate_at(est, stamps, max_diff_s)
+        if len(est) == 0 and other is None:
             raise TrajectoryError(
                 f"{est.name}: no estimate within {max_diff_s} s of any GT stamp of '{sequence}'"
             )
+    if other is not None and len(est) == 0:
+        raise TrajectoryError(
+            f"no reference stamp where both {est_path} and {common_path} have a pose within "
+            f"{max_diff_s} s"
+        )
+    # the pairs at the common stamps; the path over the reference's own stamps
     return evaluate(ref, est, align_mode, max_diff_s, rpe_delta, rpe_unit)
 
 

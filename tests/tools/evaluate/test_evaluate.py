@@ -119,6 +119,61 @@ def test_eval_errors(sim_root, tmp_path):
         assert message in result.stderr and "Traceback" not in result.output
 
 
+def test_eval_at_the_stamps_of_another_run(sim_root, tmp_path):
+    """--common: two runs of different pose rates evaluated at the same GT stamps, over the
+    same path; against a TUM GT file too; no common stamp is a one-line error."""
+    fast = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "fast.tum")  # 100 Hz
+    rows = np.loadtxt(fast)
+    slow = tmp_path / "slow.tum"
+    np.savetxt(slow, rows[::4], fmt="%.9f")  # 25 Hz, the same poses
+
+    def ate(*args):
+        base = ["eval", "--json", "-s", "m3ed/s1", "--data-root", str(sim_root)]
+        result = runner.invoke(app, [*base, *args])
+        assert result.exit_code == 0, result.output
+        return json.loads(result.stdout)
+
+    alone, common, slow_alone = (
+        ate("--est", str(fast)),
+        ate("--est", str(fast), "--common", str(slow)),
+        ate("--est", str(slow)),
+    )
+    assert alone["num_pairs"] == 30 and common["num_pairs"] == slow_alone["num_pairs"] < 10
+    # at the common stamps the 100 Hz run has exactly the 25 Hz one's poses
+    assert np.isclose(common["ate_trans_rmse_m"], slow_alone["ate_trans_rmse_m"])
+    # the path over the span of those stamps, at all the GT's stamps: the same for both runs
+    assert common["path_length_m"] == slow_alone["path_length_m"] < alone["path_length_m"]
+    # against a TUM GT file (the sequence's GT at 100 Hz): the estimate's poses at those stamps
+    with Sequence.open("m3ed/s1", sim_root) as seq:
+        gt = seq.pose_gt
+        t_us = np.arange(gt.t_us[0], gt.t_us[-1], 10_000)
+        gt_tum = write_tum(tmp_path / "gt.tum", Trajectory(t_us / 1e6, gt.interpolate(t_us)))
+    by_file = runner.invoke(
+        app, ["eval", "--json", "--est", str(fast), "--gt", str(gt_tum), "--common", str(slow)]
+    )
+    assert by_file.exit_code == 0, by_file.output
+    assert json.loads(by_file.stdout)["num_pairs"] == len(rows[::4])
+    far = tmp_path / "far.tum"
+    far.write_text("0.105 0 0 0 0 0 0 1\n0.205 1 0 0 0 0 0 1\n")  # between the GT stamps
+    bad = runner.invoke(
+        app,
+        [
+            "eval",
+            "--est",
+            str(fast),
+            "-s",
+            "m3ed/s1",
+            "--data-root",
+            str(sim_root),
+            "--common",
+            str(far),
+            "--max-diff",
+            "0.001",
+        ],
+    )
+    assert bad.exit_code == 2 and "no reference stamp where both" in bad.stderr
+
+
 def _run_folder(root, name, sequence, est_path=None):
     folder = root / name
     folder.mkdir(parents=True)
