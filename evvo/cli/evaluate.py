@@ -79,7 +79,7 @@ def eval_(
             "--common",
             help="another estimate (TUM): evaluate only at the GT stamps where it has a pose "
             "too, to compare two runs at the same times (e.g. 100 Hz hybrid poses with 25 Hz "
-            "klt ones)",
+            "klt ones); RPE pairs then come from those stamps (--rpe-unit frames: of them)",
         ),
     ] = None,
     json_out: JsonOpt = False,
@@ -90,10 +90,11 @@ def eval_(
 
     options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
     evaluation = evaluate_files(est, gt, sequence, data_root, **options, common_path=common)
+    extra = {"common": str(common)} if common is not None else None
     if out is not None:
-        result = write_outputs(evaluation, out, title=sequence or est.stem)
+        result = write_outputs(evaluation, out, title=sequence or est.stem, extra=extra)
     else:
-        result = evaluation.to_dict()
+        result = {**evaluation.to_dict(), **(extra or {})}
     if json_out:
         print_json(result)
         return
@@ -362,7 +363,7 @@ def eval_disparity(
         )
     rows = result["by_gt_disparity"]
     if rows:
-        sigma = all("sigma_median_px" in r for r in rows)
+        sigma = any("sigma_median_px" in r for r in rows)
         typer.echo(
             "  by GT disparity (px): points, MAE, bias, 4PE" + (", median sigma" if sigma else "")
         )
@@ -371,4 +372,5 @@ def eval_disparity(
                 f"    [{r['gt_from_px']:g}, {r['gt_to_px']:g}): {r['num_points']:6d} "
                 f"{r['mae_px']:6.2f} {r['bias_px']:+6.2f} {r['pe4']:5.3f}"
             )
-            typer.echo(line + (f" {r['sigma_median_px']:6.2f}" if sigma else ""))
+            median = f" {r['sigma_median_px']:6.2f}" if "sigma_median_px" in r else "      -"
+            typer.echo(line + (median if sigma else ""))

@@ -20,6 +20,8 @@ from evvo.errors import ConfigError, GroundTruthError
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
 
+PE4_PX = 4.0  # 4PE: the share of points off by more than this
+
 
 def disparity_metrics(predicted: np.ndarray, gt: np.ndarray) -> dict:
     valid = np.isfinite(predicted)
@@ -37,7 +39,7 @@ def disparity_metrics(predicted: np.ndarray, gt: np.ndarray) -> dict:
         "mae_px": float(err.mean()),
         "rmse_px": float(np.sqrt((err**2).mean())),
         "pe1": float((err > 1).mean()),
-        "pe4": float((err > 4).mean()),
+        "pe4": float((err > PE4_PX).mean()),
         "num_points": len(err),
         "coverage": float(valid.mean()),
     }
@@ -91,7 +93,7 @@ def errors_by_disparity(
                 "num_points": int(m.sum()),
                 "mae_px": float(np.abs(signed).mean()),
                 "bias_px": float(signed.mean()),
-                "pe4": float((np.abs(signed) > 4).mean()),
+                "pe4": float((np.abs(signed) > PE4_PX).mean()),
             }
             if sigma is not None and np.isfinite(sigma[m]).any():
                 row["sigma_median_px"] = float(np.nanmedian(sigma[m]))

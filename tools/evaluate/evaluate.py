@@ -13,7 +13,7 @@ from evvo.errors import EvvoError
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
 from evvo.tools.evaluate.align import AlignMode
-from evvo.tools.evaluate.associate import matching_indices
+from evvo.tools.evaluate.associate import associate
 from evvo.tools.evaluate.metrics import DeltaUnit, Evaluation, evaluate
 from evvo.tools.evaluate.report import write_report
 from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError, read_tum
@@ -54,8 +54,8 @@ def estimate_at(est: Trajectory, t_s: np.ndarray, max_diff_s: float) -> Trajecto
     bracketed = (est.t_s[i] <= t_s) & (est.t_s[j] >= t_s)
     close = (t_s - est.t_s[i] <= max_diff_s) & (est.t_s[j] - t_s <= max_diff_s)
     keep = exact | (bracketed & close)
-    if len(est) < 2:
-        return est.subset(np.flatnonzero(keep[:1] if len(est) else keep))
+    if len(est) < 2:  # a single pose: the stamps it is at
+        return Trajectory(t_s[keep], est.T_world_cam[np.zeros(int(keep.sum()), int)], est.name)
     t_us = np.round(est.t_s * 1e6).astype(np.int64)
     unique = np.concatenate([[True], np.diff(t_us) > 0])
     poses = PoseGroundTruth(t_us=t_us[unique], T_world_cam=est.T_world_cam[unique])
@@ -75,37 +75,54 @@ def evaluate_files(
 ) -> Evaluation:
     """Evaluate a TUM estimate against a TUM reference or a sequence's GT; with
     ``common_path``, only at the reference stamps where that other estimate is evaluated too
-    (two runs at the same times, e.g. 100 Hz `hybrid` poses against 25 Hz `klt` ones)."""
+    (two runs at the same times, e.g. 100 Hz `hybrid` poses against 25 Hz `klt` ones); the
+    path length stays the reference's over the span of the pairs, at all its stamps."""
     if (gt_path is None) == (sequence is None):
         raise TrajectoryError("give exactly one of --gt FILE.tum and --sequence SEQ")
     est = read_tum(est_path, name=str(est_path))
     other = read_tum(common_path, name=str(common_path)) if common_path is not None else None
     if gt_path is not None:
         ref = read_tum(gt_path, name=str(gt_path))
-        if other is not None:  # the estimate's poses nearest the stamps both match
-            stamps = ref.t_s
-            for traj in (est, other):  # the reference stamp nearest each of its poses
-                stamps = stamps[np.unique(matching_indices(traj.t_s, stamps, max_diff_s)[1])]
-            est = est.subset(np.unique(matching_indices(stamps, est.t_s, max_diff_s)[1]))
-    else:
-        # at the GT's own stamps: interpolating a 10 Hz GT to a 100 Hz estimate would add
-        # the GT's interpolation error; the estimate is interpolated over max_diff at most
-        ref = reference_from_sequence(sequence, data_root, est)
-        stamps = ref.t_s
-        if other is not None:
-            stamps = estimate_at(other, stamps, max_diff_s).t_s
-        est = estimate_at(est, stamps, max_diff_s)
-        if len(est) == 0 and other is None:
+        if other is None:
+            return evaluate(ref, est, align_mode, max_diff_s, rpe_delta, rpe_unit)
+        ref_c, est_c = _common_pairs(ref, est, other, max_diff_s)
+        return evaluate(ref_c, est_c, align_mode, max_diff_s, rpe_delta, rpe_unit, path_ref=ref)
+    # at the GT's own stamps: interpolating a 10 Hz GT to a 100 Hz estimate would add
+    # the GT's interpolation error; the estimate is interpolated over max_diff at most
+    ref = reference_from_sequence(sequence, data_root, est)
+    est_at = _estimate_at_gt(est, ref, sequence, max_diff_s)
+    if other is not None:
+        stamps = _estimate_at_gt(other, ref, sequence, max_diff_s).t_s
+        est_at = est_at.subset(np.flatnonzero(np.isin(est_at.t_s, stamps)))
+        if not len(est_at):
             raise TrajectoryError(
-                f"{est.name}: no estimate within {max_diff_s} s of any GT stamp of '{sequence}'"
+                f"no GT stamp of '{sequence}' where both {est_path} and {common_path} have an "
+                f"estimate (neighbours within {max_diff_s} s)"
             )
-    if other is not None and len(est) == 0:
+    return evaluate(ref, est_at, align_mode, max_diff_s, rpe_delta, rpe_unit)
+
+
+def _estimate_at_gt(est: Trajectory, ref: Trajectory, sequence: str, max_diff_s: float):
+    """:func:`estimate_at` the GT stamps, none of them a one-line error."""
+    at = estimate_at(est, ref.t_s, max_diff_s)
+    if not len(at):
         raise TrajectoryError(
-            f"no reference stamp where both {est_path} and {common_path} have a pose within "
-            f"{max_diff_s} s"
+            f"{est.name}: no estimate within {max_diff_s} s of any GT stamp of '{sequence}'"
         )
-    # the pairs at the common stamps; the path over the reference's own stamps
-    return evaluate(ref, est, align_mode, max_diff_s, rpe_delta, rpe_unit)
+    return at
+
+
+def _common_pairs(ref: Trajectory, est: Trajectory, other: Trajectory, max_diff_s: float):
+    """The pairs (reference, estimate) of evo's association of ``est`` with ``ref`` whose
+    reference stamp the association of ``other`` with ``ref`` pairs too."""
+    ref_e, est_e = associate(ref, est, max_diff_s)
+    ref_o, _ = associate(ref, other, max_diff_s)
+    common = np.flatnonzero(np.isin(ref_e.t_s, ref_o.t_s))
+    if not len(common):
+        raise TrajectoryError(
+            f"no reference stamp that both {est.name} and {other.name} match within {max_diff_s} s"
+        )
+    return ref_e.subset(common), est_e.subset(common)
 
 
 def write_outputs(

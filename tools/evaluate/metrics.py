@@ -158,15 +158,17 @@ def evaluate(
     max_diff_s: float = 0.01,
     rpe_delta: float = 1.0,
     rpe_unit: DeltaUnit = DeltaUnit.s,
+    path_ref: Trajectory | None = None,
 ) -> Evaluation:
-    """Associate, align and measure ``est`` against ``ref``."""
+    """Associate, align and measure ``est`` against ``ref``; the path length on ``path_ref``
+    (default ``ref``: a reference reduced to some stamps still has its path measured on all)."""
     ref_a, est_a = associate(ref, est, max_diff_s)
     aligned, alignment = align(est_a, ref_a, align_mode)
     t_err, r_err = ate_errors(ref_a, aligned)
     rpe_t, rpe_r = rpe_errors(ref_a, aligned, rpe_delta, rpe_unit)
     # the reference's whole path over the span the pairs cover, at all its own stamps: the
     # pairs alone (an estimate at 25 Hz matches every other 10 Hz GT stamp) cut corners
-    path = ref.within(ref_a.t_s[0], ref_a.t_s[-1]).path_length_m
+    path = (ref if path_ref is None else path_ref).within(ref_a.t_s[0], ref_a.t_s[-1]).path_length_m
     drift = None
     if path > 0:
         origin, _ = align(est_a, ref_a, AlignMode.origin)

@@ -152,26 +152,32 @@ def test_eval_at_the_stamps_of_another_run(sim_root, tmp_path):
         app, ["eval", "--json", "--est", str(fast), "--gt", str(gt_tum), "--common", str(slow)]
     )
     assert by_file.exit_code == 0, by_file.output
-    assert json.loads(by_file.stdout)["num_pairs"] == len(rows[::4])
+    by_file = json.loads(by_file.stdout)
+    slow_by_file = runner.invoke(app, ["eval", "--json", "--est", str(slow), "--gt", str(gt_tum)])
+    slow_by_file = json.loads(slow_by_file.stdout)
+    assert by_file["num_pairs"] == slow_by_file["num_pairs"] == len(rows[::4])
+    assert np.isclose(by_file["ate_trans_rmse_m"], slow_by_file["ate_trans_rmse_m"])
+    assert by_file["common"] == str(slow) and "common" not in slow_by_file
+    # the other way round: the same stamps
+    swapped = ate("--est", str(slow), "--common", str(fast))
+    assert swapped["num_pairs"] == common["num_pairs"]
+    assert np.isclose(swapped["ate_trans_rmse_m"], common["ate_trans_rmse_m"])
     far = tmp_path / "far.tum"
     far.write_text("0.105 0 0 0 0 0 0 1\n0.205 1 0 0 0 0 0 1\n")  # between the GT stamps
-    bad = runner.invoke(
-        app,
-        [
-            "eval",
-            "--est",
-            str(fast),
-            "-s",
-            "m3ed/s1",
-            "--data-root",
-            str(sim_root),
-            "--common",
-            str(far),
-            "--max-diff",
-            "0.001",
-        ],
-    )
-    assert bad.exit_code == 2 and "no reference stamp where both" in bad.stderr
+    seq = ["-s", "m3ed/s1", "--data-root", str(sim_root), "--max-diff", "0.001"]
+    bad = runner.invoke(app, ["eval", "--est", str(fast), *seq, "--common", str(far)])
+    assert bad.exit_code == 2 and f"{far}: no estimate within" in bad.stderr
+    first, second = tmp_path / "first.tum", tmp_path / "second.tum"
+    np.savetxt(first, rows[:12], fmt="%.9f")
+    np.savetxt(second, rows[15:], fmt="%.9f")
+    for ref in (seq, ["--gt", str(gt_tum)]):  # no stamp in common
+        bad = runner.invoke(app, ["eval", "--est", str(first), *ref, "--common", str(second)])
+        assert bad.exit_code == 2 and str(second) in bad.stderr and "Traceback" not in bad.output
+    gap, middle = tmp_path / "gap.tum", tmp_path / "middle.tum"
+    np.savetxt(gap, np.concatenate([rows[:5], rows[20:]]), fmt="%.9f")
+    np.savetxt(middle, rows[8:15], fmt="%.9f")
+    bad = runner.invoke(app, ["eval", "--est", str(gap), *seq, "--common", str(middle)])
+    assert bad.exit_code == 2 and "where both" in bad.stderr
 
 
 def _run_folder(root, name, sequence, est_path=None):
