@@ -43,6 +43,11 @@ def extrapolate(
     return T_world_b @ se3_exp(delta * ratio)
 
 
+def blend(T_world_a: np.ndarray, T_world_b: np.ndarray, fraction: float) -> np.ndarray:
+    """The pose ``fraction`` of the way from ``T_world_a`` (0) to ``T_world_b`` (1)."""
+    return T_world_a @ se3_exp(fraction * se3_log(invert_se3(T_world_a) @ T_world_b))
+
+
 def transform_points(T_a_b: np.ndarray, p_b: np.ndarray) -> np.ndarray:
     """(N, 3) points from frame b into frame a."""
     return p_b @ T_a_b[:3, :3].T + T_a_b[:3, 3]

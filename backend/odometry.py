@@ -21,6 +21,7 @@ from dataclasses import dataclass, field, replace
 import numpy as np
 
 from evvo.backend.geometry import (
+    blend,
     extrapolate,
     pixel_rays,
     reprojection_error_px,
@@ -101,6 +102,7 @@ class OdometryCounts:
     landmarks_triangulated: int = 0  # depth from the track's motion, not its disparity
     landmarks_kept: int = 0  # carried into the window that replaced a failed one (not created)
     poses_fused: int = 0  # steps tracked by events alone: PnP fused with the motion prediction
+    poses_between_frames: int = 0  # such steps written from the frame poses around them
     landmarks_behind: int = 0  # slid along their rays behind a camera that saw them: retired
     steps_localised_late: int = 0  # before the first map: localised against it once it came
 
@@ -212,6 +214,9 @@ class Odometry:
         # estimate is final, in time order, for :meth:`settled`
         self._held: list[_HeldStep] | None = []
         self._settled: list[StepPose] = []
+        # with between_frames_event_weight: the steps since the last frame step (``_anchor``)
+        self._between: list[StepPose] = []
+        self._anchor: StepPose | None = None
 
     @property
     def landmarks(self) -> dict[int, np.ndarray]:
@@ -307,7 +312,8 @@ class Odometry:
         if is_keyframe or pixel_sigma_px is None:
             self._history.add(t_us, T)
         pose = StepPose(t_us, T, source, int(inliers.sum()), int(seen.sum()), is_keyframe)
-        self._settle(pose, camera, track_ids, uv_px)
+        between = pixel_sigma_px is not None and not is_keyframe
+        self._settle(pose, camera, track_ids, uv_px, between)
         return pose
 
     # --- the steps before the first map ---------------------------------------------------------
@@ -329,16 +335,42 @@ class Odometry:
         nothing more waits."""
         held = [h.pose for h in self._held or []]
         self._held = None
-        return self.settled() + held
+        between, self._between = self._between, []  # no frame after them: as estimated
+        return self.settled() + held + between
 
-    def _settle(self, pose: StepPose, camera, track_ids, uv_px) -> None:
+    def _settle(self, pose: StepPose, camera, track_ids, uv_px, between: bool = False) -> None:
         if self._held is None:  # (the held steps went first, when this step made the map)
-            self._settled.append(pose)
+            self._settled += self._with_frame_poses(pose, between)
         elif len(self._held) < MAX_HELD_STEPS:
             self._held.append(_HeldStep(pose, camera, track_ids, uv_px))
         else:
             self._settled += [h.pose for h in self._held] + [pose]
             self._held = None
+
+    def _with_frame_poses(self, pose: StepPose, between: bool) -> list[StepPose]:
+        """The poses final with ``pose``: itself, unless ``backend.between_frames_event_weight``
+        holds it as a step ``between`` frames; a frame step's also releases the steps held
+        since the previous one, each moved onto the interpolation between the two frame poses
+        (up to the weight's fraction of the way back to its own estimate). Between frames the
+        event positions alone give a noisier pose than interpolating the frames' on smooth
+        motion (docs/benchmarks.md, "Poses between frames")."""
+        weight = self.config.between_frames_event_weight
+        if weight is None:
+            return [pose]
+        if between:
+            self._between.append(pose)
+            return []
+        out, a = self._between, self._anchor
+        if a is not None:
+            out = [replace(p, T_world_body=self._between_frames(p, a, pose, weight)) for p in out]
+            self.counts.poses_between_frames += len(out)
+        self._between, self._anchor = [], pose
+        return [*out, pose]
+
+    @staticmethod
+    def _between_frames(p: StepPose, a: StepPose, b: StepPose, weight: float) -> np.ndarray:
+        line = extrapolate(a.T_world_body, a.t_us, b.T_world_body, b.t_us, p.t_us)
+        return blend(line, p.T_world_body, weight)
 
     def _anchor_first_map(self, t_us, new_track_ids: np.ndarray, new: NewLandmarks, T_keyframe):
         """The run's first map (``new``, made for tracks ``new_track_ids`` at a keyframe guessed

@@ -400,6 +400,15 @@ class BackendConfig(_Section):
         description="a new landmark whose track was seen at the last keyframe must reproject "
         "there within this many px (its depth must agree with the track's motion); null: off",
     )
+    between_frames_event_weight: float | None = Field(
+        None,
+        ge=0,
+        le=1,
+        description="hybrid tracks: each step between frames (event positions alone) is "
+        "written once the next frame's pose is known, as the interpolation between the two "
+        "frame poses moved this fraction of the way to the step's own estimate (0: "
+        "interpolated, 1: its own); null: written at once, as estimated (no delay)",
+    )
     motion_prior_fraction: float | None = Field(
         0.6,
         gt=0,

@@ -433,6 +433,60 @@ def test_event_steps_are_fused_with_the_motion_prediction():
     assert rmse(err_fused) < 0.7 * rmse(err_alone), (rmse(err_fused), rmse(err_alone))
 
 
+def _written_poses(config: BackendConfig, n: int = 61):
+    """The poses :meth:`Odometry.settled` gives out (then ``release_held``) over frames every
+    third step and noisy event steps between (as in :func:`_run_with_noisy_event_steps`):
+    (poses in the order written, {t_us: true T_world_body}, steps settled with each step)."""
+    rng = np.random.default_rng(4)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, config)
+    written, truth, per_step = [], {}, []
+    for i, t_us, T_rel, ids, uv, z in _event_camera_steps(points, n, rng, 0.3):
+        at_frame = i % 3 == 0
+        if not at_frame:
+            uv = uv + rng.normal(0, 2.0, uv.shape)
+
+        def depth_fn(mask, z=z):
+            return z[mask], 0.01 * z[mask]
+
+        odo.process(t_us, "ev", ids, uv, depth_fn, at_frame, None if at_frame else 2.0)
+        settled = odo.settled()
+        written += settled
+        per_step.append(len(settled))
+        truth[t_us] = T_rel
+    written += odo.release_held()
+    return written, truth, per_step, odo
+
+
+def test_steps_between_frames_written_from_the_frame_poses_around_them():
+    now, truth, now_per_step, _ = _written_poses(BackendConfig())
+    line, _, per_step, odo = _written_poses(BackendConfig(between_frames_event_weight=0.0))
+    own, _, _, _ = _written_poses(BackendConfig(between_frames_event_weight=1.0))
+    for poses in (now, line, own):  # every step once, in time order
+        assert [p.t_us for p in poses] == sorted(truth)
+    # held until the next frame: nothing at the steps between, three at a frame
+    assert now_per_step[20:] == [1] * len(now_per_step[20:])
+    assert per_step[21:30] == [3, 0, 0] * 3
+    assert odo.counts.poses_between_frames == 40  # 20 frames after the first, two steps each
+    by_t = {p.t_us: p.T_world_body for p in line}
+    for t_us in (440_000, 460_000):  # on the line between the frames at 420 and 480 ms
+        a, b = by_t[420_000][:3, 3], by_t[480_000][:3, 3]
+        f = (t_us - 420_000) / 60_000
+        assert np.allclose(by_t[t_us][:3, 3], a + f * (b - a), atol=2e-4)
+    # weight 1: the steps' own estimates, only later; the frame steps the same in all three
+    assert all(np.allclose(p.T_world_body, q.T_world_body) for p, q in zip(now, own, strict=True))
+    assert all(np.allclose(by_t[p.t_us], p.T_world_body) for p in now if p.t_us % 60_000 == 0)
+    # the last steps (no frame after them) come out as estimated at the end
+    assert np.allclose(line[-1].T_world_body, now[-1].T_world_body)
+
+    def rmse(poses):
+        between = [p for p in poses if p.t_us % 60_000 and 200_000 < p.t_us < 1_180_000]
+        err = [np.linalg.norm(p.T_world_body[:3, 3] - truth[p.t_us][:3, 3]) for p in between]
+        return float(np.sqrt(np.mean(np.square(err))))
+
+    assert rmse(line) < 0.7 * rmse(now), (rmse(line), rmse(now))
+
+
 def test_without_a_velocity_the_event_steps_keep_their_pnp_pose():
     """One pose to extrapolate from gives no velocity: the prediction would pin a moving
     camera to that pose, so PnP stands (the review's case: a run's first steps)."""
