@@ -357,7 +357,7 @@ class Odometry:
         weight = self.config.between_frames_event_weight
         if weight is None:
             return [pose]
-        if between:
+        if between and len(self._between) < MAX_HELD_STEPS:  # (frames stopped: let go)
             self._between.append(pose)
             return []
         out, a = self._between, self._anchor

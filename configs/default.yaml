@@ -81,7 +81,7 @@ backend:
   triangulate_when_better: false
   keyframes_at_frames_only: null
   new_landmark_check_px: null
-  between_frames_event_weight: null
+  between_frames_event_weight: 0.0
   motion_prior_fraction: 0.6
   min_landmarks: 12
   max_jump_m: 1.0

@@ -401,13 +401,14 @@ class BackendConfig(_Section):
         "there within this many px (its depth must agree with the track's motion); null: off",
     )
     between_frames_event_weight: float | None = Field(
-        None,
+        0.0,
         ge=0,
         le=1,
         description="hybrid tracks: each step between frames (event positions alone) is "
         "written once the next frame's pose is known, as the interpolation between the two "
         "frame poses moved this fraction of the way to the step's own estimate (0: "
-        "interpolated, 1: its own); null: written at once, as estimated (no delay)",
+        "interpolated, the best on the m3ed and demo tuning seeds; 1: its own); null: written "
+        "at once, as estimated (no delay; docs/benchmarks.md, 'Poses between frames')",
     )
     motion_prior_fraction: float | None = Field(
         0.6,

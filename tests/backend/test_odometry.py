@@ -459,8 +459,8 @@ def _written_poses(config: BackendConfig, n: int = 61):
 
 
 def test_steps_between_frames_written_from_the_frame_poses_around_them():
-    now, truth, now_per_step, _ = _written_poses(BackendConfig())
-    line, _, per_step, odo = _written_poses(BackendConfig(between_frames_event_weight=0.0))
+    now, truth, now_per_step, _ = _written_poses(BackendConfig(between_frames_event_weight=None))
+    line, _, per_step, odo = _written_poses(BackendConfig())  # 0: the default
     own, _, _, _ = _written_poses(BackendConfig(between_frames_event_weight=1.0))
     for poses in (now, line, own):  # every step once, in time order
         assert [p.t_us for p in poses] == sorted(truth)
