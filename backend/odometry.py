@@ -60,6 +60,8 @@ PRIOR_MIN_SIGMA = 1e-4  # m and rad: keeps the prior's information finite
 # steps before the run's first map that wait to be localised against it (5 s at 100 Hz): past
 # that they are given out with the motion prediction, as they came
 MAX_HELD_STEPS = 500
+# frame poses further apart than this (dropped frames) leave the steps between as estimated
+MAX_INTERPOLATED_GAP_US = 250_000
 # their localisation's prior: each near the pose after it, within a brisk motion (sigmas per
 # second between the two)
 HELD_PRIOR_M_PER_S = 1.0
@@ -321,18 +323,19 @@ class Odometry:
     def settled(self) -> list[StepPose]:
         """The poses final since the last call, in time order (each step once).
 
-        A step's pose is final when :meth:`process` returns it, except before the run's first
-        map: there is nothing to localise against yet, so those steps carry the motion
-        prediction (the identity) and wait. When the first map is made, each is localised by
-        PnP against it, back from the map's keyframe (:meth:`_localise_held`), so the motion
-        of the first frames is not lost (a map that starts a frame late otherwise leaves the
-        camera still until then)."""
+        A step's pose is final when :meth:`process` returns it, except for the steps between
+        frames with ``backend.between_frames_event_weight`` (final at the next frame step:
+        :meth:`_with_frame_poses`) and before the run's first map: there is nothing to
+        localise against yet, so those steps carry the motion prediction (the identity) and
+        wait. When the first map is made, each is localised by PnP against it, back from the
+        map's keyframe (:meth:`_localise_held`), so the motion of the first frames is not lost
+        (a map that starts a frame late otherwise leaves the camera still until then)."""
         out, self._settled = self._settled, []
         return out
 
     def release_held(self) -> list[StepPose]:
-        """At the end of a run: the poses still waiting for a first map (as given), then
-        nothing more waits."""
+        """At the end of a run: the poses still waiting for a first map or for a frame after
+        them (as given), then nothing more waits."""
         held = [h.pose for h in self._held or []]
         self._held = None
         between, self._between = self._between, []  # no frame after them: as estimated
@@ -357,11 +360,14 @@ class Odometry:
         weight = self.config.between_frames_event_weight
         if weight is None:
             return [pose]
-        if between and len(self._between) < MAX_HELD_STEPS:  # (frames stopped: let go)
-            self._between.append(pose)
-            return []
+        if between:
+            if len(self._between) < MAX_HELD_STEPS:
+                self._between.append(pose)
+                return []
+            out, self._between, self._anchor = [*self._between, pose], [], None
+            return out  # the frames stopped: as estimated
         out, a = self._between, self._anchor
-        if a is not None:
+        if a is not None and pose.t_us - a.t_us <= MAX_INTERPOLATED_GAP_US:
             out = [replace(p, T_world_body=self._between_frames(p, a, pose, weight)) for p in out]
             self.counts.poses_between_frames += len(out)
         self._between, self._anchor = [], pose
