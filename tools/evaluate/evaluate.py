@@ -103,7 +103,7 @@ def evaluate_files(
 
 
 def _estimate_at_gt(est: Trajectory, ref: Trajectory, sequence: str, max_diff_s: float):
-    """:func:`estimate_at` the GT stamps, none of them a one-line error."""
+    """:func:`estimate_at` the GT stamps; a one-line error if it has none of them."""
     at = estimate_at(est, ref.t_s, max_diff_s)
     if not len(at):
         raise TrajectoryError(
