@@ -206,6 +206,11 @@ class RigTracker:
         pairs = np.array([known[k] for k in ids.tolist()], np.float64).reshape(-1, 2)
         return pairs[:, 0], pairs[:, 1]
 
+    def frame_confirmed(self, ids: np.ndarray) -> np.ndarray | None:
+        """(N,) bool: whether KLT confirmed the tracks ``ids`` at the last frame (see
+        :meth:`HybridTracker.confirmed_at_last_frame`); None in ``events`` mode."""
+        return self.tracker.confirmed_at_last_frame(ids)
+
     def frame_positions(self) -> tuple[np.ndarray, np.ndarray]:
         """(ids (N,), raw frame-camera pixels (N, 2)): where the tracks are in the frame."""
         tr = self.tracker.tracks

@@ -39,6 +39,8 @@ class TrackStep:
         disparity_px: (N,) disparity the side-by-side tracker measured at this frame for each
             track (network modes), else None: the depth module reuses it.
         disparity_sigma_px: (N,) its sigma, px, with ``disparity_px``.
+        klt_confirmed: (N,) bool at a ``hybrid`` frame: whether KLT confirmed each track's
+            position there (False: it kept the event network's prediction), else None.
     """
 
     t_us: int
@@ -49,6 +51,7 @@ class TrackStep:
     depth_m: np.ndarray | None = None
     disparity_px: np.ndarray | None = None
     disparity_sigma_px: np.ndarray | None = None
+    klt_confirmed: np.ndarray | None = None
 
     def __len__(self) -> int:
         return len(self.ids)
@@ -162,7 +165,17 @@ def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> 
         if frame is not None:  # at a frame the tracks are measured in the frame (KLT)
             ids, uv = tracker.frame_positions()
             d, sigma = tracker.frame_disparities(t, ids) or (None, None)
-            yield TrackStep(t, fr_cam, ids, uv, frame, disparity_px=d, disparity_sigma_px=sigma)
+            confirmed = tracker.frame_confirmed(ids)
+            yield TrackStep(
+                t,
+                fr_cam,
+                ids,
+                uv,
+                frame,
+                disparity_px=d,
+                disparity_sigma_px=sigma,
+                klt_confirmed=confirmed,
+            )
         else:
             ids, uv = tracker.positions()
             yield TrackStep(t, ev_cam, ids, uv, None)

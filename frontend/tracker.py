@@ -151,6 +151,7 @@ class HybridTracker:
         self.record_history = record_history
         self._frame: np.ndarray | None = None
         self._frame_positions: dict[int, np.ndarray] = {}
+        self._unconfirmed: set[int] = set()  # tracks KLT did not confirm at the last frame
         self._pending = _PendingEvents()
         self._speed_px_per_us = 0.0  # median image speed of the tracks at the last step
 
@@ -282,6 +283,7 @@ class HybridTracker:
         track whose new offset is NaN keeps its previous one.
         """
         self.flush()
+        self._unconfirmed = set()
         t = self.tracks
         if not len(t):
             self._frame = image
@@ -301,6 +303,7 @@ class HybridTracker:
                 refined[retry[ok_p]] = plain[ok_p]
                 ok[retry[ok_p]] = True
             frame_uv = np.where(ok[:, None], refined.astype(np.float64), frame_uv)
+            self._unconfirmed = set(t.ids[~ok].tolist())
         if offset_fn is not None:
             offset = np.asarray(offset_fn(frame_uv), np.float64).reshape(-1, 2)
             known = np.isfinite(offset).all(axis=1)
@@ -318,6 +321,14 @@ class HybridTracker:
         self._record(t_us, replace=True)
         self._frame = image
         self._frame_positions = {int(k): p.copy() for k, p in zip(t.ids, frame_uv, strict=True)}
+
+    def confirmed_at_last_frame(self, ids: np.ndarray) -> np.ndarray | None:
+        """(N,) bool: whether KLT confirmed each track's position at the last frame (False:
+        it kept its event prediction; a track started at or after that frame counts as
+        confirmed); None in ``events`` mode, where no KLT runs."""
+        if self.config.mode != TrackMode.hybrid:
+            return None
+        return np.array([int(k) not in self._unconfirmed for k in ids], bool)
 
     def _position_at_last_frame(self, track_id: int) -> np.ndarray:
         return self._frame_positions[int(track_id)]

@@ -140,6 +140,35 @@ def test_klt_at_a_frame_keeps_the_event_prediction_on_a_repeating_texture(monkey
     )
 
 
+def test_a_frame_reports_which_tracks_klt_confirmed():
+    """A track whose KLT passes both fail at a frame (here: the frame is blank) keeps its event
+    prediction and is reported unconfirmed; a track started after that frame counts as
+    confirmed; ``events`` mode runs no KLT and reports nothing."""
+    import cv2
+
+    rng = np.random.default_rng(1)
+    texture = cv2.GaussianBlur((rng.random((96, 128)) * 255).astype(np.float32), (0, 0), 1.5)
+    frame = cv2.normalize(texture, None, 0, 255, cv2.NORM_MINMAX).astype(np.uint8)
+    blank = np.full_like(frame, 128)
+    config = TrackerConfig(mode=TrackMode.hybrid, max_patch_shift_px=0.0)
+    tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (128, 96))
+    start = np.array([[40.0, 40.0], [80.0, 50.0]])
+    tracker.add(np.array([0, 1]), start, frame, 0)
+    tracker.frame(frame, 0)
+    tracker.frame(frame, 40_000)  # nothing moved: KLT confirms both
+    assert tracker.confirmed_at_last_frame(np.array([0, 1])).tolist() == [True, True]
+    predicted = start + np.array([[1.5, 0.0], [0.0, -1.0]])  # the network's motion
+    tracker.tracks.uv = predicted.copy()
+    tracker.frame(blank, 80_000)
+    np.testing.assert_allclose(tracker.tracks.uv, predicted)
+    tracker.add(np.array([2]), np.array([[60.0, 30.0]]), frame, 80_000)
+    assert tracker.confirmed_at_last_frame(np.array([0, 1, 2])).tolist() == [False, False, True]
+    events = HybridTracker(
+        TrackerNet.from_preset("cpu"), TrackerConfig(mode=TrackMode.events), (128, 96)
+    )
+    assert events.confirmed_at_last_frame(np.array([0])) is None
+
+
 def _sparse_window(rng, t0_us, n=20, centre=(32, 24)):
     """n events near ``centre`` in [t0_us, t0_us + 10 ms), time-ordered."""
     x = np.clip(rng.normal(centre[0], 4, n), 0, 63).astype(np.uint16)

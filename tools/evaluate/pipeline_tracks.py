@@ -17,6 +17,12 @@ A *slip* is a step where a track's error grew by more than ``slip_px`` since its
 in the same camera: a jump (a wrong match at a frame, a period of a repeating texture), not
 slow drift. Statistics and the CSV start at each track's second step: at its first the error
 is 0 by construction.
+
+With ``hybrid`` tracks the frame camera's observations are also split by what KLT did at that
+frame (``at_frames_by_klt``): confirmed (and never left unconfirmed before), unconfirmed (the
+track kept the event network's prediction), and confirmed after an earlier unconfirmed frame
+(KLT then follows whatever lies at the predicted position, so such a track seldom comes back
+to its point).
 """
 
 from __future__ import annotations
@@ -40,6 +46,7 @@ from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.run import recorded_motion
 
 AGE_BINS_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, float("inf"))
+KLT_CLASSES = ("confirmed", "unconfirmed", "after_unconfirmed")
 ERRORS_CSV = "track_errors.csv"
 PLOT_NAME = "track_errors.png"
 MOTION_TOLERANCE_M = 1e-4
@@ -54,6 +61,8 @@ class TrackErrors:
         self._last: dict[tuple[str, int], float] = {}  # (camera, id) -> error at its last step
         self.slips: dict[str, int] = {}
         self.tracks_with_slip: set[int] = set()
+        self.by_klt: dict[str, list[np.ndarray]] = {}  # class -> errors (KLT_CLASSES)
+        self._ever_unconfirmed: set[int] = set()
 
     def add(
         self,
@@ -63,9 +72,11 @@ class TrackErrors:
         uv_px: np.ndarray,
         error_px: np.ndarray,
         age_us: np.ndarray,
+        klt_confirmed: np.ndarray | None = None,
     ) -> None:
         """One step of ``camera``: track ids (N,), undistorted positions (N, 2) px, errors (N,)
-        px and ages (N,) us (0: the track's first step, counted in no statistic)."""
+        px and ages (N,) us (0: the track's first step, counted in no statistic); at a
+        ``hybrid`` frame, whether KLT confirmed each position (N,) bool."""
         previous = np.array([self._last.get((camera, int(k)), np.nan) for k in ids])
         slipped = error_px - previous > self.slip_px  # NaN (first step here): no slip
         self.slips[camera] = self.slips.get(camera, 0) + int(slipped.sum())
@@ -73,22 +84,28 @@ class TrackErrors:
         self._last.update(((camera, int(k)), float(e)) for k, e in zip(ids, error_px, strict=True))
         later = age_us > 0
         self.rows.append((t_us, camera, ids[later], uv_px[later], error_px[later], age_us[later]))
+        if klt_confirmed is not None:
+            self._add_klt(ids, error_px, klt_confirmed, later)
+
+    def _add_klt(self, ids, error_px, confirmed, later) -> None:
+        before = np.array([int(k) in self._ever_unconfirmed for k in ids], bool)
+        classes = {
+            "confirmed": confirmed & ~before,
+            "unconfirmed": ~confirmed,
+            "after_unconfirmed": confirmed & before,
+        }
+        for name, sel in classes.items():
+            self.by_klt.setdefault(name, []).append(error_px[sel & later])
+        self._ever_unconfirmed.update(int(k) for k in ids[~confirmed])
 
     def summary(self, camera: str | None = None) -> dict:
         rows = [r for r in self.rows if camera is None or r[1] == camera]
         error = np.concatenate([r[4] for r in rows]) if rows else np.zeros(0)
         age_s = np.concatenate([r[5] for r in rows]) * 1e-6 if rows else np.zeros(0)
         slips = sum(self.slips.values()) if camera is None else self.slips.get(camera, 0)
-        out = {"num_observations": len(error), "num_slips": slips}
+        out = {**_error_stats(error), "num_slips": slips}
         if not len(error):
             return out
-        out.update(
-            median_error_px=float(np.median(error)),
-            p90_error_px=float(np.percentile(error, 90)),
-            mean_error_px=float(error.mean()),
-            within_1px=float((error <= 1.0).mean()),
-            within_3px=float((error <= 3.0).mean()),
-        )
         lower, by_age = 0.0, []
         for upper in AGE_BINS_S:
             sel = (age_s >= lower) & (age_s < upper)
@@ -97,6 +114,13 @@ class TrackErrors:
             lower = upper
         out["median_error_px_by_age_s"] = by_age  # [from, to, observations, median]
         return out
+
+    def klt_summary(self) -> dict | None:
+        """The frame camera's errors per KLT outcome (:data:`KLT_CLASSES`); None without
+        ``hybrid`` frames."""
+        if not self.by_klt:
+            return None
+        return {name: _error_stats(np.concatenate(self.by_klt[name])) for name in KLT_CLASSES}
 
     def write_csv(self, path: Path, t_origin_us: int) -> None:
         """Every counted observation; times in s from ``t_origin_us``."""
@@ -108,6 +132,20 @@ class TrackErrors:
                 for k, (u, v), e, a in zip(ids, uv, error, age_us, strict=True):
                     uve = [f"{u:.3f}", f"{v:.3f}", f"{e:.4f}"]
                     w.writerow([t_s, camera, int(k), *uve, f"{a * 1e-6:.6f}"])
+
+
+def _error_stats(error: np.ndarray) -> dict:
+    """Count, median, p90, mean and the shares within 1 / 3 px of errors (N,) px."""
+    out: dict = {"num_observations": len(error)}
+    if len(error):
+        out.update(
+            median_error_px=float(np.median(error)),
+            p90_error_px=float(np.percentile(error, 90)),
+            mean_error_px=float(error.mean()),
+            within_1px=float((error <= 1.0).mean()),
+            within_3px=float((error <= 3.0).mean()),
+        )
+    return out
 
 
 class _ExactPoses:
@@ -222,7 +260,12 @@ def evaluate_pipeline_tracks(
                 keep = np.isfinite(error)  # inf: behind the camera, not judged
                 ids = step.ids[judged][keep]
                 age_us = np.array([step.t_us - first_us[int(k)] for k in ids], np.int64)
-                errors.add(step.t_us, step.camera, ids, uv[judged][keep], error[keep], age_us)
+                confirmed = step.klt_confirmed
+                if confirmed is not None:
+                    confirmed = confirmed[judged][keep]
+                errors.add(
+                    step.t_us, step.camera, ids, uv[judged][keep], error[keep], age_us, confirmed
+                )
                 bar.advance((step.t_us - t_done) * 1e-6, f"{(step.t_us - t0) * 1e-6:.2f} s")
                 t_done = step.t_us
         finally:
@@ -240,6 +283,9 @@ def evaluate_pipeline_tracks(
         **errors.summary(),
         "per_camera": {name: errors.summary(name) for name in sorted(errors.slips)},
     }
+    by_klt = errors.klt_summary()
+    if by_klt is not None:
+        result["at_frames_by_klt"] = by_klt
     if out_dir is not None:
         out_dir = Path(out_dir)
         out_dir.mkdir(parents=True, exist_ok=True)

@@ -58,6 +58,17 @@ def test_klt_tracks_are_judged_and_written(sim_root, tmp_path):
     assert (tmp_path / "track_errors.png").read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
 
 
+def test_hybrid_frame_observations_are_split_by_klt(sim_root):
+    cfg = run_config(None, ["output.progress=false", "data.t1_s=0.2"], "hybrid", "gt")
+    result = evaluate_pipeline_tracks("m3ed/side", cfg, sim_root)
+    by_klt = result["at_frames_by_klt"]
+    assert set(by_klt) == {"confirmed", "unconfirmed", "after_unconfirmed"}
+    counted = sum(s["num_observations"] for s in by_klt.values())
+    assert counted == result["per_camera"]["ovc/left"]["num_observations"]  # frames only
+    assert by_klt["confirmed"]["num_observations"] > 0
+    assert "at_frames_by_klt" not in _evaluate(sim_root, "klt")
+
+
 def test_points_from_the_depth_maps_sit_on_the_gt_tracks(sim_root, monkeypatch):
     """The path every tracker but gt takes: the point from the GT depth maps at the track's
     first pixel (moved with the exact poses), not the GT track's own depth."""
@@ -99,6 +110,29 @@ def test_a_jump_is_a_slip_slow_drift_is_not():
     summary = errors.summary("cam")  # the first step (age 0, error 0 by construction): out
     assert summary["num_observations"] == 6 and summary["num_slips"] == 1
     assert summary["within_1px"] == pytest.approx(2 / 6)
+
+
+def test_hybrid_frame_errors_are_split_by_what_klt_did():
+    errors = TrackErrors(slip_px=3.0)
+    ids, uv = np.array([1, 2, 3]), np.zeros((3, 2))
+    assert errors.klt_summary() is None
+    steps = [  # (errors, confirmed): track 2 is unconfirmed at the second frame
+        ([0.0, 0.0, 0.0], [True, True, True]),
+        ([0.1, 5.0, 0.2], [True, False, True]),
+        ([0.2, 6.0, 0.3], [True, True, True]),
+    ]
+    for t_us, (e, ok) in enumerate(steps):
+        errors.add(t_us, "frame", ids, uv, np.array(e), np.full(3, t_us), np.array(ok))
+    errors.add(9, "events", ids, uv, np.full(3, 9.0), np.full(3, 9))  # between frames: none
+    by_klt = errors.klt_summary()
+    assert {k: v["num_observations"] for k, v in by_klt.items()} == {
+        "confirmed": 4,  # the first frame is every track's start (age 0): not counted
+        "unconfirmed": 1,
+        "after_unconfirmed": 1,
+    }
+    assert by_klt["unconfirmed"]["median_error_px"] == 5.0
+    assert by_klt["after_unconfirmed"]["median_error_px"] == 6.0
+    assert by_klt["confirmed"]["median_error_px"] == pytest.approx(0.2)  # 0.1, 0.2, 0.2, 0.3
 
 
 def test_a_wrong_or_missing_simulation_record_or_depth_is_refused(sim_root, tmp_path):
