@@ -211,8 +211,9 @@ class TrackerConfig(_Section):
 class DisparityConfig(_Section):
     """The sparse disparity module between frame camera and event camera."""
 
-    # classical: needs no ground truth and gives the best odometry of the two modules so far
-    # (docs/benchmarks.md); learned and gt are selectable
+    # classical: needs no ground truth and no network (about a seventh of learned's compute
+    # with klt tracks); learned gives the better odometry on most benchmarked seeds of both
+    # presets (README, docs/benchmarks.md); gt needs the simulator's files
     method: DisparityMethod = Field(DisparityMethod.classical, strict=False)
     preset: NetworkPreset = Field(NetworkPreset.cpu, strict=False)
     checkpoint: Path | None = Field(None, strict=False, description="weights file")
