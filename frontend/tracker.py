@@ -324,8 +324,9 @@ class HybridTracker:
 
     def confirmed_at_last_frame(self, ids: np.ndarray) -> np.ndarray | None:
         """(N,) bool: whether KLT confirmed each track's position at the last frame (False:
-        it kept its event prediction; a track started at or after that frame counts as
-        confirmed); None in ``events`` mode, where no KLT runs."""
+        it kept its event prediction; a track started at or after that frame, or at a frame
+        where no KLT ran (the first), counts as confirmed); None in ``events`` mode, where no
+        KLT runs."""
         if self.config.mode != TrackMode.hybrid:
             return None
         return np.array([int(k) not in self._unconfirmed for k in ids], bool)

@@ -280,7 +280,7 @@ def _eval_pipeline_tracks(
 ) -> None:
     import sys
 
-    from evvo.tools.evaluate.pipeline_tracks import evaluate_pipeline_tracks
+    from evvo.tools.evaluate.pipeline_tracks import KLT_CLASSES, evaluate_pipeline_tracks
 
     show_bar = cfg.output.progress and not json_out and sys.stderr.isatty()
     result = evaluate_pipeline_tracks(sequence, cfg, data_root, out, slip_px, show_bar)
@@ -304,15 +304,10 @@ def _eval_pipeline_tracks(
             f"{s['within_1px']:.3f}, within 3 px {s['within_3px']:.3f}, {s['num_slips']} slips "
             f"(> {slip_px:g} px in one step)"
         )
-    labels = {
-        "confirmed": "confirmed by KLT",
-        "unconfirmed": "unconfirmed (event prediction kept)",
-        "after_unconfirmed": "confirmed after an unconfirmed frame",
-    }
     for name, s in result.get("at_frames_by_klt", {}).items():
         if s["num_observations"]:
             typer.echo(
-                f"  at frames, {labels[name]}: {s['num_observations']} observations, error "
+                f"  at frames, {KLT_CLASSES[name]}: {s['num_observations']} observations, error "
                 f"median {s['median_error_px']:.2f} px, p90 {s['p90_error_px']:.2f} px, within "
                 f"3 px {s['within_3px']:.3f}"
             )

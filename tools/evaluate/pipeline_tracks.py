@@ -46,7 +46,12 @@ from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.run import recorded_motion
 
 AGE_BINS_S = (0.05, 0.1, 0.2, 0.5, 1.0, 2.0, float("inf"))
-KLT_CLASSES = ("confirmed", "unconfirmed", "after_unconfirmed")
+# the hybrid frame observations by what KLT did there (``at_frames_by_klt``), with their labels
+KLT_CLASSES = {
+    "confirmed": "confirmed by KLT",
+    "unconfirmed": "unconfirmed (event prediction kept)",
+    "after_unconfirmed": "confirmed after an unconfirmed frame",
+}
 ERRORS_CSV = "track_errors.csv"
 PLOT_NAME = "track_errors.png"
 MOTION_TOLERANCE_M = 1e-4
@@ -61,8 +66,8 @@ class TrackErrors:
         self._last: dict[tuple[str, int], float] = {}  # (camera, id) -> error at its last step
         self.slips: dict[str, int] = {}
         self.tracks_with_slip: set[int] = set()
-        self.by_klt: dict[str, list[np.ndarray]] = {}  # class -> errors (KLT_CLASSES)
-        self._ever_unconfirmed: set[int] = set()
+        self._by_klt: dict[str, list[np.ndarray]] = {}  # KLT_CLASSES key -> [(N,) px errors]
+        self._ever_unconfirmed: set[int] = set()  # tracks KLT left unconfirmed at some frame
 
     def add(
         self,
@@ -76,7 +81,8 @@ class TrackErrors:
     ) -> None:
         """One step of ``camera``: track ids (N,), undistorted positions (N, 2) px, errors (N,)
         px and ages (N,) us (0: the track's first step, counted in no statistic); at a
-        ``hybrid`` frame, whether KLT confirmed each position (N,) bool."""
+        ``hybrid`` frame, whether KLT confirmed each position (N,) bool (then call
+        :meth:`note_unconfirmed` with the whole step's tracks)."""
         previous = np.array([self._last.get((camera, int(k)), np.nan) for k in ids])
         slipped = error_px - previous > self.slip_px  # NaN (first step here): no slip
         self.slips[camera] = self.slips.get(camera, 0) + int(slipped.sum())
@@ -87,7 +93,16 @@ class TrackErrors:
         if klt_confirmed is not None:
             self._add_klt(ids, error_px, klt_confirmed, later)
 
-    def _add_klt(self, ids, error_px, confirmed, later) -> None:
+    def note_unconfirmed(self, ids: np.ndarray, klt_confirmed: np.ndarray) -> None:
+        """Remember the tracks (N,) KLT left unconfirmed at a frame ((N,) bool False), judged
+        there or not: their later frames count as ``after_unconfirmed``."""
+        self._ever_unconfirmed.update(int(k) for k in ids[~klt_confirmed])
+
+    def _add_klt(
+        self, ids: np.ndarray, error_px: np.ndarray, confirmed: np.ndarray, later: np.ndarray
+    ) -> None:
+        """Errors (N,) px of a frame's tracks ids (N,) into the KLT classes: ``confirmed``
+        (N,) bool at this frame, ``later`` (N,) bool past the track's first step."""
         before = np.array([int(k) in self._ever_unconfirmed for k in ids], bool)
         classes = {
             "confirmed": confirmed & ~before,
@@ -95,15 +110,15 @@ class TrackErrors:
             "after_unconfirmed": confirmed & before,
         }
         for name, sel in classes.items():
-            self.by_klt.setdefault(name, []).append(error_px[sel & later])
-        self._ever_unconfirmed.update(int(k) for k in ids[~confirmed])
+            self._by_klt.setdefault(name, []).append(error_px[sel & later])
 
     def summary(self, camera: str | None = None) -> dict:
         rows = [r for r in self.rows if camera is None or r[1] == camera]
         error = np.concatenate([r[4] for r in rows]) if rows else np.zeros(0)
         age_s = np.concatenate([r[5] for r in rows]) * 1e-6 if rows else np.zeros(0)
         slips = sum(self.slips.values()) if camera is None else self.slips.get(camera, 0)
-        out = {**_error_stats(error), "num_slips": slips}
+        stats = _error_stats(error)
+        out = {"num_observations": stats.pop("num_observations"), "num_slips": slips, **stats}
         if not len(error):
             return out
         lower, by_age = 0.0, []
@@ -118,9 +133,9 @@ class TrackErrors:
     def klt_summary(self) -> dict | None:
         """The frame camera's errors per KLT outcome (:data:`KLT_CLASSES`); None without
         ``hybrid`` frames."""
-        if not self.by_klt:
+        if not self._by_klt:
             return None
-        return {name: _error_stats(np.concatenate(self.by_klt[name])) for name in KLT_CLASSES}
+        return {name: _error_stats(np.concatenate(self._by_klt[name])) for name in KLT_CLASSES}
 
     def write_csv(self, path: Path, t_origin_us: int) -> None:
         """Every counted observation; times in s from ``t_origin_us``."""
@@ -266,6 +281,8 @@ def evaluate_pipeline_tracks(
                 errors.add(
                     step.t_us, step.camera, ids, uv[judged][keep], error[keep], age_us, confirmed
                 )
+                if step.klt_confirmed is not None:
+                    errors.note_unconfirmed(step.ids, step.klt_confirmed)
                 bar.advance((step.t_us - t_done) * 1e-6, f"{(step.t_us - t0) * 1e-6:.2f} s")
                 t_done = step.t_us
         finally:

@@ -123,6 +123,7 @@ def test_hybrid_frame_errors_are_split_by_what_klt_did():
     ]
     for t_us, (e, ok) in enumerate(steps):
         errors.add(t_us, "frame", ids, uv, np.array(e), np.full(3, t_us), np.array(ok))
+        errors.note_unconfirmed(ids, np.array(ok))
     errors.add(9, "events", ids, uv, np.full(3, 9.0), np.full(3, 9))  # between frames: none
     by_klt = errors.klt_summary()
     assert {k: v["num_observations"] for k, v in by_klt.items()} == {
