@@ -103,6 +103,14 @@ class TrainTrackerConfig(BaseModel):
     rotation_deg: float = Field(15.0, ge=0)
     scale: float = Field(0.1, ge=0)
     translation_px: float = Field(3.0, ge=0)
+    frame_every_steps: int | None = Field(
+        None,
+        gt=0,
+        description="frames within the unroll, as the hybrid tracker meets them: after every N "
+        "steps the estimate moves to the GT position plus Gaussian noise of frame_noise_px "
+        "(KLT's answer) and the next patch is cut there, the recurrent state kept (None: off)",
+    )
+    frame_noise_px: float = Field(0.3, ge=0, description="sigma of that KLT answer, px per axis")
     supervision: Literal["tracks", "pose"] = Field(
         "tracks", description="GT tracks, or pose supervision (DLT + reprojection, fine-tuning)"
     )
@@ -122,6 +130,8 @@ class TrainTrackerConfig(BaseModel):
     def _pose_needs_the_aligned_rig(self) -> TrainTrackerConfig:
         if self.supervision == "pose" and any(r != RigKind.aligned for r in self.data.rigs or []):
             raise ValueError("pose supervision needs aligned-rig sequences (data.rigs: [aligned])")
+        if self.supervision == "pose" and self.frame_every_steps is not None:
+            raise ValueError("frame_every_steps moves the tracks to their GT: not with pose")
         return self
 
 
@@ -174,7 +184,9 @@ def _unroll(
     rng: np.random.Generator | None,
 ):
     """Run the network on its own predictions; yields (step j, patch centres (K, 2), predicted
-    displacement (K, 2) tensor in the image frame) and advances the estimate after each."""
+    displacement (K, 2) tensor in the image frame) and advances the estimate after each (to
+    the GT plus noise after every ``cfg.frame_every_steps``: a frame's KLT answer; no noise
+    when ``rng`` is None)."""
     start = seq.starts[start_index]
     device = next(net.parameters()).device
     templates = torch.from_numpy(start.templates[track_ids][:, None]).to(device)
@@ -210,6 +222,10 @@ def _unroll(
         pred = torch.einsum("nij,nj->ni", A_inv, pred_aug)  # back to the image frame
         yield j, centre, pred
         estimate = centre + pred.detach().cpu().numpy()
+        if cfg.frame_every_steps and j % cfg.frame_every_steps == 0:
+            estimate = start.gt_uv[track_ids][:, j].astype(np.float64)
+            if rng is not None:
+                estimate += rng.normal(0.0, cfg.frame_noise_px, estimate.shape)
 
 
 def _truncated_l1(pred: torch.Tensor, target: np.ndarray) -> torch.Tensor:

@@ -92,6 +92,7 @@ def test_bad_training_configs(tmp_path):
         ("unknown: 1\n", "unknown"),
         ("data: {rigs: [beside]}\n", "rigs"),
         ("supervision: pose\ndata: {rigs: [aligned, m3ed]}\n", "aligned"),
+        ("supervision: pose\nframe_every_steps: 4\n", "frame_every_steps"),
     ):
         path.write_text(text)
         with pytest.raises(ConfigError, match=message):
@@ -140,6 +141,45 @@ def test_pose_supervision_is_consistent_and_trains(tiny_config):
         losses.append(loss.item())
     assert np.isfinite(losses).all() and np.mean(losses[-5:]) < 0.7 * np.mean(losses[:5])
     assert "endpoint_px" in info
+
+
+def test_frames_in_the_unroll_move_the_estimate_to_the_gt(tiny_config):
+    from evvo.tools.train.tracker import _unroll
+
+    seq = build_sequences(tiny_config)[0]
+    start = max(range(len(seq.starts)), key=lambda i: len(seq.starts[i].gt_uv))
+    gt = seq.starts[start].gt_uv
+    ids = np.arange(min(8, len(gt)))
+    net = TrackerNet.from_preset("cpu").eval()
+    cfg = tiny_config.model_copy(update={"frame_every_steps": 2})
+
+    def run(config, rng=None):
+        with torch.no_grad():
+            return [(c, p.numpy()) for _, c, p in _unroll(net, seq, start, ids, 3, config, rng)]
+
+    plain, framed = run(tiny_config), run(cfg)
+    # steps 1 and 2 as without frames; the patch of step 3 is cut at the GT of step 2
+    for (c0, p0), (c1, p1) in zip(plain[:2], framed[:2], strict=True):
+        np.testing.assert_array_equal(c0, c1)
+        np.testing.assert_allclose(p0, p1, atol=1e-6)
+    np.testing.assert_allclose(framed[2][0], gt[ids, 2], atol=1e-5)
+    np.testing.assert_allclose(plain[2][0], plain[1][0] + plain[1][1], atol=1e-5)
+    assert not np.allclose(plain[2][0], framed[2][0])
+    noisy = cfg.model_copy(update={"rotation_deg": 0.0, "scale": 0.0, "translation_px": 0.0})
+    centres = [c for c, _ in run(noisy, np.random.default_rng(0))]
+    offset = np.linalg.norm(centres[2] - gt[ids, 2], axis=1)
+    assert 0 < np.median(offset) < 4 * noisy.frame_noise_px
+
+
+def test_committed_demo_fine_tuning_configs_are_valid():
+    from pathlib import Path
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = load_train_config(root / "configs" / "train_tracker_demo_cpu.yaml")
+    assert cfg.data.preset == "demo" and cfg.frame_every_steps is None
+    frames = load_train_config(root / "configs" / "train_tracker_demo_frames_cpu.yaml")
+    assert frames.data == cfg.data and frames.frame_every_steps == 4
+    assert frames.init_checkpoint == Path("runs/train_tracker_demo_cpu/tracker.pt")
 
 
 def test_committed_fine_tuning_config_is_valid():
