@@ -63,9 +63,19 @@ def train_tracker_cmd(
     out: TrainOutOpt = Path("runs/train_tracker"),
     resume: ResumeOpt = None,
     ddp: DdpOpt = None,
+    validate: Annotated[
+        Path | None,
+        typer.Option(
+            "--validate",
+            help="no training: the held-out validation of the config, for these weights",
+        ),
+    ] = None,
     json_out: JsonOpt = False,
 ) -> None:
     """Train the tracker network (supervised by the simulator's GT tracks)."""
+    if validate is not None:
+        _validate_tracker(config_file, validate, json_out)
+        return
     summary = _train("tracker", config_file, out, resume, json_out, ddp)
     if json_out or summary is None:
         return
@@ -74,6 +84,21 @@ def train_tracker_cmd(
         f"trained {summary['iterations']} iterations in {summary['wall_s'] / 60:.1f} min; held-out "
         f"median endpoint error after {v['steps']} steps {v['median_endpoint_px']:.2f} px "
         f"(zero motion {v['zero_motion_median_endpoint_px']:.2f} px); weights {out / 'tracker.pt'}"
+    )
+
+
+def _validate_tracker(config_file: Path, weights: Path, json_out: bool) -> None:
+    from evvo.tools.train.tracker import load_train_config, validate_weights
+
+    cfg = load_train_config(config_file)
+    v = validate_weights(cfg, weights, progress=not json_out and sys.stderr.isatty())
+    if json_out:
+        print_json(v)
+        return
+    zero = v["zero_motion_median_endpoint_px"]
+    typer.echo(
+        f"{weights}: held-out median endpoint error after {v['steps']} steps "
+        f"{v['median_endpoint_px']:.2f} px (zero motion {zero:.2f} px)"
     )
 
 

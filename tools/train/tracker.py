@@ -430,6 +430,15 @@ def validate(net: TrackerNet, seq: TrackSequence, cfg: TrainTrackerConfig) -> di
     }
 
 
+def validate_weights(cfg: TrainTrackerConfig, weights: Path, progress: bool = False) -> dict:
+    """:func:`validate` of the network in ``weights`` on the held-out (last) sequence of
+    ``cfg``, without training: how another file (committed weights, a checkpoint of another
+    run) does on this run's validation."""
+    torch.set_num_threads(cfg.threads)
+    held_out = build_sequences(cfg, progress, [len(cfg.data.seeds) - 1])[0]
+    return {"weights": str(weights), **validate(load_tracker(weights), held_out, cfg)}
+
+
 def save_checkpoint(
     path: Path,
     net,

@@ -83,6 +83,18 @@ def test_train_command_writes_checkpoints_metrics_and_resumes(tiny_config, tmp_p
         ],
     )
     assert again.exit_code == 0, again.output
+    # --validate: the same held-out figure for the same weights, without training
+    checked = runner.invoke(
+        app,
+        ["train", "tracker", "-c", str(path), "--validate", str(out / "tracker.pt"), "--json"],
+    )
+    assert checked.exit_code == 0, checked.output
+    v = json.loads(checked.stdout)
+    assert v["median_endpoint_px"] == pytest.approx(summary["validation"]["median_endpoint_px"])
+    bad = runner.invoke(
+        app, ["train", "tracker", "-c", str(path), "--validate", str(tmp_path / "none.pt")]
+    )
+    assert bad.exit_code == 2 and "not found" in bad.output
 
 
 def test_bad_training_configs(tmp_path):
