@@ -14,6 +14,7 @@ from evvo.cli.base import (
     handle_errors,
     print_json,
 )
+from evvo.errors import ConfigError
 
 train_app = typer.Typer(
     help="Train the frontend networks on simulated sequences.", no_args_is_help=True
@@ -74,6 +75,8 @@ def train_tracker_cmd(
 ) -> None:
     """Train the tracker network (supervised by the simulator's GT tracks)."""
     if validate is not None:
+        if resume is not None or ddp is not None:
+            raise ConfigError("--validate trains nothing: it takes no --resume or --ddp")
         _validate_tracker(config_file, validate, json_out)
         return
     summary = _train("tracker", config_file, out, resume, json_out, ddp)

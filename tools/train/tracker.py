@@ -127,7 +127,7 @@ class TrainTrackerConfig(BaseModel):
         return schedule_at(self.unroll_schedule, iteration)
 
     @model_validator(mode="after")
-    def _pose_needs_the_aligned_rig(self) -> TrainTrackerConfig:
+    def _pose_supervision_is_consistent(self) -> TrainTrackerConfig:
         if self.supervision == "pose" and any(r != RigKind.aligned for r in self.data.rigs or []):
             raise ValueError("pose supervision needs aligned-rig sequences (data.rigs: [aligned])")
         if self.supervision == "pose" and self.frame_every_steps is not None:

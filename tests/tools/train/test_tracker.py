@@ -95,6 +95,11 @@ def test_train_command_writes_checkpoints_metrics_and_resumes(tiny_config, tmp_p
         app, ["train", "tracker", "-c", str(path), "--validate", str(tmp_path / "none.pt")]
     )
     assert bad.exit_code == 2 and "not found" in bad.output
+    both = runner.invoke(
+        app,
+        ["train", "tracker", "-c", str(path), "--validate", str(out / "tracker.pt"), "--ddp", "2"],
+    )
+    assert both.exit_code == 2 and "--validate" in both.output
 
 
 def test_bad_training_configs(tmp_path):
