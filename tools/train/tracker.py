@@ -108,7 +108,8 @@ class TrainTrackerConfig(BaseModel):
         gt=0,
         description="frames within the unroll, as the hybrid tracker meets them: after every N "
         "steps the estimate moves to the GT position plus Gaussian noise of frame_noise_px "
-        "(KLT's answer) and the next patch is cut there, the recurrent state kept (None: off)",
+        "(KLT's answer) and the next patch is cut there (plus the step's augmentation shift), "
+        "the recurrent state kept (None: off; validation runs without them)",
     )
     frame_noise_px: float = Field(0.3, ge=0, description="sigma of that KLT answer, px per axis")
     supervision: Literal["tracks", "pose"] = Field(
@@ -342,10 +343,10 @@ def train_tracker(
     rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)
     out_dir = Path(out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
-    train_set, held_out = _datasets(cfg, ctx, progress)
     net = TrackerNet.from_preset(cfg.preset)
-    if cfg.init_checkpoint is not None:
+    if cfg.init_checkpoint is not None:  # before the data: a bad file fails at once
         net.load_state_dict(load_tracker(cfg.init_checkpoint).state_dict())
+    train_set, held_out = _datasets(cfg, ctx, progress)
     net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
     first = 0
@@ -412,13 +413,16 @@ def train_tracker(
 
 @torch.no_grad()
 def validate(net: TrackerNet, seq: TrackSequence, cfg: TrainTrackerConfig) -> dict:
-    """Endpoint error after the longest unroll on a held-out sequence, against zero motion."""
+    """Endpoint error after the longest unroll on a held-out sequence, against zero motion;
+    without frames in the unroll (``frame_every_steps``), so that every config measures the
+    same thing."""
     net.eval()
     steps = max(s for _, s in cfg.unroll_schedule)
+    plain = cfg.model_copy(update={"frame_every_steps": None})
     errs, zero = [], []
     for si, start in enumerate(seq.starts):
         ids = np.arange(len(start.gt_uv))
-        _, info = unroll_loss(net, seq, si, ids, steps, cfg, None)
+        _, info = unroll_loss(net, seq, si, ids, steps, plain, None)
         errs.append(info["endpoint_px"])
         zero.append(
             float(np.median(np.linalg.norm(start.gt_uv[:, steps] - start.gt_uv[:, 0], axis=1)))
@@ -435,8 +439,9 @@ def validate_weights(cfg: TrainTrackerConfig, weights: Path, progress: bool = Fa
     ``cfg``, without training: how another file (committed weights, a checkpoint of another
     run) does on this run's validation."""
     torch.set_num_threads(cfg.threads)
+    net = load_tracker(weights)  # before the simulation: a bad file fails at once
     held_out = build_sequences(cfg, progress, [len(cfg.data.seeds) - 1])[0]
-    return {"weights": str(weights), **validate(load_tracker(weights), held_out, cfg)}
+    return {"weights": str(weights), **validate(net, held_out, cfg)}
 
 
 def save_checkpoint(

@@ -100,6 +100,28 @@ def test_train_command_writes_checkpoints_metrics_and_resumes(tiny_config, tmp_p
         ["train", "tracker", "-c", str(path), "--validate", str(out / "tracker.pt"), "--ddp", "2"],
     )
     assert both.exit_code == 2 and "--validate" in both.output
+    both = runner.invoke(
+        app,
+        [
+            "train",
+            "tracker",
+            "-c",
+            str(path),
+            "--validate",
+            str(out / "tracker.pt"),
+            "--resume",
+            str(out / "last.pt"),
+        ],
+    )
+    assert both.exit_code == 2 and "--validate" in both.output
+    # validation leaves out frames in the unroll: the same figure with frame_every_steps set
+    framed = tmp_path / "framed.yaml"
+    framed.write_text(json.dumps({**json.loads(path.read_text()), "frame_every_steps": 1}))
+    same = runner.invoke(
+        app,
+        ["train", "tracker", "-c", str(framed), "--validate", str(out / "tracker.pt"), "--json"],
+    )
+    assert json.loads(same.stdout)["median_endpoint_px"] == pytest.approx(v["median_endpoint_px"])
 
 
 def test_bad_training_configs(tmp_path):
