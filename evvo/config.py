@@ -461,7 +461,9 @@ class EvvoConfig(_Section):
     batch: BatchConfig = Field(default_factory=BatchConfig)
 
 
-def _format_validation_error(err: ValidationError, source: str) -> str:
+def format_validation_error(err: ValidationError, source: str) -> str:
+    """One line for a pydantic error: the source, the first bad key (``<root>`` for a check
+    across keys) and the message, with how many more there are."""
     first = err.errors()[0]
     key = ".".join(str(part) for part in first["loc"]) or "<root>"
     if first["type"] == "extra_forbidden":
@@ -532,7 +534,7 @@ def load_config(path: Path | str | None = None, overrides: Iterable[str] = ()) -
     try:
         return EvvoConfig.model_validate(data)
     except ValidationError as err:
-        raise ConfigError(_format_validation_error(err, source)) from None
+        raise ConfigError(format_validation_error(err, source)) from None
 
 
 def config_to_dict(config: EvvoConfig) -> dict[str, Any]:

@@ -16,6 +16,7 @@ import torch
 import yaml
 from pydantic import BaseModel, ValidationError
 
+from evvo.config import format_validation_error
 from evvo.errors import ConfigError
 from evvo.frontend.nets.tracker_net import count_parameters
 from evvo.tools.distributed.ddp import ddp_summary, weights_digest
@@ -34,9 +35,7 @@ def load_yaml_model(path: Path, model: type[M]) -> M:
     try:
         return model.model_validate(data)
     except ValidationError as err:
-        first = err.errors()[0]
-        key = ".".join(str(p) for p in first["loc"])
-        raise ConfigError(f"{path}: config key '{key}': {first['msg']}") from None
+        raise ConfigError(format_validation_error(err, str(path))) from None
 
 
 def save_checkpoint(
