@@ -151,7 +151,7 @@ class HybridTracker:
         self.record_history = record_history
         self._frame: np.ndarray | None = None
         self._frame_positions: dict[int, np.ndarray] = {}
-        self._unconfirmed: set[int] = set()  # tracks KLT did not confirm at the last frame
+        self._unconfirmed = np.zeros(0, np.int64)  # ids KLT did not confirm at the last frame
         self._pending = _PendingEvents()
         self._speed_px_per_us = 0.0  # median image speed of the tracks at the last step
 
@@ -283,7 +283,7 @@ class HybridTracker:
         track whose new offset is NaN keeps its previous one.
         """
         self.flush()
-        self._unconfirmed = set()
+        self._unconfirmed = np.zeros(0, np.int64)
         t = self.tracks
         if not len(t):
             self._frame = image
@@ -303,7 +303,7 @@ class HybridTracker:
                 refined[retry[ok_p]] = plain[ok_p]
                 ok[retry[ok_p]] = True
             frame_uv = np.where(ok[:, None], refined.astype(np.float64), frame_uv)
-            self._unconfirmed = set(t.ids[~ok].tolist())
+            self._unconfirmed = t.ids[~ok]
         if offset_fn is not None:
             offset = np.asarray(offset_fn(frame_uv), np.float64).reshape(-1, 2)
             known = np.isfinite(offset).all(axis=1)
@@ -329,7 +329,7 @@ class HybridTracker:
         KLT runs."""
         if self.config.mode != TrackMode.hybrid:
             return None
-        return np.array([int(k) not in self._unconfirmed for k in ids], bool)
+        return ~np.isin(ids, self._unconfirmed)
 
     def _position_at_last_frame(self, track_id: int) -> np.ndarray:
         return self._frame_positions[int(track_id)]

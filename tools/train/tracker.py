@@ -224,7 +224,7 @@ def _unroll(
         yield j, centre, pred
         estimate = centre + pred.detach().cpu().numpy()
         if cfg.frame_every_steps and j % cfg.frame_every_steps == 0:
-            estimate = start.gt_uv[track_ids][:, j].astype(np.float64)
+            estimate = start.gt_uv[track_ids, j].astype(np.float64)
             if rng is not None:
                 estimate += rng.normal(0.0, cfg.frame_noise_px, estimate.shape)
 
@@ -323,8 +323,12 @@ def _datasets(
         return sequences[:-1] or sequences, sequences[-1]
     n = len(cfg.data.seeds)
     train = build_sequences(cfg, progress, ctx.shard(list(range(n - 1)) or [0]))
-    held_out = build_sequences(cfg, progress, [n - 1])[0] if ctx.is_main else None
-    return train, held_out
+    return train, _held_out(cfg, progress) if ctx.is_main else None
+
+
+def _held_out(cfg: TrainTrackerConfig, progress: bool) -> TrackSequence:
+    """The sequence of the last seed, the one validation uses."""
+    return build_sequences(cfg, progress, [len(cfg.data.seeds) - 1])[0]
 
 
 def train_tracker(
@@ -440,8 +444,7 @@ def validate_weights(cfg: TrainTrackerConfig, weights: Path, progress: bool = Fa
     run) does on this run's validation."""
     torch.set_num_threads(cfg.threads)
     net = load_tracker(weights)  # before the simulation: a bad file fails at once
-    held_out = build_sequences(cfg, progress, [len(cfg.data.seeds) - 1])[0]
-    return {"weights": str(weights), **validate(net, held_out, cfg)}
+    return {"weights": str(weights), **validate(net, _held_out(cfg, progress), cfg)}
 
 
 def save_checkpoint(
