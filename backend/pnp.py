@@ -16,7 +16,6 @@ import numpy as np
 from evvo.backend.geometry import (
     pose_is_sane,
     project_pinhole,
-    project_world,
     se3_exp,
     se3_log,
     transform_points,
@@ -97,9 +96,6 @@ def solve_pnp(
     return PnPResult(True, T_world_body, inliers)
 
 
-_JACOBIAN_STEP = 1e-6  # of the numerical Jacobian, in the chart (rad, m)
-
-
 def fuse_with_prior(
     T_world_body: np.ndarray,
     T_prior: np.ndarray,
@@ -118,7 +114,8 @@ def fuse_with_prior(
     Minimises the reprojection errors of world points (N, 3) seen at undistorted pixels (N, 2)
     (each with sigma ``pixel_sigma_px``) plus a Gaussian prior centred on ``T_prior`` (isotropic
     sigmas, rotation in rad and translation in m, in the body frame), by Gauss-Newton from
-    ``T_world_body`` (a PnP pose) in the chart ``T @ se3_exp(xi)``. With few or noisy
+    ``T_world_body`` (a PnP pose) in the chart ``T @ se3_exp(xi)`` with the analytic Jacobian
+    (:func:`projection_jacobian`); points behind the camera are left out. With few or noisy
     observations the result moves towards the prior, with many precise ones it stays at PnP.
     """
     T = np.asarray(T_world_body, np.float64)
@@ -126,19 +123,40 @@ def fuse_with_prior(
         return np.asarray(T_prior, np.float64).copy()
     H_prior = np.diag([prior_sigma_rad**-2] * 3 + [prior_sigma_m**-2] * 3)
     for _ in range(iterations):
-        uv = _project_body(T, T_body_cam, K, points_world)
-        J = np.empty((uv.size, 6))
-        for i in range(6):
-            xi = np.zeros(6)
-            xi[i] = _JACOBIAN_STEP
-            J[:, i] = (_project_body(T @ se3_exp(xi), T_body_cam, K, points_world) - uv).ravel()
-        J /= _JACOBIAN_STEP
-        residual = (uv - uv_px).ravel()
+        uv, front, J = projection_jacobian(T, T_body_cam, K, points_world)
+        J = J[front].reshape(-1, 6)
+        residual = (uv - uv_px)[front].ravel()
         H = J.T @ J / pixel_sigma_px**2 + H_prior
         g = -J.T @ residual / pixel_sigma_px**2 + H_prior @ se3_log(invert_se3(T) @ T_prior)
         T = T @ se3_exp(np.linalg.solve(H, g))
     return T
 
 
-def _project_body(T_world_body, T_body_cam, K, points_world) -> np.ndarray:
-    return project_world(K, T_world_body @ T_body_cam, points_world)[0]
+def projection_jacobian(
+    T_world_body: np.ndarray, T_body_cam: np.ndarray, K: np.ndarray, points_world: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """World points (N, 3) projected into the camera at ``T_world_body @ T_body_cam``: pixels
+    (N, 2), in-front flags (N,), and the Jacobian (N, 2, 6) of the pixels with respect to
+    ``xi`` = (rotation rad, translation m) of the body pose ``T_world_body @ se3_exp(xi)`` at
+    ``xi`` = 0 (rows of points behind the camera are not meaningful)."""
+    T_body_world = invert_se3(T_world_body)
+    T_cam_body = invert_se3(T_body_cam)
+    p_body = transform_points(T_body_world, points_world)
+    p_cam = transform_points(T_cam_body, p_body)
+    uv, front = project_pinhole(K, p_cam)
+    x, y = p_cam[:, 0], p_cam[:, 1]
+    z = np.where(front, p_cam[:, 2], 1.0)
+    n = len(p_cam)
+    d_uv_d_cam = np.zeros((n, 2, 3))
+    d_uv_d_cam[:, 0, 0] = K[0, 0] / z
+    d_uv_d_cam[:, 0, 2] = -K[0, 0] * x / z**2
+    d_uv_d_cam[:, 1, 1] = K[1, 1] / z
+    d_uv_d_cam[:, 1, 2] = -K[1, 1] * y / z**2
+    # p_body = exp(-[w]) R0^T (p_world - t0 - R0 v): d/dw = [p_body]_x, d/dv = -I
+    d_body_d_xi = np.zeros((n, 3, 6))
+    px, py, pz = p_body.T
+    d_body_d_xi[:, 0, 1], d_body_d_xi[:, 0, 2] = -pz, py
+    d_body_d_xi[:, 1, 0], d_body_d_xi[:, 1, 2] = pz, -px
+    d_body_d_xi[:, 2, 0], d_body_d_xi[:, 2, 1] = -py, px
+    d_body_d_xi[:, :, 3:] = -np.eye(3)
+    return uv, front, d_uv_d_cam @ T_cam_body[:3, :3] @ d_body_d_xi

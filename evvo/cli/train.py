@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -77,6 +78,8 @@ def train_tracker_cmd(
     if validate is not None:
         if resume is not None or ddp is not None:
             raise ConfigError("--validate trains nothing: it takes no --resume or --ddp")
+        if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # each torchrun rank would repeat it
+            raise ConfigError("--validate runs in one process: start it without torchrun")
         _validate_tracker(config_file, validate, json_out)
         return
     summary = _train("tracker", config_file, out, resume, json_out, ddp)

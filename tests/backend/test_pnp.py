@@ -4,7 +4,7 @@ import numpy as np
 from scipy.optimize import least_squares
 
 from evvo.backend.geometry import project_pinhole, se3_exp, se3_log, transform_points
-from evvo.backend.pnp import fuse_with_prior, solve_pnp
+from evvo.backend.pnp import fuse_with_prior, projection_jacobian, solve_pnp
 from evvo.config import BackendConfig
 from evvo.sequence.calib import invert_se3
 
@@ -79,6 +79,25 @@ def test_fusion_finds_the_minimum_of_its_objective():
     assert np.allclose(fused[:3, 3], best[:3, 3], atol=2e-4)
     assert np.allclose(fused[:3, :3], best[:3, :3], atol=2e-5)
     assert _position_error(fused, T_start) > 0.01  # it moved: the test is not trivial
+
+
+def test_projection_jacobian_matches_central_differences():
+    """The fusion's analytic Jacobian against central differences in the chart
+    ``T @ se3_exp(xi)``, for a rotated body and a camera off its origin."""
+    rng = np.random.default_rng(11)
+    T_body_cam = se3_exp(np.array([0.1, -0.2, 0.05, 0.03, -0.07, 0.02]))
+    T = se3_exp(np.array([0.4, -0.9, 0.3, 1.5, -0.4, 2.0]))
+    points, _, _ = _scene(rng, 12, T, T_body_cam)
+    _, front, J = projection_jacobian(T, T_body_cam, K, points)
+    assert front.all() and J.shape == (12, 2, 6)
+    step = 1e-6
+    for i in range(6):
+        xi = np.zeros(6)
+        xi[i] = step
+        plus = projection_jacobian(T @ se3_exp(xi), T_body_cam, K, points)[0]
+        minus = projection_jacobian(T @ se3_exp(-xi), T_body_cam, K, points)[0]
+        assert np.allclose(J[:, :, i], (plus - minus) / (2 * step), rtol=1e-5, atol=1e-4)
+    assert np.abs(J).max() > 10  # pixels per rad or m: not a zero matrix
 
 
 def test_fusion_beats_both_pnp_and_the_prior_when_their_sigmas_are_right():

@@ -114,6 +114,12 @@ def test_train_command_writes_checkpoints_metrics_and_resumes(tiny_config, tmp_p
         ],
     )
     assert both.exit_code == 2 and "--validate" in both.output
+    ranked = runner.invoke(
+        app,
+        ["train", "tracker", "-c", str(path), "--validate", str(out / "tracker.pt")],
+        env={"WORLD_SIZE": "2"},
+    )
+    assert ranked.exit_code == 2 and "torchrun" in ranked.output
     # validation leaves out frames in the unroll: the same figure with frame_every_steps set
     framed = tmp_path / "framed.yaml"
     framed.write_text(json.dumps({**json.loads(path.read_text()), "frame_every_steps": 1}))
@@ -208,6 +214,18 @@ def test_frames_in_the_unroll_move_the_estimate_to_the_gt(tiny_config):
     centres = [c for c, _ in run(noisy, np.random.default_rng(0))]
     offset = np.linalg.norm(centres[2] - gt[ids, 2], axis=1)
     assert 0 < np.median(offset) < 4 * noisy.frame_noise_px
+    # the snap moves the estimate only: the recurrent state of step 2 goes into step 3
+    states = []
+    forward = net.forward
+
+    def spy(template, patches, state):
+        out = forward(template, patches, state)
+        states.append((state, out[1]))
+        return out
+
+    net.forward = spy
+    run(cfg)
+    assert states[0][0] is None and states[2][0] is states[1][1]
 
 
 def test_committed_demo_fine_tuning_configs_are_valid():
