@@ -74,7 +74,7 @@ def bench(
         typer.Option(
             "--mode",
             help="--pipeline: TRACKS/DISPARITY to run, e.g. hybrid/learned (repeatable; "
-            "default the paper's table)",
+            "default the paper's table, klt/learned and klt/gt)",
         ),
     ] = None,
     speed: Annotated[

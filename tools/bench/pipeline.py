@@ -20,12 +20,14 @@ from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
 
 SEEDS = (300, 301, 302)
-# the paper's Stereo-VO table rows, and KLT with GT depth for reference
+# the paper's Stereo-VO table rows, KLT with the learned depth (the README's advice for
+# 320 px) and KLT with GT depth for reference
 MODES = (
     ("gt", "gt"),
     ("gt", "learned"),
     ("hybrid", "gt"),
     ("hybrid", "learned"),
+    ("klt", "learned"),
     ("klt", "classical"),
     ("klt", "gt"),
 )
