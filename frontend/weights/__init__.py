@@ -8,8 +8,11 @@ configs/train_disparity_cpu.yaml`` (GT tracks; kept as ``disparity_cpu_tracks.pt
 ``disparity_cpu_m3ed.pt`` is that network fine-tuned on M3ED-resolution pairs downsampled 3x
 (``--config configs/train_disparity_m3ed_cpu.yaml``), and ``disparity_cpu_refine.pt`` the
 network of the refining pass at full resolution
-(``--config configs/train_disparity_m3ed_refine_cpu.yaml``). Their commands, data seeds, wall
-times and metrics are in the ``.md`` files beside them.
+(``--config configs/train_disparity_m3ed_refine_cpu.yaml``); ``disparity_cpu_demo.pt``, the
+default at 1x (the demo preset's 320 px), is ``disparity_cpu.pt`` fine-tuned on twice its data
+(``--config configs/train_disparity_demo_more_cpu.yaml``), while the M3ED stages start from
+``disparity_cpu.pt``. Their commands, data seeds, wall times and metrics are in the ``.md``
+files beside them.
 """
 
 from __future__ import annotations
@@ -25,7 +28,7 @@ from evvo.errors import ConfigError
 log = logging.getLogger(__name__)
 WEIGHTS_DIR = Path(__file__).resolve().parent
 DEFAULT_TRACKER = {NetworkPreset.cpu: WEIGHTS_DIR / "tracker_cpu.pt"}
-DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu.pt"}
+DEFAULT_DISPARITY = {NetworkPreset.cpu: WEIGHTS_DIR / "disparity_cpu_demo.pt"}
 # the committed disparity weights fine-tuned on a pair downsampled by this factor (the learned
 # matcher's downsample_factor: 3 at M3ED's 1280 px); other factors take DEFAULT_DISPARITY's
 DEFAULT_DISPARITY_BY_FACTOR = {(NetworkPreset.cpu, 3): WEIGHTS_DIR / "disparity_cpu_m3ed.pt"}

@@ -374,7 +374,6 @@ def test_committed_uncertainty_config_is_valid():
     weights, from sequences neither earlier stage trained on; the committed weights have it."""
     from pathlib import Path
 
-    from evvo.frontend.weights import DEFAULT_DISPARITY
     from evvo.tools.train.checkpoints import read_checkpoint
     from evvo.tools.train.disparity import FORMAT, load_train_config
 
@@ -386,7 +385,7 @@ def test_committed_uncertainty_config_is_valid():
     assert not set(cfg.data.seeds) & set(second.data.seeds)
     for key in ("preset", "peak_prior", "num_bins", "window_us", "d_min"):
         assert getattr(cfg, key) == getattr(second, key), key
-    committed = read_checkpoint(DEFAULT_DISPARITY["cpu"], FORMAT, "disparity")
+    committed = read_checkpoint(root / "frontend/weights/disparity_cpu.pt", FORMAT, "disparity")
     assert committed["config"]["uncertainty"] and committed["config"]["data"]["seeds"] == (
         cfg.data.seeds
     )
@@ -435,6 +434,39 @@ def test_committed_m3ed_fine_tuning_config_is_valid():
     assert committed["config"]["downsample"] == 3
     assert committed["config"]["data"]["seeds"] == cfg.data.seeds
     assert DEFAULT_DISPARITY["cpu"] != DEFAULT_DISPARITY_BY_FACTOR[("cpu", 3)]
+
+
+def test_committed_demo_more_data_config_is_valid():
+    """configs/train_disparity_demo_more_cpu.yaml: the committed demo network on the stage 1-2
+    sequences plus 21 new ones that no other training and no benchmark uses, the stage 1-2
+    held-out sequence (seed 159 at speed 2) held out again."""
+    from pathlib import Path
+
+    from evvo.frontend.weights import DEFAULT_DISPARITY
+    from evvo.tools.bench.disparity import SEEDS as DISPARITY_SEEDS
+    from evvo.tools.bench.pipeline import SEEDS
+    from evvo.tools.bench.tracking import SEEDS as TRACKING_SEEDS
+    from evvo.tools.train.checkpoints import read_checkpoint
+    from evvo.tools.train.disparity import FORMAT, load_train_config
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = load_train_config(root / "configs" / "train_disparity_demo_more_cpu.yaml")
+    stage2 = load_train_config(root / "configs" / "train_disparity_corners_cpu.yaml")
+    assert cfg.init_checkpoint == Path("frontend/weights/disparity_cpu.pt") and cfg.uncertainty
+    assert cfg.data.preset == "demo" and cfg.data.speeds == stage2.data.speeds
+    assert cfg.data.seeds[:19] == stage2.data.seeds[:19]
+    speed = cfg.data.speeds[(len(cfg.data.seeds) - 1) % len(cfg.data.speeds)]
+    assert cfg.data.seeds[-1] == stage2.data.seeds[-1] == 159 and speed == 2.0
+    new = set(cfg.data.seeds) - set(stage2.data.seeds)
+    others = set()
+    for name in ("uncertainty_cpu", "m3ed_cpu", "m3ed_refine_cpu"):
+        others |= set(
+            load_train_config(root / "configs" / f"train_disparity_{name}.yaml").data.seeds
+        )
+    benchmarks = set(SEEDS) | set(DISPARITY_SEEDS) | set(TRACKING_SEEDS) | DOCS_SEEDS
+    assert len(new) == 21 and not new & (others | benchmarks)
+    committed = read_checkpoint(DEFAULT_DISPARITY["cpu"], FORMAT, "disparity")
+    assert committed["config"]["data"]["seeds"] == cfg.data.seeds  # the default at 1x
 
 
 def test_refining_samples_put_the_gt_disparity_near_the_trained_centre(seed5_cache, monkeypatch):
