@@ -100,6 +100,16 @@ def test_projection_jacobian_matches_central_differences():
     assert np.abs(J).max() > 10  # pixels per rad or m: not a zero matrix
 
 
+def test_fusion_leaves_out_points_behind_the_camera():
+    rng = np.random.default_rng(3)
+    points, T_true, uv = _scene(rng, 12)
+    noisy = uv + rng.normal(0, 0.5, uv.shape)
+    T_prior = T_true @ se3_exp(np.array([0.01, 0.0, -0.01, 0.03, 0.02, 0.0]))
+    behind = transform_points(T_true, np.array([[0.5, 0.2, -3.0]]))  # z < 0 in the camera
+    with_it = _fuse(T_true, T_prior, np.vstack([points, behind]), np.vstack([noisy, [[10, 20]]]))
+    assert np.allclose(with_it, _fuse(T_true, T_prior, points, noisy), atol=1e-12)
+
+
 def test_fusion_beats_both_pnp_and_the_prior_when_their_sigmas_are_right():
     """Known answer, Monte Carlo: pixel noise 2 px on 12 points, a prior 3 cm / 0.5 deg off
     the truth on average; with both sigmas honest the fused pose is closer than either."""

@@ -12,7 +12,7 @@ from evvo.sequence.rectify import DisparityAxis
 
 STRIP = 62  # the cpu preset's event rows: twice its 31 px template
 # the held-out, tuning and fresh sequences of docs/ (no training may use their seeds)
-DOCS_SEEDS = set(range(300, 370))
+DOCS_SEEDS = set(range(300, 375))
 
 
 @pytest.fixture(scope="module")
