@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import os
 import sys
 from pathlib import Path
 from typing import Annotated
@@ -78,18 +77,27 @@ def train_tracker_cmd(
     if validate is not None:
         if resume is not None or ddp is not None:
             raise ConfigError("--validate trains nothing: it takes no --resume or --ddp")
-        if int(os.environ.get("WORLD_SIZE", "1")) > 1:  # each torchrun rank would repeat it
+        from evvo.tools.distributed.ddp import env_world_size
+
+        if env_world_size() > 1:  # each torchrun rank would repeat it
             raise ConfigError("--validate runs in one process: start it without torchrun")
         _validate_tracker(config_file, validate, json_out)
         return
     summary = _train("tracker", config_file, out, resume, json_out, ddp)
     if json_out or summary is None:
         return
-    v = summary["validation"]
     typer.echo(
-        f"trained {summary['iterations']} iterations in {summary['wall_s'] / 60:.1f} min; held-out "
-        f"median endpoint error after {v['steps']} steps {v['median_endpoint_px']:.2f} px "
-        f"(zero motion {v['zero_motion_median_endpoint_px']:.2f} px); weights {out / 'tracker.pt'}"
+        f"trained {summary['iterations']} iterations in {summary['wall_s'] / 60:.1f} min; "
+        f"{_endpoint_line(summary['validation'])}; weights {out / 'tracker.pt'}"
+    )
+
+
+def _endpoint_line(v: dict) -> str:
+    """The tracker validation's figures (``validate``) in words."""
+    zero = v["zero_motion_median_endpoint_px"]
+    return (
+        f"held-out median endpoint error after {v['steps']} steps "
+        f"{v['median_endpoint_px']:.2f} px (zero motion {zero:.2f} px)"
     )
 
 
@@ -101,11 +109,7 @@ def _validate_tracker(config_file: Path, weights: Path, json_out: bool) -> None:
     if json_out:
         print_json(v)
         return
-    zero = v["zero_motion_median_endpoint_px"]
-    typer.echo(
-        f"{weights}: held-out median endpoint error after {v['steps']} steps "
-        f"{v['median_endpoint_px']:.2f} px (zero motion {zero:.2f} px)"
-    )
+    typer.echo(f"{weights}: {_endpoint_line(v)}")
 
 
 @train_app.command("disparity")

@@ -120,10 +120,15 @@ def ddp_summary(ctx: DistContext, digests: list[str]) -> dict:
     }
 
 
+def env_world_size() -> int:
+    """The group size ``torchrun`` (or :func:`launch`) set in the environment; 1 outside one."""
+    return int(os.environ.get("WORLD_SIZE", "1"))
+
+
 def context_from_env(device: str = "cpu") -> DistContext:
     """The context ``torchrun`` (or :func:`launch`) set up, gloo for ``device`` cpu and nccl
     for cuda; a single process otherwise."""
-    world = int(os.environ.get("WORLD_SIZE", "1"))
+    world = env_world_size()
     if world <= 1:
         return DistContext()
     rank = int(os.environ["RANK"])

@@ -5,14 +5,13 @@ from __future__ import annotations
 
 import importlib
 import json
-import os
 from pathlib import Path
 
 import torch
 from pydantic import BaseModel
 
 from evvo.errors import ConfigError
-from evvo.tools.distributed.ddp import joined, launch
+from evvo.tools.distributed.ddp import env_world_size, joined, launch
 from evvo.tools.train.checkpoints import read_checkpoint
 
 
@@ -42,7 +41,7 @@ def run_training(
     """Train ``module`` (tracker | disparity); returns rank 0's summary (``None`` on the other
     ranks of a ``torchrun`` group). With ``ddp`` N > 1 the N ranks share this machine's
     ``cfg.threads`` CPU threads."""
-    in_torchrun = int(os.environ.get("WORLD_SIZE", "1")) > 1
+    in_torchrun = env_world_size() > 1
     if ddp is not None and ddp < 1:
         raise ConfigError(f"--ddp {ddp}: must be at least 1")
     if ddp is not None and ddp > 1:
