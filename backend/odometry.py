@@ -8,7 +8,9 @@ optimised pose is the step's output; observations that reproject badly retire th
 When too little is tracked, the window restarts at the predicted pose and the failure is kept in
 ``Odometry.failures``; when gtsam cannot solve the window and names a landmark, the new window
 keeps the other landmarks the keyframe sees. Tracks without a depth can get one from their own
-motion between keyframes (``backend.triangulate_max_rel_sigma``, off by default).
+motion between keyframes (``backend.triangulate_max_rel_sigma``, off by default). The steps
+whose pose waits for later evidence (before the first map, between frames) are
+handled in :mod:`evvo.backend.step_poses`.
 """
 
 from __future__ import annotations
@@ -20,12 +22,11 @@ from dataclasses import dataclass, field, replace
 
 import numpy as np
 
+from evvo.backend import step_poses
 from evvo.backend.geometry import (
-    blend,
     extrapolate,
     pixel_rays,
     reprojection_error_px,
-    se3_log,
     transform_points,
     triangulate_midpoint,
 )
@@ -37,6 +38,14 @@ from evvo.backend.smoother import (
     PinholeCamera,
     Ranges,
     SlidingWindow,
+)
+from evvo.backend.step_poses import (
+    PRIOR_MIN_SIGMA,
+    BetweenFrames,
+    HeldStep,
+    StepPose,
+    motion,
+    pose_jump,
 )
 from evvo.config import BackendConfig
 from evvo.errors import BackendError
@@ -56,28 +65,6 @@ MAX_CONSECUTIVE_STEP_FAILURES = 20
 # pose that barely moves is still uncertain)
 PRIOR_FLOOR_M_PER_S = 0.05
 PRIOR_FLOOR_DEG_PER_S = 2.0
-PRIOR_MIN_SIGMA = 1e-4  # m and rad: keeps the prior's information finite
-# steps before the run's first map that wait to be localised against it (5 s at 100 Hz): past
-# that they are given out with the motion prediction, as they came
-MAX_HELD_STEPS = 500
-# frame poses further apart than this (dropped frames) leave the steps between as estimated
-MAX_INTERPOLATED_GAP_US = 250_000
-# their localisation's prior: each near the pose after it, within a brisk motion (sigmas per
-# second between the two)
-HELD_PRIOR_M_PER_S = 1.0
-HELD_PRIOR_DEG_PER_S = 30.0
-
-
-@dataclass(frozen=True)
-class StepPose:
-    """The backend's output for one step: ``T_world_body`` (4, 4) and how it was obtained."""
-
-    t_us: int
-    T_world_body: np.ndarray
-    source: str  # "keyframe", "pnp", "predicted"
-    num_inliers: int
-    num_landmarks_seen: int
-    is_keyframe: bool
 
 
 @dataclass
@@ -107,17 +94,6 @@ class OdometryCounts:
     poses_between_frames: int = 0  # such steps written from the frame poses around them
     landmarks_behind: int = 0  # slid along their rays behind a camera that saw them: retired
     steps_localised_late: int = 0  # before the first map: localised against it once it came
-
-
-@dataclass(frozen=True)
-class _HeldStep:
-    """A step before the run's first map: its pose as given then and its tracks (ids (N,),
-    undistorted pixels (N, 2) in ``camera``)."""
-
-    pose: StepPose
-    camera: str
-    track_ids: np.ndarray
-    uv_px: np.ndarray
 
 
 @dataclass(frozen=True)
@@ -177,22 +153,6 @@ def _valid_depths(depth_fn: DepthFn, mask: np.ndarray):
     return np.flatnonzero(mask)[valid], z[valid], sigma[valid]
 
 
-def _motion(delta: np.ndarray) -> tuple[float, float]:
-    """(metres, radians) of a relative pose (4, 4)."""
-    xi = se3_log(delta)
-    return float(np.linalg.norm(xi[3:])), float(np.linalg.norm(xi[:3]))
-
-
-def _jump(T: np.ndarray, T_predicted: np.ndarray, config: BackendConfig) -> str:
-    """Why ``T`` is too far from the motion prediction ('' when it is not): guards against
-    poses that explode on bad correspondences."""
-    metres, radians = _motion(invert_se3(T_predicted) @ T)
-    degrees = float(np.degrees(radians))
-    if metres > config.max_jump_m or degrees > config.max_jump_deg:
-        return f"{metres:.2f} m / {degrees:.1f} deg from the motion prediction"
-    return ""
-
-
 class Odometry:
     """Consumes steps in time order; keeps the landmark map and the sliding window."""
 
@@ -214,11 +174,9 @@ class Odometry:
         self._map_wait_reported = False  # an empty map's wait for enough depths, said once
         # the steps before the run's first map (None once it exists), and the poses whose
         # estimate is final, in time order, for :meth:`settled`
-        self._held: list[_HeldStep] | None = []
+        self._held: list[HeldStep] | None = []
         self._settled: list[StepPose] = []
-        # with between_frames_event_weight: the steps since the last frame step (``_anchor``)
-        self._between: list[StepPose] = []
-        self._anchor: StepPose | None = None
+        self._between_frames = BetweenFrames(config.between_frames_event_weight)
 
     @property
     def landmarks(self) -> dict[int, np.ndarray]:
@@ -265,7 +223,7 @@ class Odometry:
                 self.config,
                 guess,
             )
-            jump = _jump(result.T_world_body, guess, self.config) if result.ok else ""
+            jump = pose_jump(result.T_world_body, guess, self.config) if result.ok else ""
             if result.ok and jump:
                 result = PnPResult(False, None, result.inliers, f"PnP pose {jump}")
             if result.ok:
@@ -325,11 +283,12 @@ class Odometry:
 
         A step's pose is final when :meth:`process` returns it, except for the steps between
         frames with ``backend.between_frames_event_weight`` (final at the next frame step:
-        :meth:`_with_frame_poses`) and before the run's first map: there is nothing to
-        localise against yet, so those steps carry the motion prediction (the identity) and
-        wait. When the first map is made, each is localised by PnP against it, back from the
-        map's keyframe (:meth:`_localise_held`), so the motion of the first frames is not lost
-        (a map that starts a frame late otherwise leaves the camera still until then)."""
+        :class:`~evvo.backend.step_poses.BetweenFrames`) and before the run's first map: there
+        is nothing to localise against yet, so those steps carry the motion prediction (the
+        identity) and wait. When the first map is made, each is localised by PnP against it,
+        back from the map's keyframe (:func:`~evvo.backend.step_poses.localise_held`), so the
+        motion of the first frames is not lost (a map that starts a frame late otherwise leaves
+        the camera still until then)."""
         out, self._settled = self._settled, []
         return out
 
@@ -338,54 +297,28 @@ class Odometry:
         them (as given), then nothing more waits."""
         held = [h.pose for h in self._held or []]
         self._held = None
-        between, self._between = self._between, []  # no frame after them: as estimated
-        return self.settled() + held + between
+        return self.settled() + held + self._between_frames.release()
 
     def _settle(self, pose: StepPose, camera, track_ids, uv_px, between: bool = False) -> None:
         if self._held is None:  # (the held steps went first, when this step made the map)
-            self._settled += self._with_frame_poses(pose, between)
-        elif len(self._held) < MAX_HELD_STEPS:
-            self._held.append(_HeldStep(pose, camera, track_ids, uv_px))
+            self._settled += self._between_frames.add(pose, between)
+            self.counts.poses_between_frames = self._between_frames.interpolated
+        elif len(self._held) < step_poses.MAX_HELD_STEPS:
+            self._held.append(HeldStep(pose, camera, track_ids, uv_px))
         else:
             self._settled += [h.pose for h in self._held] + [pose]
             self._held = None
 
-    def _with_frame_poses(self, pose: StepPose, between: bool) -> list[StepPose]:
-        """The poses final with ``pose``: itself, unless ``backend.between_frames_event_weight``
-        holds it as a step ``between`` frames; a frame step's also releases the steps held
-        since the previous one, each moved onto the interpolation between the two frame poses
-        (up to the weight's fraction of the way back to its own estimate). Between frames the
-        event positions alone give a noisier pose than interpolating the frames' on smooth
-        motion (docs/benchmarks.md, "Poses between frames")."""
-        weight = self.config.between_frames_event_weight
-        if weight is None:
-            return [pose]
-        if between:
-            if len(self._between) < MAX_HELD_STEPS:
-                self._between.append(pose)
-                return []
-            out, self._between, self._anchor = [*self._between, pose], [], None
-            return out  # the frames stopped: as estimated
-        out, a = self._between, self._anchor
-        if a is not None and pose.t_us - a.t_us <= MAX_INTERPOLATED_GAP_US:
-            out = [replace(p, T_world_body=self._between_frames(p, a, pose, weight)) for p in out]
-            self.counts.poses_between_frames += len(out)
-        self._between, self._anchor = [], pose
-        return [*out, pose]
-
-    @staticmethod
-    def _between_frames(p: StepPose, a: StepPose, b: StepPose, weight: float) -> np.ndarray:
-        line = extrapolate(a.T_world_body, a.t_us, b.T_world_body, b.t_us, p.t_us)
-        return blend(line, p.T_world_body, weight)
-
     def _anchor_first_map(self, t_us, new_track_ids: np.ndarray, new: NewLandmarks, T_keyframe):
         """The run's first map (``new``, made for tracks ``new_track_ids`` at a keyframe guessed
-        at ``T_keyframe``): the held steps localised against it (:meth:`_localise_held`), and
-        the world moved so that the first of them is at the identity, as the first processed
-        pose is when the map starts with it. Returns the keyframe's guess and ``new`` in that
-        world."""
+        at ``T_keyframe``): the held steps localised against it
+        (:func:`~evvo.backend.step_poses.localise_held`), and the world moved so that the first
+        of them is at the identity, as the first processed pose is when the map starts with it.
+        Returns the keyframe's guess and ``new`` in that world."""
         points = dict(zip(new_track_ids.tolist(), new.p_world, strict=True))
-        poses = self._localise_held(points, t_us, T_keyframe)
+        poses = step_poses.localise_held(
+            self._held or [], points, t_us, T_keyframe, self.cameras, self.config
+        )
         self._held = None  # they are settled now, before this step
         if not poses:
             return T_keyframe, new
@@ -407,50 +340,6 @@ class Odometry:
         )
         return A @ T_keyframe, moved
 
-    def _localise_held(
-        self, points_by_track: dict[int, np.ndarray], t_keyframe_us: int, T_keyframe
-    ) -> list[StepPose]:
-        """The held steps' poses by PnP against the world points (3,) of some tracks, from the
-        newest back, each guessed from and fused with the one after it (the newest with the
-        keyframe's, ``T_keyframe`` at ``t_keyframe_us``); a step PnP cannot localise keeps its
-        successor's pose (no motion known)."""
-        poses, T_after, t_after_us = [], T_keyframe, t_keyframe_us
-        for held in reversed(self._held or []):
-            have = np.array([t in points_by_track for t in held.track_ids.tolist()], bool)
-            T, source, n_inliers = T_after, held.pose.source, 0
-            if have.sum() >= self.config.pnp_min_inliers:
-                cam = self.cameras[held.camera]
-                points = np.array([points_by_track[t] for t in held.track_ids[have].tolist()])
-                uv = held.uv_px[have]
-                result = solve_pnp(points, uv, cam.K, cam.T_body_cam, self.config, T_after)
-                if result.ok and not _jump(result.T_world_body, T_after, self.config):
-                    # a small first map can leave PnP ill-conditioned (8 landmarks: 40 cm off
-                    # in 10 ms): the pose is fused with its successor's, with sigmas of a
-                    # brisk motion over the time between them, which only the well-determined
-                    # directions of PnP overrule (Gauss-Newton from that pose, with PnP's
-                    # inliers: the two are a step apart, where PnP's own pose may not be)
-                    dt_s = (t_after_us - held.pose.t_us) * 1e-6
-                    inl = result.inliers
-                    T = fuse_with_prior(
-                        T_after,
-                        T_after,
-                        points[inl],
-                        uv[inl],
-                        cam.K,
-                        cam.T_body_cam,
-                        pixel_sigma_px=self.config.pixel_sigma_px,
-                        prior_sigma_rad=np.radians(HELD_PRIOR_DEG_PER_S) * dt_s + PRIOR_MIN_SIGMA,
-                        prior_sigma_m=HELD_PRIOR_M_PER_S * dt_s + PRIOR_MIN_SIGMA,
-                    )
-                    source, n_inliers = "pnp", result.num_inliers
-            p = held.pose
-            poses.append(StepPose(p.t_us, T, source, n_inliers, int(have.sum()), p.is_keyframe))
-            T_after = T
-            if source == "pnp":  # a copied pose is no newer evidence: the prior's time runs on
-                t_after_us = p.t_us
-        poses.reverse()
-        return poses
-
     def _fused_with_prediction(
         self, t_us, T_pnp, T_predicted, points_world, uv_px, camera, pixel_sigma_px
     ) -> np.ndarray:
@@ -469,7 +358,7 @@ class Odometry:
             return T_pnp
         t_last, T_last = self._history.poses[-1]
         dt_s = max(t_us - t_last, 0) * 1e-6
-        moved_m, moved_rad = _motion(invert_se3(T_last) @ T_predicted)
+        moved_m, moved_rad = motion(invert_se3(T_last) @ T_predicted)
         cam = self.cameras[camera]
         self.counts.poses_fused += 1
         return fuse_with_prior(
@@ -518,7 +407,7 @@ class Odometry:
         try:
             T = self.window.update(k, t_s, T_guess, [obs], new, ranges)
             self.counts.landmarks_behind += len(self.window.retired)
-            jump = _jump(T, T_guess, self.config)
+            jump = pose_jump(T, T_guess, self.config)
             if jump:
                 raise BackendError(f"smoother pose {jump}")
         except BackendError as err:

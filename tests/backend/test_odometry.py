@@ -490,15 +490,15 @@ def test_steps_between_frames_written_from_the_frame_poses_around_them():
 def test_steps_between_frames_far_apart_are_written_as_estimated(monkeypatch):
     """Frame poses further apart than MAX_INTERPOLATED_GAP_US (dropped frames), or more steps
     waiting than MAX_HELD_STEPS: the steps between come out as estimated, in order."""
-    import evvo.backend.odometry as odometry
+    from evvo.backend import step_poses
 
-    monkeypatch.setattr(odometry, "MAX_INTERPOLATED_GAP_US", 50_000)  # frames are 60 ms apart
+    monkeypatch.setattr(step_poses, "MAX_INTERPOLATED_GAP_US", 50_000)  # frames are 60 ms apart
     far, truth, _, odo = _written_poses(BackendConfig())
     now, _, _, _ = _written_poses(BackendConfig(between_frames_event_weight=None))
     assert odo.counts.poses_between_frames == 0 and [p.t_us for p in far] == sorted(truth)
     assert all(np.allclose(p.T_world_body, q.T_world_body) for p, q in zip(far, now, strict=True))
-    monkeypatch.setattr(odometry, "MAX_INTERPOLATED_GAP_US", 250_000)
-    monkeypatch.setattr(odometry, "MAX_HELD_STEPS", 1)  # the second step between lets go
+    monkeypatch.setattr(step_poses, "MAX_INTERPOLATED_GAP_US", 250_000)
+    monkeypatch.setattr(step_poses, "MAX_HELD_STEPS", 1)  # the second step between lets go
     few, _, per_step, odo = _written_poses(BackendConfig())
     assert [p.t_us for p in few] == sorted(truth) and per_step[21:24] == [1, 0, 2]
     assert odo.counts.poses_between_frames == 0
