@@ -41,10 +41,12 @@ def test_steps_between_frames_wait_and_land_on_the_line_between_the_frame_poses(
 def test_between_frames_weight_and_gaps():
     """Weight 1 keeps the steps' own estimates (only later); None gives each pose out at once;
     frame poses further apart than MAX_INTERPOLATED_GAP_US leave the steps as estimated."""
-    own = BetweenFrames(weight=1.0)
-    own.add(_pose(0, 0.0), between=False)
-    own.add(_pose(10_000, 0.5), between=True)
-    assert own.add(_pose(20_000, 1.0), between=False)[0].T_world_body[0, 3] == 0.5
+    for weight, x_m in ((1.0, 0.8), (0.5, 0.65)):  # the line gives 0.5 at 10 ms
+        frames = BetweenFrames(weight=weight)
+        frames.add(_pose(0, 0.0), between=False)
+        frames.add(_pose(10_000, 0.8), between=True)
+        out = frames.add(_pose(20_000, 1.0), between=False)
+        assert np.isclose(out[0].T_world_body[0, 3], x_m), weight
     at_once = BetweenFrames(weight=None)
     assert [p.t_us for p in at_once.add(_pose(10_000, 0.5), between=True)] == [10_000]
     gap = BetweenFrames(weight=0.0)
