@@ -93,6 +93,12 @@ def simulate(
     track_rate: Annotated[
         float | None, typer.Option("--track-rate", help="GT track samples, Hz (default 100)")
     ] = None,
+    near_objects: Annotated[
+        int,
+        typer.Option(
+            "--near-objects", help="also N small objects 1-2.2 m ahead (large disparities)"
+        ),
+    ] = 0,
     json_out: JsonOpt = False,
 ) -> None:
     """Simulate an M3ED-format sequence with ground truth (poses, depth, feature tracks)."""
@@ -110,6 +116,7 @@ def simulate(
         right_cameras=right,
         pose_rate_hz=pose_rate,
         track_rate_hz=track_rate,
+        near_objects=near_objects,
     )
     result = run_simulation(cfg, out, progress=not json_out and sys.stderr.isatty())
     summary = result.to_dict(cfg.duration_s)

@@ -42,7 +42,10 @@ def _finished(cfg: SimulationConfig, out_root: Path) -> dict | None:
         saved = json.loads(path.read_text())
     except (OSError, ValueError):
         return None
-    if saved.get("config") != json.loads(cfg.model_dump_json()):
+    try:
+        if SimulationConfig.model_validate(saved.get("config")) != cfg:
+            return None  # another config (one written before a setting existed still matches)
+    except ValueError:
         return None
     if saved.get("simulator_version") != SIMULATOR_VERSION:
         return None  # written by another simulator version: simulate again

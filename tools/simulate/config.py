@@ -87,8 +87,20 @@ class SimulationConfig(_Model):
     max_track_s: float = Field(2.0, gt=0, description="GT tracks are followed at most this long")
     supersample: int = Field(2, ge=1, le=4, description="render supersampling per axis")
     num_objects: int = Field(5, ge=0, le=32, description="boxes and planes before the wall")
+    near_objects: int = Field(
+        0, ge=0, le=8, description="small boxes and planes 1-2.2 m ahead (large disparities)"
+    )
     clean: bool = Field(False, description="ideal sensor: no noise, mismatch, refractory, lag")
     chunk_events: int = Field(2_000_000, gt=0, description="events buffered before writing")
+
+    def identity_json(self) -> str:
+        """The JSON that names this simulation (the sequence cache's key): the config, less the
+        settings that earlier simulator versions lacked while they are at their default, so
+        the sequences cached before them keep their keys."""
+        unchanged = {
+            key for key, default in _ADDED_SETTINGS.items() if getattr(self, key) == default
+        }
+        return self.model_dump_json(exclude=unchanged or None)
 
     @model_validator(mode="after")
     def _check_grids(self) -> SimulationConfig:
@@ -110,6 +122,9 @@ class SimulationConfig(_Model):
                 raise ValueError(f"track_rate_hz must be a multiple of {key}")
         return self
 
+
+# settings added after sequences were cached, with the default that reproduces the earlier ones
+_ADDED_SETTINGS = {"near_objects": 0}
 
 PRESETS = ("tiny", "demo", "m3ed")
 
@@ -161,6 +176,7 @@ def build_config(
     right_cameras: bool = False,
     pose_rate_hz: float | None = None,
     track_rate_hz: float | None = None,
+    near_objects: int = 0,
 ) -> SimulationConfig:
     """A preset with the CLI's overrides applied (validated: bad values raise ConfigError)."""
     from pydantic import ValidationError
@@ -170,7 +186,7 @@ def build_config(
     if preset_name not in PRESETS:
         raise ConfigError(f"--preset '{preset_name}': choose from {', '.join(PRESETS)}")
     data = preset(preset_name).model_dump()
-    data.update(name=name or preset_name, seed=seed, clean=clean)
+    data.update(name=name or preset_name, seed=seed, clean=clean, near_objects=near_objects)
     if duration_s is not None:
         data["duration_s"] = duration_s
     if speed is not None:

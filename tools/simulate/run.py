@@ -97,7 +97,7 @@ class _Simulation:
     def __init__(self, cfg: SimulationConfig):
         self.cfg = cfg
         rng_scene, rng_motion, rng_sensor, self._rng_frames, seq_events = simulation_rngs(cfg)
-        self.scene = random_scene(rng_scene, cfg.num_objects)
+        self.scene = random_scene(rng_scene, cfg.num_objects, cfg.near_objects)
         self.event_calib, self.frame_calib = build_rig(cfg.rig)
         self.motion = SinusoidMotion.random(rng_motion, cfg.motion)
         self.T_event_frame = self.frame_calib.T_pl_cam
@@ -352,7 +352,7 @@ def cached_sequence(
     import tempfile
 
     root = Path(cache_dir) if cache_dir is not None else default_cache_dir()
-    key = hashlib.sha256((SIMULATOR_VERSION + cfg.model_dump_json()).encode()).hexdigest()[:12]
+    key = hashlib.sha256((SIMULATOR_VERSION + cfg.identity_json()).encode()).hexdigest()[:12]
     folder = root / f"{cfg.name}-{key}"
     data = folder / cfg.name / f"{cfg.name}_data.h5"
     if data.is_file():

@@ -149,8 +149,13 @@ def _box(
     return quads
 
 
-def random_scene(rng: np.random.Generator, num_objects: int) -> Scene:
-    """A wall 7-10 m ahead, a ground plane 1.2-1.6 m below, boxes and tilted planes in between."""
+NEAR_DEPTH_M = (1.0, 2.2)  # near objects' depth in the first view: 33-72 px of disparity on M3ED
+
+
+def random_scene(rng: np.random.Generator, num_objects: int, near_objects: int = 0) -> Scene:
+    """A wall 7-10 m ahead, a ground plane 1.2-1.6 m below, boxes and tilted planes in between;
+    then ``near_objects`` small boxes and planes floating ``NEAR_DEPTH_M`` ahead, inside the first
+    view (drawn after the others, so a scene without them is the one of earlier versions)."""
     quads = []
     wall_z = rng.uniform(7.0, 10.0)
     quads.append(
@@ -178,4 +183,18 @@ def random_scene(rng: np.random.Generator, num_objects: int) -> Scene:
             rot = Rotation.from_euler("xyz", rng.uniform(-0.5, 0.5, 3)).as_matrix()
             size = tuple(rng.uniform(0.5, 1.5, 2))
             quads.append(_plane(np.array([x, y, z]), rot, size, random_texture(rng)))
+    for i in range(near_objects):
+        quads.extend(_near_object(rng, box=i % 2 == 0))
     return Scene(quads)
+
+
+def _near_object(rng: np.random.Generator, box: bool) -> list[Quad]:
+    """A box of 0.15-0.4 m or a tilted plane of 0.2-0.6 m, ``NEAR_DEPTH_M`` ahead, within
+    +-0.35 z sideways and +-0.2 z up or down (inside the first view of both presets' lenses)."""
+    z = rng.uniform(*NEAR_DEPTH_M)
+    centre = np.array([rng.uniform(-0.35, 0.35) * z, rng.uniform(-0.2, 0.2) * z, z])
+    if box:
+        return _box(rng, centre, rng.uniform(0.15, 0.4, 3), rng.uniform(-0.6, 0.6))
+    rot = Rotation.from_euler("xyz", rng.uniform(-0.5, 0.5, 3)).as_matrix()
+    size = tuple(rng.uniform(0.2, 0.6, 2))
+    return [_plane(centre, rot, size, random_texture(rng))]

@@ -54,6 +54,9 @@ class TrainDataConfig(BaseModel):
         description="rig geometry of each seed, taken in turn like the speeds "
         "(None: the trainer's default rig)",
     )
+    near_objects: int = Field(
+        0, ge=0, le=8, description="small objects 1-2.2 m ahead in every scene (large disparities)"
+    )
     cache_dir: Path | None = None
 
     def simulated(
@@ -81,6 +84,7 @@ class TrainDataConfig(BaseModel):
                 duration_s=self.duration_s,
                 speed=speed,
                 rig=rig,
+                near_objects=self.near_objects,
             )
             paths.append(cached_sequence(sim, self.cache_dir, progress))
         return paths
