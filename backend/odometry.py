@@ -8,29 +8,32 @@ optimised pose is the step's output; observations that reproject badly retire th
 When too little is tracked, the window restarts at the predicted pose and the failure is kept in
 ``Odometry.failures``; when gtsam cannot solve the window and names a landmark, the new window
 keeps the other landmarks the keyframe sees. Tracks without a depth can get one from their own
-motion between keyframes (``backend.triangulate_max_rel_sigma``, off by default). The steps
-whose pose waits for later evidence (before the first map, between frames) are
-handled in :mod:`evvo.backend.step_poses`.
+motion between keyframes (``backend.triangulate_max_rel_sigma``, off by default); the geometry
+of new landmarks is in :mod:`evvo.backend.landmark_depths`. The steps whose pose waits for
+later evidence (before the first map, between frames) are handled in
+:mod:`evvo.backend.step_poses`.
 """
 
 from __future__ import annotations
 
 import logging
 import re
-from collections.abc import Callable
 from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from evvo.backend import step_poses
-from evvo.backend.geometry import (
-    extrapolate,
-    pixel_rays,
-    reprojection_error_px,
-    transform_points,
-    triangulate_midpoint,
-)
+from evvo.backend.geometry import extrapolate, transform_points
 from evvo.backend.keyframes import KeyframeRef, keyframe_reason
+from evvo.backend.landmark_depths import (
+    DepthFn,
+    KeyframeView,
+    agrees_with_view,
+    body_points,
+    keyframe_view,
+    triangulated,
+    valid_depths,
+)
 from evvo.backend.pnp import PnPResult, fuse_with_prior, solve_pnp
 from evvo.backend.smoother import (
     NewLandmarks,
@@ -52,10 +55,6 @@ from evvo.errors import BackendError
 from evvo.sequence.calib import invert_se3
 
 log = logging.getLogger(__name__)
-
-# depth_fn(mask) -> (depth_m, sigma_m), each (mask.sum(),), along the observing camera's z;
-# NaN where there is no valid depth
-DepthFn = Callable[[np.ndarray], tuple[np.ndarray, np.ndarray]]
 
 MAX_CONSECUTIVE_PNP_FAILURES = 5  # at frames (or every step without event-only steps)
 # PnP failures in a row, between frames included, that restart the window all the same (the
@@ -110,17 +109,6 @@ class _KeptMap:
         return _KeptMap(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
 
 
-@dataclass(frozen=True)
-class _KeyframeView:
-    """The last keyframe's view of some tracks: its camera and ``T_world_cam`` (4, 4), the
-    pixels (K, 2) where it saw them, and their indices (K,) in the queried track ids."""
-
-    camera: str
-    T_world_cam: np.ndarray
-    uv_px: np.ndarray
-    seen: np.ndarray
-
-
 @dataclass
 class _History:
     """Recent poses; the velocity is taken over ``baseline_us`` (about 100 ms), not over the
@@ -143,14 +131,6 @@ class _History:
             return self.poses[-1][1].copy()
         (ta, Ta), (tb, Tb) = self.poses[0], self.poses[-1]
         return extrapolate(Ta, ta, Tb, tb, t_us)
-
-
-def _valid_depths(depth_fn: DepthFn, mask: np.ndarray):
-    """(indices into mask's steps (M,), depth (M,), sigma (M,)) of the features ``mask`` selects
-    that have a usable depth (finite and positive, with a positive sigma)."""
-    z, sigma = depth_fn(mask)
-    valid = np.isfinite(z) & (z > 0) & np.isfinite(sigma) & (sigma > 0)
-    return np.flatnonzero(mask)[valid], z[valid], sigma[valid]
 
 
 class Odometry:
@@ -527,7 +507,7 @@ class Odometry:
             candidates &= ~np.isin(track_ids, list(self._retired_tracks))
         if not candidates.any():
             return NewLandmarks.empty(), np.zeros(0, np.int64)
-        idx, z, sigma = _valid_depths(depth_fn, candidates)
+        idx, z, sigma = valid_depths(depth_fn, candidates)
         self.counts.depth_rejected += int(candidates.sum()) - len(idx)
         idx, z, sigma = self._with_triangulated(
             camera, track_ids, uv_px, candidates, T_world_body, idx, z, sigma
@@ -573,86 +553,49 @@ class Odometry:
 
     def _triangulated(self, camera, track_ids, uv_px, mask, T_world_body):
         """(indices (M,), depth along ``camera``'s z (M,), its sigma (M,)) of the tracks ``mask``
-        selects that the last keyframe saw in the same camera, triangulated from their two
-        views: a depth from the track's own motion where the disparity gave none (off without
-        ``triangulate_max_rel_sigma``; kept where the relative sigma is at most that and both
-        views reproject within ``max_reprojection_px``)."""
-        none = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
-        limit = self.config.triangulate_max_rel_sigma
-        if limit is None or not mask.any():
-            return none
+        selects that the last keyframe saw in the same camera, triangulated from their two views
+        (:func:`~evvo.backend.landmark_depths.triangulated`; off without
+        ``triangulate_max_rel_sigma``)."""
+        if self.config.triangulate_max_rel_sigma is None or not mask.any():
+            return np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
         view = self._last_keyframe_view(track_ids[mask])
-        # across the rig that is a disparity: the depth source's job
-        if view is None or view.camera != camera or not len(view.seen):
-            return none
-        idx = np.flatnonzero(mask)[view.seen]
-        cam_a, cam_b = self.cameras[view.camera], self.cameras[camera]
-        T_a, T_b = view.T_world_cam, T_world_body @ cam_b.T_body_cam
-        uv_a, uv_b = view.uv_px, uv_px[idx]
-        p_world, z, across = triangulate_midpoint(cam_a.K, T_a, uv_a, cam_b.K, T_b, uv_b)
-        good = np.isfinite(z) & (across > 0)
-        for K, T, uv in ((cam_a.K, T_a, uv_a), (cam_b.K, T_b, uv_b)):
-            good &= reprojection_error_px(K, T, p_world, uv) <= self.config.max_reprojection_px
-        # sigma_range / range = range * sigma_angle / baseline, the angle from both views' pixels
-        sigma_angle = np.sqrt(2.0) * self.config.pixel_sigma_px / cam_b.K[0, 0]
-        range_b = np.linalg.norm(p_world - T_b[:3, 3], axis=1)
-        rel = range_b * sigma_angle / np.where(across > 0, across, np.inf)
-        good &= rel <= limit
-        return idx[good], z[good], rel[good] * z[good]
+        seen, z, sigma = triangulated(
+            view, self.cameras, camera, uv_px[mask], T_world_body, self.config
+        )
+        return np.flatnonzero(mask)[seen], z, sigma
 
     def _agrees_with_last_keyframe(self, track_ids: np.ndarray, p_world: np.ndarray) -> np.ndarray:
         """(M,) bool: the would-be landmarks ``p_world`` (M, 3) of ``track_ids`` (M,) that
-        reproject within ``new_landmark_check_px`` where their track was at the last keyframe.
-
-        A depth from one frame's disparity is checked against the track's own motion between
-        the keyframes: a wrong depth (a match on the other side of a depth edge) moves the
-        point along the last keyframe's ray away from the pixel the track was at. Tracks the
-        last keyframe did not see, and far points with no parallax, pass.
-        """
-        agree = np.ones(len(track_ids), bool)
+        reproject within ``new_landmark_check_px`` where their track was at the last keyframe
+        (all, with the check off)."""
         limit_px = self.config.new_landmark_check_px
         if limit_px is None or not len(track_ids):
-            return agree
+            return np.ones(len(track_ids), bool)
         view = self._last_keyframe_view(track_ids)
-        if view is None:
-            return agree
-        K = self.cameras[view.camera].K
-        err_px = reprojection_error_px(K, view.T_world_cam, p_world[view.seen], view.uv_px)
-        agree[view.seen] = err_px <= limit_px
-        return agree
+        return agrees_with_view(view, self.cameras, p_world, limit_px)
 
-    def _last_keyframe_view(self, track_ids: np.ndarray) -> _KeyframeView | None:
-        """How the last keyframe saw the tracks ``track_ids`` (M,) among its own; None before
-        the first keyframe or once its pose has left the window."""
-        ref = self._ref
-        if ref is None or not self.keyframes:
-            return None
-        T_world_body = self.window.state.poses.get(self.keyframes[-1][0])
-        if T_world_body is None:
-            return None
-        _, i_ref, seen = np.intersect1d(ref.track_ids, track_ids, return_indices=True)
-        T_world_cam = T_world_body @ self.cameras[ref.camera].T_body_cam
-        return _KeyframeView(ref.camera, T_world_cam, ref.uv_px[i_ref], seen)
+    def _last_keyframe_view(self, track_ids: np.ndarray) -> KeyframeView | None:
+        """How the last keyframe saw the tracks ``track_ids`` (M,); None before the first
+        keyframe or once its pose has left the window."""
+        T_world_body = (
+            self.window.state.poses.get(self.keyframes[-1][0]) if self.keyframes else None
+        )
+        return keyframe_view(self._ref, T_world_body, self.cameras, track_ids)
 
     def _ranges_again(self, camera, uv_px, lm, use, depth_fn) -> Ranges:
         """The depths this keyframe measures for landmarks it sees (``use``: (N,) bool)."""
         again = use & (lm >= 0)
         if not self.config.range_every_keyframe or not again.any():
             return Ranges.empty()
-        idx, z, sigma = _valid_depths(depth_fn, again)
+        idx, z, sigma = valid_depths(depth_fn, again)
         _, range_m, range_sigma = self._body_points(camera, uv_px[idx], z, sigma)
         return Ranges(lm[idx], range_m, range_sigma)
 
     def _body_points(self, camera, uv_px, z, sigma):
-        """Points (M, 3) in the body frame of pixels (M, 2) at depths ``z`` (M,) along
-        ``camera``'s axis, with their range from the body origin (M,) and its sigma (M,), m."""
-        rays = pixel_rays(self.cameras[camera].K, uv_px)
-        p_body = transform_points(self.cameras[camera].T_body_cam, rays * z[:, None])
-        range_m = np.linalg.norm(p_body, axis=1)
-        range_sigma = sigma * range_m / z
-        if self.config.max_range_sigma_fraction is not None:
-            range_sigma = np.minimum(range_sigma, self.config.max_range_sigma_fraction * range_m)
-        return p_body, range_m, range_sigma
+        """:func:`~evvo.backend.landmark_depths.body_points` in ``camera`` with the range cap."""
+        return body_points(
+            self.cameras[camera], uv_px, z, sigma, self.config.max_range_sigma_fraction
+        )
 
     def _reject_outliers(self, k: int, obs: Observations) -> None:
         err = self.window.reprojection_errors(k, obs)
