@@ -71,6 +71,12 @@ def format_info(summary: dict) -> str:
     return "\n".join(lines)
 
 
+NearObjectsOpt = Annotated[
+    int,
+    typer.Option("--near-objects", help="also N small objects 1-2.2 m ahead (large disparities)"),
+]
+
+
 @app.command()
 @handle_errors
 def simulate(
@@ -93,12 +99,7 @@ def simulate(
     track_rate: Annotated[
         float | None, typer.Option("--track-rate", help="GT track samples, Hz (default 100)")
     ] = None,
-    near_objects: Annotated[
-        int,
-        typer.Option(
-            "--near-objects", help="also N small objects 1-2.2 m ahead (large disparities)"
-        ),
-    ] = 0,
+    near_objects: NearObjectsOpt = 0,
     json_out: JsonOpt = False,
 ) -> None:
     """Simulate an M3ED-format sequence with ground truth (poses, depth, feature tracks)."""
@@ -150,6 +151,7 @@ def simulate_batch_cmd(
     workers: Annotated[
         int, typer.Option("--workers", help="parallel processes (CPUs of a local Ray instance)")
     ] = 2,
+    near_objects: NearObjectsOpt = 0,
     json_out: JsonOpt = False,
 ) -> None:
     """Simulate COUNT sequences with seeds SEED, SEED+1, ... in parallel (training or evaluation
@@ -159,7 +161,13 @@ def simulate_batch_cmd(
     from evvo.tools.simulate.batch import batch_configs, format_batch, simulate_batch
 
     executor = ExecutorConfig(backend, workers, address)
-    build = {"preset_name": preset, "duration_s": duration, "speed": speed, "rig": rig}
+    build = {
+        "preset_name": preset,
+        "duration_s": duration,
+        "speed": speed,
+        "rig": rig,
+        "near_objects": near_objects,
+    }
     configs = batch_configs(count, first_seed, name or preset, build)
     if backend == "ray":
         import_ray()

@@ -78,3 +78,11 @@ def test_training_data_simulates_the_near_objects(tmp_path):
         path.with_name(path.name.replace("_data.h5", "_simulation.json")).read_text()
     )
     assert record["config"]["near_objects"] == 1
+
+
+def test_simulate_batch_passes_the_near_objects_on(tmp_path):
+    args = ["simulate-batch", "--preset", "tiny", "--duration", "0.1", "--count", "1"]
+    result = CliRunner().invoke(app, [*args, "--out", str(tmp_path), "--near-objects", "1"])
+    assert result.exit_code == 0, result.output
+    record = json.loads((tmp_path / "tiny_s0" / "tiny_s0_simulation.json").read_text())
+    assert record["config"]["near_objects"] == 1
