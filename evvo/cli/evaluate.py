@@ -371,8 +371,11 @@ def eval_disparity(
     rows = result["by_gt_disparity"]
     if rows:
         sigma = any("sigma_median_px" in r for r in rows)
+        edge = any("edge_share" in r for r in rows)
         typer.echo(
-            "  by GT disparity (px): points, MAE, bias, 4PE" + (", median sigma" if sigma else "")
+            "  by GT disparity (px): points, MAE, bias, 4PE"
+            + (", median sigma" if sigma else "")
+            + (", share on depth edges, 4PE of the others" if edge else "")
         )
         for r in rows:
             line = (
@@ -380,4 +383,6 @@ def eval_disparity(
                 f"{r['mae_px']:6.2f} {r['bias_px']:+6.2f} {r['pe4']:5.3f}"
             )
             median = f" {r['sigma_median_px']:6.2f}" if "sigma_median_px" in r else "      -"
-            typer.echo(line + (median if sigma else ""))
+            flat = f" {r['pe4_flat']:5.3f}" if "pe4_flat" in r else "     -"
+            on_edge = f" {r['edge_share']:5.2f}{flat}" if "edge_share" in r else ""
+            typer.echo(line + (median if sigma else "") + on_edge)

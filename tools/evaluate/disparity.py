@@ -69,17 +69,25 @@ def scale_metrics(scale_px: np.ndarray, abs_error_px: np.ndarray, name: str = "s
 
 
 def errors_by_disparity(
-    predicted: np.ndarray, gt: np.ndarray, bin_px: float = 5.0, sigma_px: np.ndarray | None = None
+    predicted: np.ndarray,
+    gt: np.ndarray,
+    bin_px: float = 5.0,
+    sigma_px: np.ndarray | None = None,
+    on_edge: np.ndarray | None = None,
 ) -> list[dict]:
     """Where the errors are: per GT-disparity bin [lo, lo + bin_px), the points with a
     prediction, MAE, bias (mean signed error, px) and 4PE (share off by more than 4 px): a
     regression towards the common disparities shows as a positive bias at small and a negative
     one at large disparities, gross mismatches (a match on another surface) as a large 4PE.
     With the predictions' sigmas ``sigma_px`` (N,), also their median per bin
-    (``sigma_median_px``): whether the uncertainty flags the bin's errors."""
+    (``sigma_median_px``): whether the uncertainty flags the bin's errors. With the points'
+    depth-edge flags ``on_edge`` (N,) bool, the share of the bin's points on a depth edge
+    (``edge_share``) and the 4PE of the others (``pe4_flat``, when there are any): whether the
+    gross mismatches are the corners that straddle two surfaces."""
     valid = np.isfinite(predicted)
     predicted, gt = predicted[valid], gt[valid]
     sigma = None if sigma_px is None else np.asarray(sigma_px, np.float64)[valid]
+    edge = None if on_edge is None else np.asarray(on_edge, bool)[valid]
     if len(gt) == 0:
         return []
     rows = []
@@ -97,6 +105,11 @@ def errors_by_disparity(
             }
             if sigma is not None and np.isfinite(sigma[m]).any():
                 row["sigma_median_px"] = float(np.nanmedian(sigma[m]))
+            if edge is not None:
+                row["edge_share"] = float(edge[m].mean())
+                flat = m & ~edge
+                if flat.any():
+                    row["pe4_flat"] = float((np.abs(predicted[flat] - gt[flat]) > PE4_PX).mean())
             rows.append(row)
     return rows
 
@@ -199,17 +212,17 @@ def evaluate_disparity(
     sigma = np.concatenate(sigmas)
     valid = np.isfinite(predicted) & np.isfinite(sigma)
     per_feature = valid.any() and np.ptp(sigma[valid]) > 0  # the uncertainty head's sigma
+    edge = np.concatenate(edge) if corners is not None else None
     result = disparity_metrics(predicted, reference)
     result.update(
         disparity=method.value,
         points=points,
         by_gt_disparity=errors_by_disparity(
-            predicted, reference, sigma_px=sigma if per_feature else None
+            predicted, reference, sigma_px=sigma if per_feature else None, on_edge=edge
         ),
         gt_disparity_range_px=[float(np.min(reference)), float(np.max(reference))],
     )
-    if corners is not None:
-        edge = np.concatenate(edge)
+    if edge is not None:
         result["by_depth_edge"] = {
             name: {
                 **disparity_metrics(predicted[m], reference[m]),

@@ -21,6 +21,12 @@ def test_metrics_and_errors_by_disparity_on_hand_made_points():
     sigma = np.array([1.0, 3.0, 99.0, 0.5, 4.5, np.nan])
     rows = errors_by_disparity(pred, gt, bin_px=5.0, sigma_px=sigma)
     assert [r.get("sigma_median_px") for r in rows] == [2.0, 2.5, None]
+    # with depth-edge flags: the bin's share on an edge and the 4PE of the flat points
+    edge = np.array([False, True, True, False, True, True])
+    rows = errors_by_disparity(pred, gt, bin_px=5.0, on_edge=edge)
+    assert [r["edge_share"] for r in rows] == [0.5, 0.5, 1.0]
+    assert [r.get("pe4_flat") for r in rows] == [0.0, 0.0, None]  # the mismatch is on an edge
+    assert all("edge_share" not in r for r in errors_by_disparity(pred, gt, bin_px=5.0))
 
 
 def test_evaluation_at_the_pipelines_corners(tmp_path):
@@ -42,6 +48,20 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     parts = corners["by_depth_edge"]
     assert parts["edge"]["num_points"] + parts["flat"]["num_points"] == corners["num_points"]
     assert parts["edge"]["num_points"] > 0 and parts["flat"]["num_points"] > 0
+    rows = corners["by_gt_disparity"]
+    on_edge = sum(r["edge_share"] * r["num_points"] for r in rows)
+    assert np.isclose(on_edge, parts["edge"]["num_points"])
+    assert all("edge_share" not in r for r in tracks["by_gt_disparity"])
+    from typer.testing import CliRunner
+
+    from evvo.cli import app
+
+    args = ["eval-disparity", "-s", str(path), "--points", "corners"]
+    text = CliRunner().invoke(app, args)
+    assert text.exit_code == 0, text.output
+    assert "share on depth edges, 4PE of the others" in text.stdout
+    bins = [line.split() for line in text.stdout.splitlines() if line.startswith("    [")]
+    assert [float(b[6]) for b in bins] == [round(r["edge_share"], 2) for r in rows]
     # the config's feature count is the one the corners are detected with
     few = load_config(None, ["features.max_features=8"])
     fewer = evaluate_disparity(str(path), None, "classical", few, points="corners")
