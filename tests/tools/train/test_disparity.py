@@ -615,3 +615,23 @@ def test_a_refining_checkpoint_keeps_its_centre_and_resumes_only_as_one(tmp_path
     assert load_disparity(path).trained_refine_centre_px == 15.0
     with pytest.raises(ConfigError, match="refine_centre_px=15.0"):  # before any data is built
         train_disparity(TrainDisparityConfig(peak_prior=True), tmp_path / "run", resume=path)
+
+
+def test_near_objects_fine_tuning_config_is_valid():
+    """configs/train_disparity_m3ed_near_cpu.yaml (tried, not kept): the M3ED network on scenes
+    with near objects, from seeds no other stage and no benchmark uses."""
+    from pathlib import Path
+
+    from evvo.tools.bench.pipeline import SEEDS
+    from evvo.tools.train.disparity import load_train_config
+
+    root = Path(__file__).resolve().parents[3]
+    cfg = load_train_config(root / "configs" / "train_disparity_m3ed_near_cpu.yaml")
+    assert cfg.init_checkpoint == Path("frontend/weights/disparity_cpu_m3ed.pt")
+    assert (root / cfg.init_checkpoint).is_file()
+    assert cfg.data.preset == "m3ed" and cfg.downsample == 3 and cfg.data.near_objects == 2
+    others = set()
+    for path in (root / "configs").glob("train_disparity_*.yaml"):
+        if path.name != "train_disparity_m3ed_near_cpu.yaml":
+            others |= set(load_train_config(path).data.seeds)
+    assert not set(cfg.data.seeds) & (others | set(SEEDS) | DOCS_SEEDS)
