@@ -93,14 +93,15 @@ def triangulated(
     T_world_body: np.ndarray,
     config: BackendConfig,
 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """(indices (K,) into ``view.seen``'s tracks, depth along ``camera``'s z (K,), its sigma
-    (K,)) of the tracks the last keyframe saw in the same camera, triangulated from that view
-    and their pixels ``uv_px`` (M, 2, the queried tracks) at ``T_world_body``: a depth from the
+    """(indices (K,) into the queried tracks, depth along ``camera``'s z (K,), its sigma (K,))
+    of the tracks the last keyframe saw in the same camera, triangulated from that view and
+    their pixels ``uv_px`` (M, 2, the queried tracks) at ``T_world_body``: a depth from the
     track's own motion. Kept where the relative sigma is at most
-    ``config.triangulate_max_rel_sigma`` and both views reproject within
+    ``config.triangulate_max_rel_sigma`` (None: none kept) and both views reproject within
     ``config.max_reprojection_px``; none across the rig (a disparity: the depth source's job)."""
     none = np.zeros(0, np.int64), np.zeros(0), np.zeros(0)
-    if view is None or view.camera != camera or not len(view.seen):
+    limit = config.triangulate_max_rel_sigma
+    if limit is None or view is None or view.camera != camera or not len(view.seen):
         return none
     cam_a, cam_b = cameras[view.camera], cameras[camera]
     T_a, T_b = view.T_world_cam, T_world_body @ cam_b.T_body_cam
@@ -113,7 +114,7 @@ def triangulated(
     sigma_angle = np.sqrt(2.0) * config.pixel_sigma_px / cam_b.K[0, 0]
     range_b = np.linalg.norm(p_world - T_b[:3, 3], axis=1)
     rel = range_b * sigma_angle / np.where(across > 0, across, np.inf)
-    good &= rel <= config.triangulate_max_rel_sigma
+    good &= rel <= limit
     return view.seen[good], z[good], rel[good] * z[good]
 
 

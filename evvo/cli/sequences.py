@@ -73,7 +73,9 @@ def format_info(summary: dict) -> str:
 
 NearObjectsOpt = Annotated[
     int,
-    typer.Option("--near-objects", help="also N small objects 1-2.2 m ahead (large disparities)"),
+    typer.Option(
+        "--near-objects", help="also N small objects centred 1-2.2 m ahead (large disparities)"
+    ),
 ]
 
 

@@ -37,13 +37,14 @@ def _pixels(T_world_cam: np.ndarray, p_world: np.ndarray) -> np.ndarray:
 
 
 def test_valid_depths_keep_finite_positive_depths_with_a_sigma():
-    mask = np.array([True, False, True, True, True])
+    mask = np.array([False, True, False, True, True, True, True])
 
     def depth_fn(m):
-        return np.array([2.0, np.nan, -1.0, 3.0]), np.array([0.1, 0.1, 0.1, 0.0])
+        assert m is mask
+        return np.array([np.nan, 2.0, -1.0, 3.0, 4.0]), np.array([0.1, 0.1, 0.1, 0.0, 0.2])
 
-    idx, z, sigma = valid_depths(depth_fn, mask)
-    assert idx.tolist() == [0] and z.tolist() == [2.0] and sigma.tolist() == [0.1]
+    idx, z, sigma = valid_depths(depth_fn, mask)  # the step indices of the 2nd and 5th answer
+    assert idx.tolist() == [3, 6] and z.tolist() == [2.0, 4.0] and sigma.tolist() == [0.1, 0.2]
 
 
 def test_body_points_put_the_depth_on_the_pixel_ray_of_the_camera_on_the_rig():
@@ -59,12 +60,12 @@ def test_body_points_put_the_depth_on_the_pixel_ray_of_the_camera_on_the_rig():
 
 
 def test_keyframe_view_pairs_the_keyframe_pixels_with_the_queried_tracks():
-    cameras = {"event": _camera()}
-    ref = KeyframeRef(0, np.array([3, 5, 9]), np.array([[1.0, 1], [2, 2], [3, 3]]), 3, "event")
+    cameras = {"frame": _camera(0.1)}
+    ref = KeyframeRef(0, np.array([3, 5, 9]), np.array([[1.0, 1], [2, 2], [3, 3]]), 3, "frame")
     view = keyframe_view(ref, _at(0.2), cameras, np.array([9, 4, 3]))
     assert view.seen.tolist() == [2, 0]  # tracks 3 and 9, in the keyframe's order
     assert view.uv_px.tolist() == [[1.0, 1], [3, 3]]
-    np.testing.assert_allclose(view.T_world_cam, _at(0.2))
+    np.testing.assert_allclose(view.T_world_cam, _at(0.3))  # the camera 0.1 m along the body
     assert keyframe_view(ref, None, cameras, np.array([3])) is None
     assert keyframe_view(None, _at(0.2), cameras, np.array([3])) is None
 
@@ -73,11 +74,13 @@ def test_depths_triangulated_from_the_track_motion_match_the_points():
     cameras = {"event": _camera(), "frame": _camera(0.1)}
     config = BackendConfig(triangulate_max_rel_sigma=0.2)
     ids = np.arange(len(P_WORLD))
-    ref = KeyframeRef(0, ids, _pixels(_at(0.0), P_WORLD), len(ids), "event")
+    # the keyframe saw the tracks in another order, and not track 2
+    ref_ids = np.array([7, 0, 11, 5, 1, 9, 3, 10, 4, 8, 6])
+    ref = KeyframeRef(0, ref_ids, _pixels(_at(0.0), P_WORLD[ref_ids]), len(ref_ids), "event")
     T_now = _at(0.4)
     view = keyframe_view(ref, _at(0.0), cameras, ids)
     seen, z, sigma = triangulated(view, cameras, "event", _pixels(T_now, P_WORLD), T_now, config)
-    assert len(seen) == len(ids)
+    assert sorted(seen.tolist()) == [i for i in ids.tolist() if i != 2]
     np.testing.assert_allclose(z, P_WORLD[seen, 2], rtol=1e-6)
     assert np.all(sigma > 0) and np.all(sigma / z <= 0.2)
     assert np.corrcoef(z, sigma)[0, 1] > 0.8  # far points: a smaller angle, a larger sigma
@@ -85,16 +88,19 @@ def test_depths_triangulated_from_the_track_motion_match_the_points():
     uv = _pixels(T_now, P_WORLD)
     uv[4] += [0, 12.0]
     seen, _, _ = triangulated(view, cameras, "event", uv, T_now, config)
-    assert 4 not in seen.tolist() and len(seen) == len(ids) - 1
-    # no parallax (the same pose), or a view across the rig: none
-    assert not len(triangulated(view, cameras, "event", ref.uv_px, _at(0.0), config)[0])
+    assert 4 not in seen.tolist() and len(seen) == len(ids) - 2
+    # no parallax (the same pose), a view across the rig, or triangulation off: none
+    uv_then = _pixels(_at(0.0), P_WORLD)
+    assert not len(triangulated(view, cameras, "event", uv_then, _at(0.0), config)[0])
     assert not len(triangulated(view, cameras, "frame", uv, T_now, config)[0])
+    assert not len(triangulated(view, cameras, "event", uv, T_now, BackendConfig())[0])
 
 
 def test_a_depth_across_a_depth_edge_disagrees_with_the_last_keyframe():
     cameras = {"event": _camera()}
     ids = np.arange(len(P_WORLD))
-    ref = KeyframeRef(0, ids[:8], _pixels(_at(0.0), P_WORLD[:8]), 8, "event")
+    ref_ids = np.array([6, 1, 4, 7, 0, 3, 2, 5])  # tracks 8-11 are new since the keyframe
+    ref = KeyframeRef(0, ref_ids, _pixels(_at(0.0), P_WORLD[ref_ids]), 8, "event")
     T_now = _at(0.3)
     view = keyframe_view(ref, _at(0.0), cameras, ids)
     # the current view's ray of each point, at the right depth or 40 % further

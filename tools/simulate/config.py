@@ -88,7 +88,10 @@ class SimulationConfig(_Model):
     supersample: int = Field(2, ge=1, le=4, description="render supersampling per axis")
     num_objects: int = Field(5, ge=0, le=32, description="boxes and planes before the wall")
     near_objects: int = Field(
-        0, ge=0, le=8, description="small boxes and planes 1-2.2 m ahead (large disparities)"
+        0,
+        ge=0,
+        le=8,
+        description="small boxes and planes centred 1-2.2 m ahead (large disparities)",
     )
     clean: bool = Field(False, description="ideal sensor: no noise, mismatch, refractory, lag")
     chunk_events: int = Field(2_000_000, gt=0, description="events buffered before writing")

@@ -149,7 +149,9 @@ def _box(
     return quads
 
 
-NEAR_DEPTH_M = (1.0, 2.2)  # near objects' depth in the first view: 33-72 px of disparity on M3ED
+# near objects' centres, depth in the first view: 33-72 px of disparity on the m3ed rig (their
+# nearest faces and corners up to 0.3 m nearer)
+NEAR_DEPTH_M = (1.0, 2.2)
 
 
 def random_scene(rng: np.random.Generator, num_objects: int, near_objects: int = 0) -> Scene:
@@ -189,8 +191,9 @@ def random_scene(rng: np.random.Generator, num_objects: int, near_objects: int =
 
 
 def _near_object(rng: np.random.Generator, box: bool) -> list[Quad]:
-    """A box of 0.15-0.4 m or a tilted plane of 0.2-0.6 m, ``NEAR_DEPTH_M`` ahead, within
-    +-0.35 z sideways and +-0.2 z up or down (inside the first view of both presets' lenses)."""
+    """A box of 0.15-0.4 m or a tilted plane of 0.2-0.6 m centred ``NEAR_DEPTH_M`` ahead,
+    within +-0.35 z sideways and +-0.2 z up or down (inside the first view of the ``demo`` and
+    ``m3ed`` lenses); nothing keeps the camera from coming nearer later."""
     z = rng.uniform(*NEAR_DEPTH_M)
     centre = np.array([rng.uniform(-0.35, 0.35) * z, rng.uniform(-0.2, 0.2) * z, z])
     if box:

@@ -55,7 +55,10 @@ class TrainDataConfig(BaseModel):
         "(None: the trainer's default rig)",
     )
     near_objects: int = Field(
-        0, ge=0, le=8, description="small objects 1-2.2 m ahead in every scene (large disparities)"
+        0,
+        ge=0,
+        le=8,
+        description="small objects centred 1-2.2 m ahead in every scene (large disparities)",
     )
     cache_dir: Path | None = None
 

@@ -60,6 +60,7 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     text = CliRunner().invoke(app, args)
     assert text.exit_code == 0, text.output
     assert "share on depth edges, 4PE of the others" in text.stdout
+    # classical: no median-sigma column, so the share is the 7th field
     bins = [line.split() for line in text.stdout.splitlines() if line.startswith("    [")]
     assert [float(b[6]) for b in bins] == [round(r["edge_share"], 2) for r in rows]
     # the config's feature count is the one the corners are detected with

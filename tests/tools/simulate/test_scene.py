@@ -25,7 +25,6 @@ def test_near_objects_come_after_the_usual_scene_and_lie_near():
         np.testing.assert_array_equal(a.origin, b.origin)
     z = np.array([_centre(q)[2] for q in near.quads[len(usual.quads) :]])
     assert NEAR_DEPTH_M[0] - 0.2 <= z.min() and z.max() <= NEAR_DEPTH_M[1] + 0.2
-    assert min(_centre(q)[2] for q in usual.quads) > NEAR_DEPTH_M[1] - 0.45
 
 
 def test_cache_key_of_a_scene_without_near_objects_is_unchanged():

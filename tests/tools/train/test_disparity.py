@@ -619,7 +619,8 @@ def test_a_refining_checkpoint_keeps_its_centre_and_resumes_only_as_one(tmp_path
 
 def test_near_objects_fine_tuning_config_is_valid():
     """configs/train_disparity_m3ed_near_cpu.yaml (tried, not kept): the M3ED network on scenes
-    with near objects, from seeds no other stage and no benchmark uses."""
+    with near objects, from seeds no other disparity stage and no pipeline benchmark or
+    documented run uses."""
     from pathlib import Path
 
     from evvo.tools.bench.pipeline import SEEDS
