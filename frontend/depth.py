@@ -73,7 +73,7 @@ class GTDepth:
         p_map = transform_points(T_map_cam, p_cam.reshape(-1, 3))
         uv_map = ev.project(p_map).reshape(n, m, 2)
         z_map = p_map[:, 2].reshape(n, m)
-        surface = _lookup(depth_map, uv_map, z_map)
+        surface = pixel_values(depth_map, uv_map, z_map)
         # in front of the surface the residual is > 0; its first sign change is the visible one
         residual = surface - z_map
         crossing = (residual[:, :-1] > 0) & (residual[:, 1:] <= 0)
@@ -86,20 +86,24 @@ class GTDepth:
             z = z0 + (z1 - z0) * r0 / (r0 - r1)
         # the crossing must lie on the surface, not on a jump between two surfaces
         p_check = transform_points(T_map_cam, rays * z[:, None])
-        check = _lookup(depth_map, ev.project(p_check), p_check[:, 2])
+        check = pixel_values(depth_map, ev.project(p_check), p_check[:, 2])
         consistent = np.abs(check - p_check[:, 2]) <= SURFACE_TOLERANCE * p_check[:, 2]
         return np.where(has & consistent, z, np.nan)
 
 
-def _lookup(depth_map: np.ndarray, uv: np.ndarray, z: np.ndarray) -> np.ndarray:
-    """Depth map values at the nearest pixels of ``uv`` (..., 2); NaN outside or behind."""
+def pixel_values(image: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:
+    """Values of ``image`` (H, W) at the nearest pixels of ``uv`` (..., 2); NaN outside, where
+    the value is not finite (a depth map's inf: no data) or where ``z`` (...) is not > 0 (a
+    point behind the camera)."""
     col = np.round(uv[..., 0])
     row = np.round(uv[..., 1])
-    h, w = depth_map.shape
-    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h) & (z > 0)
-    out = np.full(z.shape, np.nan)
-    out[inside] = depth_map[row[inside].astype(np.int64), col[inside].astype(np.int64)]
-    out[~np.isfinite(out)] = np.nan  # inf: no data
+    h, w = image.shape
+    inside = (col >= 0) & (col < w) & (row >= 0) & (row < h)
+    if z is not None:
+        inside &= z > 0
+    out = np.full(col.shape, np.nan)
+    out[inside] = image[row[inside].astype(np.int64), col[inside].astype(np.int64)]
+    out[~np.isfinite(out)] = np.nan
     return out
 
 

@@ -323,7 +323,15 @@ def eval_disparity(
     data_root: DataRootOpt = None,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
-    out: Annotated[Path | None, typer.Option("--out", help="write metrics.json here")] = None,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="write metrics.json here, and points.csv: per point its GT and predicted "
+            "disparity, sigma, depth-edge flag, the events at its GT match and its gradient "
+            "share along the disparity axis",
+        ),
+    ] = None,
     points: Annotated[
         str,
         typer.Option(

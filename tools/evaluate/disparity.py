@@ -13,6 +13,7 @@ import json
 import warnings
 from pathlib import Path
 
+import cv2
 import numpy as np
 
 from evvo.config import DisparityMethod, EvvoConfig
@@ -196,16 +197,22 @@ def evaluate_disparity(
         samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
         matcher = matcher_class(method)(seq, config, rect)
         corners = CornerDisparity(seq, rect, config) if points == "corners" else None
-        predicted, sigmas, reference, edge = [], [], [], []
+        context = PointContext(seq, rect, config) if out_dir is not None else None
+        predicted, sigmas, reference, edge, rows = [], [], [], [], []
         for t in sorted(samples):
             uv, d_gt = samples[t]
+            if corners is not None or context is not None:
+                image = rect.frame.rectify_image(frames.at(t).image)
             if corners is not None:
-                uv, d_gt = corners(rect.frame.rectify_image(frames.at(t).image), t)
+                uv, d_gt = corners(image, t)
                 edge.append(corners.on_depth_edge(uv, t))
             d, sigma = matcher(frames.at(t), uv)
             predicted.append(d)
             sigmas.append(sigma)
             reference.append(d_gt)
+            if context is not None:
+                on_edge = edge[-1] if corners is not None else None
+                rows += context.rows(image, t, uv, d_gt, d, sigma, on_edge)
     if not predicted:
         raise GroundTruthError(f"{sequence}: no GT track visible in both cameras at a frame")
     predicted, reference = np.concatenate(predicted), np.concatenate(reference)
@@ -245,7 +252,79 @@ def evaluate_disparity(
     if out_dir is not None:
         Path(out_dir).mkdir(parents=True, exist_ok=True)
         (Path(out_dir) / "metrics.json").write_text(json.dumps(result, indent=2))
+        write_points_csv(Path(out_dir) / "points.csv", rows)
     return result
+
+
+class PointContext:
+    """What the matchers had to work with at each point, for ``points.csv``: the events of the
+    ``POINT_EVENT_WINDOW_US`` before the frame inside the square around the GT match in the
+    rectified event image, and the share of the rectified frame's gradient energy (Sobel,
+    squared) along the disparity axis inside the square around the point (a small share: an
+    aperture problem along the search axis). The square is the learned network's view, 31 px
+    of the image it sees (31 x ``disparity.learned_downsample`` px here)."""
+
+    PATCH_PX = 31
+
+    def __init__(self, seq: Sequence, rect, config: EvvoConfig):
+        from evvo.frontend.disparity_learned import downsample_factor
+
+        self.rect = rect
+        self.events = seq.events(config.data.event_camera)
+        k = downsample_factor(rect.focal_px, config.disparity.learned_downsample)
+        self.side_px = self.PATCH_PX * k
+
+    def rows(self, image, t_us: int, uv, d_gt, d, sigma, on_edge) -> list[tuple]:
+        """One row per point (``POINTS_COLUMNS``) at frame time ``t_us``, rectified frame
+        ``image`` (H, W), points (N, 2) with GT / predicted disparity and sigma (N,), depth-edge
+        flags (N,) or None."""
+        from evvo.frontend.depth import pixel_values
+        from evvo.frontend.disparity_classical import event_count_image
+
+        axis, size = int(self.rect.axis), (self.side_px, self.side_px)
+        w = self.events.read(max(0, t_us - POINT_EVENT_WINDOW_US), t_us)
+        count = event_count_image(self.rect.event.rectify_events(w.x, w.y), self.rect.size)
+        boxed = cv2.boxFilter(count, -1, size, normalize=False, borderType=cv2.BORDER_CONSTANT)
+        match = np.array(uv, np.float64).reshape(-1, 2)
+        match[:, axis] += self.rect.disparity_sign * np.asarray(d_gt, np.float64)
+        img = image.astype(np.float32)
+        energy = [cv2.boxFilter(cv2.Sobel(img, cv2.CV_32F, *o) ** 2, -1, size) for o in _SOBEL]
+        along = pixel_values(energy[axis], uv) / np.maximum(
+            pixel_values(energy[0] + energy[1], uv), 1e-12
+        )
+        events = pixel_values(boxed, match)
+        flags = [""] * len(uv) if on_edge is None else [str(int(e)) for e in on_edge]
+        return [
+            (t_us * 1e-6, *p, g, e, s, f, n, a)
+            for p, g, e, s, f, n, a in zip(
+                np.asarray(uv).tolist(), d_gt, d, sigma, flags, events, along, strict=True
+            )
+        ]
+
+
+POINT_EVENT_WINDOW_US = 20_000  # the learned network's trained window
+POINTS_COLUMNS = (
+    "t_s",
+    "u_px",
+    "v_px",
+    "gt_disparity_px",
+    "disparity_px",
+    "sigma_px",
+    "on_depth_edge",
+    "events_at_gt_match",
+    "axis_gradient_share",
+)
+_SOBEL = ((1, 0), (0, 1))  # (dx, dy): the gradient along u, along v
+
+
+def write_points_csv(path: Path, rows: list[tuple]) -> None:
+    """``points.csv``: a header of ``POINTS_COLUMNS``, then one line per point."""
+    import csv
+
+    with open(path, "w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(POINTS_COLUMNS)
+        writer.writerows(rows)
 
 
 def _bias(predicted: np.ndarray, gt: np.ndarray) -> dict:

@@ -42,7 +42,7 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
 
     path = simulate(build_config("demo", name="c", seed=8, duration_s=0.3), tmp_path).data_path
     tracks = evaluate_disparity(str(path), None, "classical")
-    corners = evaluate_disparity(str(path), None, "classical", points="corners")
+    corners = evaluate_disparity(str(path), None, "classical", None, tmp_path / "m", "corners")
     assert tracks["points"] == "tracks" and "by_depth_edge" not in tracks
     assert corners["points"] == "corners" and corners["num_points"] != tracks["num_points"]
     parts = corners["by_depth_edge"]
@@ -52,6 +52,20 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     on_edge = sum(r["edge_share"] * r["num_points"] for r in rows)
     assert np.isclose(on_edge, parts["edge"]["num_points"])
     assert all("edge_share" not in r for r in tracks["by_gt_disparity"])
+    # points.csv: every corner, with the metrics' errors and edge flags, and its context
+    import csv
+
+    with open(tmp_path / "m" / "points.csv") as f:
+        table = list(csv.DictReader(f))
+    pred = np.array([float(r["disparity_px"]) for r in table])
+    gt = np.array([float(r["gt_disparity_px"]) for r in table])
+    assert np.isclose(np.nanmean(np.abs(pred - gt)), corners["mae_px"])
+    on_edge = np.array([r["on_depth_edge"] == "1" for r in table])
+    assert (on_edge & np.isfinite(pred)).sum() == parts["edge"]["num_points"]
+    share = np.array([float(r["axis_gradient_share"]) for r in table])
+    events = np.array([float(r["events_at_gt_match"]) for r in table])
+    assert np.all((share >= 0) & (share <= 1)) and np.nanmax(events) > 0
+    assert len({r["t_s"] for r in table}) > 1
     from typer.testing import CliRunner
 
     from evvo.cli import app
