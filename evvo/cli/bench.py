@@ -97,6 +97,15 @@ def bench(
         float | None,
         typer.Option("--duration", min=0.1, help="--pipeline: seconds per sequence (default 3)"),
     ] = None,
+    near_objects: Annotated[
+        int,
+        typer.Option(
+            "--near-objects",
+            min=0,
+            help="--pipeline: also N small objects 1-2.2 m ahead in each sequence (large "
+            "disparities; default 0)",
+        ),
+    ] = 0,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:
@@ -152,6 +161,8 @@ def bench(
             chosen["preset"] = preset
         if duration_s is not None:
             chosen["duration_s"] = duration_s
+        if near_objects:
+            chosen["near_objects"] = near_objects
         result = run_pipeline_benchmark(work, **chosen)
         text = format_pipeline_report(result)
     elif tracking:

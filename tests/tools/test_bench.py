@@ -122,6 +122,30 @@ def test_pipeline_benchmark_reports_every_mode(tmp_path):
     assert (tmp_path / "work" / "s300-tiny" / "klt-gt" / "trajectory.tum").is_file()
 
 
+def test_pipeline_benchmark_with_near_objects_simulates_them(tmp_path):
+    """``near_objects`` reaches the simulation (its own cached sequence and run folder) and
+    the report's header."""
+    import json
+
+    from evvo.tools.bench.pipeline import format_pipeline_report, run_pipeline_benchmark
+
+    cache = tmp_path / "cache"
+    result = run_pipeline_benchmark(
+        tmp_path / "work",
+        seeds=(300,),
+        modes=(("gt", "gt"),),
+        preset="tiny",
+        duration_s=0.5,
+        cache_dir=cache,
+        near_objects=1,
+    )
+    (sim_json,) = cache.glob("vo_heldout_s300-*/vo_heldout_s300/*_simulation.json")
+    assert json.loads(sim_json.read_text())["config"]["near_objects"] == 1
+    assert (tmp_path / "work" / "s300-tiny-near1" / "gt-gt" / "trajectory.tum").is_file()
+    assert result["near_objects"] == 1 and result["rows"][0]["ate_trans_rmse_m"] >= 0
+    assert "1 near objects" in format_pipeline_report(result)
+
+
 def test_pipeline_benchmark_keeps_going_when_a_run_cannot_be_evaluated(tmp_path, monkeypatch):
     """A run whose trajectory cannot be evaluated (one that never moved) gives a row with no
     ATE and its reason; the other modes still run and the report is written."""
@@ -193,7 +217,7 @@ def test_pipeline_bench_takes_seeds_and_modes(monkeypatch, tmp_path):
     monkeypatch.setattr(tp, "format_pipeline_report", lambda result: "report")
     args = ["bench", "--pipeline", "--workdir", str(tmp_path), "--seed", "305", "--seed", "306"]
     args += ["--mode", "hybrid/learned", "--set", "disparity.learned_sigma_px=2", "--speed", "4"]
-    args += ["--preset", "m3ed", "--duration", "2"]
+    args += ["--preset", "m3ed", "--duration", "2", "--near-objects", "2"]
     result = CliRunner().invoke(app, args)
     assert result.exit_code == 0, result.output
     assert seen == {
@@ -203,6 +227,7 @@ def test_pipeline_bench_takes_seeds_and_modes(monkeypatch, tmp_path):
         "speed": 4.0,
         "preset": "m3ed",
         "duration_s": 2.0,
+        "near_objects": 2,
     }
     bad = CliRunner().invoke(app, ["bench", "--pipeline", "--mode", "hybrid"])
     assert bad.exit_code == 2 and "TRACKS/DISPARITY" in bad.output

@@ -42,12 +42,20 @@ def run_pipeline_benchmark(
     cache_dir: Path | None = None,
     overrides: tuple[str, ...] = (),
     speed: float | None = None,
+    near_objects: int = 0,
 ) -> dict:
-    """``speed``: the simulated motion's speed factor (None: the preset's, 1)."""
+    """``speed``: the simulated motion's speed factor (None: the preset's, 1);
+    ``near_objects``: that many small objects 1-2.2 m ahead in each sequence (large
+    disparities; ``evvo simulate --near-objects``)."""
     rows = []
     for seed in seeds:
         sim = build_config(
-            preset, name=f"vo_heldout_s{seed}", seed=seed, duration_s=duration_s, speed=speed
+            preset,
+            name=f"vo_heldout_s{seed}",
+            seed=seed,
+            duration_s=duration_s,
+            speed=speed,
+            near_objects=near_objects,
         )
         data = cached_sequence(sim, cache_dir)
         for tracks, disparity in modes:
@@ -58,6 +66,7 @@ def run_pipeline_benchmark(
                 f"s{seed}"
                 + (f"-speed{speed:g}" if speed is not None else "")
                 + (f"-{preset}" if preset != "demo" else "")
+                + (f"-near{near_objects}" if near_objects else "")
             )
             run_dir = Path(work_dir) / seq_dir / f"{tracks}-{disparity}"
             info = run_pipeline(str(data), cfg, run_dir)
@@ -92,6 +101,7 @@ def run_pipeline_benchmark(
         "seeds": list(seeds),
         "duration_s": duration_s,
         "speed": speed,
+        "near_objects": near_objects,
         "rows": rows,
     }
 
@@ -127,6 +137,7 @@ def format_pipeline_report(result: dict) -> str:
         f"Visual odometry on held-out `{result['preset']}` sequences (seeds "
         f"{', '.join(map(str, result['seeds']))}, {result['duration_s']:g} s each"
         + (f", motion speed {result['speed']:g}" if result.get("speed") else "")
+        + (f", {result['near_objects']} near objects" if result.get("near_objects") else "")
         + "); means over "
         "the seeds; ATE after SE3 alignment at the GT stamps:",
         "",
