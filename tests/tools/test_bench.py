@@ -143,7 +143,7 @@ def test_pipeline_benchmark_with_near_objects_simulates_them(tmp_path):
     assert json.loads(sim_json.read_text())["config"]["near_objects"] == 1
     assert (tmp_path / "work" / "s300-tiny-near1" / "gt-gt" / "trajectory.tum").is_file()
     assert result["near_objects"] == 1 and result["rows"][0]["ate_trans_rmse_m"] >= 0
-    assert "1 near objects" in format_pipeline_report(result)
+    assert ", near objects: 1)" in format_pipeline_report(result)
 
 
 def test_pipeline_benchmark_keeps_going_when_a_run_cannot_be_evaluated(tmp_path, monkeypatch):

@@ -137,7 +137,7 @@ def format_pipeline_report(result: dict) -> str:
         f"Visual odometry on held-out `{result['preset']}` sequences (seeds "
         f"{', '.join(map(str, result['seeds']))}, {result['duration_s']:g} s each"
         + (f", motion speed {result['speed']:g}" if result.get("speed") else "")
-        + (f", {result['near_objects']} near objects" if result.get("near_objects") else "")
+        + (f", near objects: {result['near_objects']}" if result.get("near_objects") else "")
         + "); means over "
         "the seeds; ATE after SE3 alignment at the GT stamps:",
         "",
