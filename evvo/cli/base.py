@@ -54,6 +54,15 @@ SetOpt = Annotated[
     list[str] | None,
     typer.Option("--set", help="override a config value: section.key=value (repeatable)"),
 ]
+NearObjectsOpt = Annotated[
+    int,
+    typer.Option(
+        "--near-objects",
+        min=0,
+        help="also N small objects centred 1-2.2 m ahead in each simulated sequence (large "
+        "disparities)",
+    ),
+]
 
 
 def _fail(err: BaseException, code: int) -> None:

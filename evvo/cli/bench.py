@@ -12,6 +12,7 @@ import typer
 from evvo.cli.base import (
     ConfigOpt,
     JsonOpt,
+    NearObjectsOpt,
     SetOpt,
     app,
     handle_errors,
@@ -97,15 +98,7 @@ def bench(
         float | None,
         typer.Option("--duration", min=0.1, help="--pipeline: seconds per sequence (default 3)"),
     ] = None,
-    near_objects: Annotated[
-        int,
-        typer.Option(
-            "--near-objects",
-            min=0,
-            help="--pipeline: also N small objects 1-2.2 m ahead in each sequence (large "
-            "disparities; default 0)",
-        ),
-    ] = 0,
+    near_objects: NearObjectsOpt = 0,
     config_file: ConfigOpt = None,
     overrides: SetOpt = None,
 ) -> None:

@@ -12,6 +12,7 @@ from evvo.cli.base import (
     ConfigOpt,
     DataRootOpt,
     JsonOpt,
+    NearObjectsOpt,
     SequenceOpt,
     SetOpt,
     app,
@@ -69,14 +70,6 @@ def format_info(summary: dict) -> str:
         f"imu  {summary['num_imu_samples']} samples" if summary["has_imu"] else "imu  none"
     )
     return "\n".join(lines)
-
-
-NearObjectsOpt = Annotated[
-    int,
-    typer.Option(
-        "--near-objects", help="also N small objects centred 1-2.2 m ahead (large disparities)"
-    ),
-]
 
 
 @app.command()
