@@ -59,6 +59,9 @@ disparity:
   min_strip_events: 0
   max_event_window_us: 80000
   classical_min_score: 0.3
+  near_check_min_px: 45.0
+  near_check_min_score: 0.5
+  near_check_max_diff_px: 15.0
 backend:
   smoother: incremental
   factorization: qr

@@ -319,6 +319,24 @@ class DisparityConfig(_Section):
     classical_min_score: float = Field(
         0.3, ge=-1, le=1, description="ZNCC score below which a match is rejected"
     )
+    near_check_min_px: float | None = Field(
+        45.0,
+        gt=0,
+        description="learned: the classical matcher looks at the same features too, and where "
+        "it finds a disparity of at least this (full-resolution px) with a ZNCC score of at "
+        "least near_check_min_score while the learned answer differs from it by more than "
+        "near_check_max_diff_px, the feature gets no disparity (no depth, and no track in the "
+        "event camera from it): the learned network answers surfaces near the camera (65-115 "
+        "px at M3ED's resolution) as if they lay behind them, the classical matcher often gets "
+        "them right, and a near answer of the classical one alone is too often wrong to be "
+        "taken (docs/benchmarks.md, \"The near check\"); null: off",
+    )
+    near_check_min_score: float = Field(
+        0.5, ge=-1, le=1, description="the near check's least classical ZNCC score"
+    )
+    near_check_max_diff_px: float = Field(
+        15.0, gt=0, description="the near check's largest learned-classical difference, px"
+    )
 
     @model_validator(mode="after")
     def _check_range(self) -> DisparityConfig:

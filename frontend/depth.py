@@ -126,36 +126,6 @@ class GTDisparity:
             return np.where(z_rect > 0, self.rect.depth_to_disparity(z_rect), np.nan)
 
 
-class ClassicalMatcher:
-    """Disparity of features at a frame from the frame and the events around it (ZNCC)."""
-
-    def __init__(self, seq: Sequence, config: EvvoConfig, rect):
-        from evvo.frontend.disparity_classical import event_window_us
-
-        self.rect = rect
-        self.config = config.disparity
-        self.window_us = event_window_us(self.config, rect.size[0])
-        self.events = seq.events(config.data.event_camera)
-        self._cache: tuple[int, np.ndarray, np.ndarray] | None = None
-
-    def __call__(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(disparity (N,) px, its sigma (N,) px: ``classical_sigma_px``)."""
-        from evvo.frontend.disparity_classical import (
-            event_count_image,
-            gradient_image,
-            match_disparity,
-        )
-
-        if self._cache is None or self._cache[0] != frame.t_us:
-            w = self.events.read(max(0, frame.t_us - self.window_us), frame.t_us)
-            xy = self.rect.event.rectify_events(w.x, w.y)
-            grad = gradient_image(self.rect.frame.rectify_image(frame.image))
-            self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))
-        _, grad, events = self._cache
-        d, _ = match_disparity(grad, events, uv_frame_rect, self.rect, self.config)
-        return d, np.full(len(d), self.config.classical_sigma_px)
-
-
 def side_by_side_rectification(seq: Sequence, config: EvvoConfig, what: str, hint: str = ""):
     """The rectified event / frame pair of ``config.data``'s cameras; a one-line
     :class:`ConfigError` naming ``what`` needs it when the rig is aligned (no baseline)."""
@@ -320,6 +290,8 @@ def matcher_class(method: DisparityMethod):
     """The matcher of a non-GT disparity method: ``cls(seq, config, rect)(frame, uv_rect) ->
     (disparity (N,) px, sigma (N,) px)``."""
     if method == DisparityMethod.classical:
+        from evvo.frontend.disparity_classical import ClassicalMatcher
+
         return ClassicalMatcher
     from evvo.frontend.disparity_learned import LearnedMatcher
 

@@ -13,7 +13,7 @@ from __future__ import annotations
 import cv2
 import numpy as np
 
-from evvo.config import DisparityConfig
+from evvo.config import DisparityConfig, EvvoConfig
 from evvo.frontend.features import by_image_width
 from evvo.sequence.rectify import DisparityAxis, StereoRectification
 
@@ -97,3 +97,30 @@ def match_disparity(
     low = ~(score >= config.classical_min_score)
     disparity[low] = np.nan
     return disparity, score
+
+
+class ClassicalMatcher:
+    """Disparity of features at a frame from the frame and the events before it (ZNCC)."""
+
+    def __init__(self, seq, config: EvvoConfig, rect: StereoRectification):
+        self.rect = rect
+        self.config = config.disparity
+        self.window_us = event_window_us(self.config, rect.size[0])
+        self.events = seq.events(config.data.event_camera)
+        self._cache: tuple[int, np.ndarray, np.ndarray] | None = None
+
+    def __call__(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(disparity (N,) px, its sigma (N,) px: ``classical_sigma_px``)."""
+        d, _ = self.scored(frame, uv_frame_rect)
+        return d, np.full(len(d), self.config.classical_sigma_px)
+
+    def scored(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(disparity (N,) px, NaN under ``classical_min_score``; ZNCC score (N,)) of
+        rectified frame positions (N, 2); the frame's images are built once per frame."""
+        if self._cache is None or self._cache[0] != frame.t_us:
+            w = self.events.read(max(0, frame.t_us - self.window_us), frame.t_us)
+            xy = self.rect.event.rectify_events(w.x, w.y)
+            grad = gradient_image(self.rect.frame.rectify_image(frame.image))
+            self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))
+        _, grad, events = self._cache
+        return match_disparity(grad, events, uv_frame_rect, self.rect, self.config)

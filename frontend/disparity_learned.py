@@ -209,6 +209,12 @@ class LearnedMatcher:
                 "the refining network's range)",
                 self.refine_net.trained_refine_centre_px,
             )
+        self.near_check = None
+        if self.config.near_check_min_px is not None:
+            from evvo.frontend.disparity_classical import ClassicalMatcher
+
+            self.near_check = ClassicalMatcher(seq, config, rect)
+        self.num_checked = self.num_vetoed = 0  # features the near check saw / left without
         # (frame time, {factor: (image the network sees, its events (xy, t, p))})
         self._cache: tuple[int, dict[int, tuple]] | None = None
 
@@ -229,9 +235,34 @@ class LearnedMatcher:
             centre = self.refine_net.trained_refine_centre_px
             d_min = np.maximum(0.0, d - centre)  # the coarse answer at the trained centre
             d, scale_px = self._predict(self.refine_net, frame, uv_frame_rect, k, d_min)
+        if self.near_check is not None:
+            d = self._checked_near(frame, uv_frame_rect, d)
         if scale_px is None:
             return d, np.full(n, k * self.config.learned_sigma_px)
         return d, self.config.learned_sigma_scale * np.sqrt(2.0) * scale_px
+
+    def _checked_near(self, frame, uv_frame_rect: np.ndarray, d: np.ndarray) -> np.ndarray:
+        """The learned disparities (N,) px, NaN where the classical matcher finds a near
+        surface (``near_check_min_px``, ``near_check_min_score``) that the learned answer
+        misses by more than ``near_check_max_diff_px``."""
+        c = self.config
+        d_classical, score = self.near_check.scored(frame, uv_frame_rect)
+        with np.errstate(invalid="ignore"):
+            veto = (
+                (d_classical >= c.near_check_min_px)
+                & (score >= c.near_check_min_score)
+                & ~(np.abs(d - d_classical) <= c.near_check_max_diff_px)
+            )
+        self.num_checked += len(d)
+        self.num_vetoed += int(veto.sum())
+        if veto.any():
+            log.debug(
+                "near check at %d us: %d of %d disparities left out",
+                frame.t_us,
+                int(veto.sum()),
+                len(d),
+            )
+        return np.where(veto, np.nan, d)
 
     def _predict(
         self, net, frame, uv_frame_rect: np.ndarray, k: int, d_min: float | np.ndarray

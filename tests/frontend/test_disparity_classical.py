@@ -77,7 +77,7 @@ def test_matcher_reads_the_event_window_of_its_image_width(width_px, sets, windo
     from types import SimpleNamespace
 
     from evvo.config import EvvoConfig
-    from evvo.frontend.depth import ClassicalMatcher
+    from evvo.frontend.disparity_classical import ClassicalMatcher
 
     reads = []
 

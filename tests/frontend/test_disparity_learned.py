@@ -324,3 +324,43 @@ def test_first_frame_sees_the_events_after_it_mirrored_in_time(held_out):
         _, events_1x = matcher._level(frame, 1)
         *_, t0 = matcher._window(frame.t_us, np.array([[100.0, 50.0]]), 0.0, 31, *events_1x)
         assert t0 == 0 and np.all(events_1x[1] >= 0)
+
+
+def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(held_out):
+    """The near check (``disparity.near_check_min_px``) removes a learned disparity only where
+    the classical matcher finds a near surface (at least the threshold, scored well enough) and
+    the learned answer is far from it; every other answer comes back unchanged."""
+    import numpy as np
+
+    from evvo.config import EvvoConfig
+    from evvo.frontend.disparity_learned import LearnedMatcher
+    from evvo.sequence.m3ed import Sequence
+
+    config = EvvoConfig()
+    with Sequence.open(held_out) as seq:
+        rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
+        frame = seq.frames(config.data.frame_camera)[5]
+        w, h = rect.size
+        uv = np.column_stack([np.linspace(20, w - 20, 12), np.linspace(20, h - 20, 12)])
+        config.disparity.near_check_min_px = None
+        plain_matcher = LearnedMatcher(seq, config, rect)
+        assert plain_matcher.near_check is None
+        plain, plain_sigma = plain_matcher(frame, uv)
+        config.disparity.near_check_min_px = 45.0
+        matcher = LearnedMatcher(seq, config, rect)
+        checked, checked_sigma = matcher(frame, uv)  # no near surface in this scene
+        assert matcher.num_checked == len(uv) and matcher.num_vetoed == 0
+        assert np.array_equal(checked, plain, equal_nan=True)
+        assert np.array_equal(checked_sigma, plain_sigma, equal_nan=True)
+
+        # classical answers: near and sure / near and unsure / far / near and agreeing / none
+        classical = np.array([60.0, 60.0, 20.0, 60.0, np.nan])
+        score = np.array([0.8, 0.4, 0.9, 0.8, np.nan])
+        matcher.near_check.scored = lambda frame, uv: (classical, score)
+        learned = np.array([10.0, 10.0, 10.0, 50.0, 10.0])
+        out = matcher._checked_near(frame, uv[:5], learned)
+        assert np.isnan(out[0]) and np.array_equal(out[1:], learned[1:])
+        assert matcher.num_vetoed == 1
+        # the threshold of the difference
+        config.disparity.near_check_max_diff_px = 5.0
+        assert np.isnan(matcher._checked_near(frame, uv[:5], learned)[3])

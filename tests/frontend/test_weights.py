@@ -110,7 +110,7 @@ def test_the_learned_matcher_puts_its_network_on_the_tracker_device(monkeypatch)
         def events(self, camera):
             return None
 
-    LearnedMatcher(Seq(), EvvoConfig(), rect=SimpleNamespace(focal_px=280.0))
+    LearnedMatcher(Seq(), EvvoConfig(), rect=SimpleNamespace(focal_px=280.0, size=(320, 240)))
     assert asked["device"] == torch.device("cpu")
 
 
