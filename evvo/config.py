@@ -329,7 +329,7 @@ class DisparityConfig(_Section):
         "event camera from it): the learned network answers surfaces near the camera (65-115 "
         "px at M3ED's resolution) as if they lay behind them, the classical matcher often gets "
         "them right, and a near answer of the classical one alone is too often wrong to be "
-        "taken (docs/benchmarks.md, \"The near check\"); null: off",
+        'taken (docs/benchmarks.md, "The near check"); null: off',
     )
     near_check_min_score: float = Field(
         0.5, ge=-1, le=1, description="the near check's least classical ZNCC score"
