@@ -61,6 +61,7 @@ disparity:
   classical_min_score: 0.3
   near_check_min_px: 45.0
   near_check_min_score: 0.5
+  near_check_search_px: 150.0
   near_check_max_diff_px: 15.0
 backend:
   smoother: incremental

@@ -334,6 +334,13 @@ class DisparityConfig(_Section):
     near_check_min_score: float = Field(
         0.5, ge=-1, le=1, description="the near check's least classical ZNCC score"
     )
+    near_check_search_px: float = Field(
+        150.0,
+        gt=0,
+        description="the near check's classical search reaches this disparity, full-resolution "
+        "px (its max_disparity_px: beyond the 90 px of the depths, so that the nearest "
+        "surfaces are caught too)",
+    )
     near_check_max_diff_px: float = Field(
         15.0, gt=0, description="the near check's largest learned-classical difference, px"
     )

@@ -213,7 +213,9 @@ class LearnedMatcher:
         if self.config.near_check_min_px is not None:
             from evvo.frontend.disparity_classical import ClassicalMatcher
 
-            self.near_check = ClassicalMatcher(seq, config, rect)
+            search = {"max_disparity_px": self.config.near_check_search_px}
+            wide = config.model_copy(update={"disparity": self.config.model_copy(update=search)})
+            self.near_check = ClassicalMatcher(seq, wide, rect)
         self.num_checked = self.num_vetoed = 0  # features the near check saw / left without
         # (frame time, {factor: (image the network sees, its events (xy, t, p))})
         self._cache: tuple[int, dict[int, tuple]] | None = None

@@ -347,9 +347,13 @@ def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(
         assert plain_matcher.near_check is None
         plain, plain_sigma = plain_matcher(frame, uv)
         config.disparity.near_check_min_px = 45.0
+        config.disparity.near_check_search_px = 150.0
         matcher = LearnedMatcher(seq, config, rect)
         checked, checked_sigma = matcher(frame, uv)  # no near surface in this scene
         assert matcher.num_checked == len(uv) and matcher.num_vetoed == 0
+        # its classical search has its own reach; the learned answers keep theirs
+        assert matcher.near_check.config.max_disparity_px == config.disparity.near_check_search_px
+        assert matcher.config.max_disparity_px == config.disparity.max_disparity_px
         assert np.array_equal(checked, plain, equal_nan=True)
         assert np.array_equal(checked_sigma, plain_sigma, equal_nan=True)
 
