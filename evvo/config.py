@@ -351,6 +351,11 @@ class DisparityConfig(_Section):
             raise ValueError("max_disparity_px must be greater than min_disparity_px")
         if self.gt_noise_px > 0 and self.method != DisparityMethod.gt:
             raise ValueError(f"gt_noise_px needs method gt (not {self.method.value})")
+        if (
+            self.near_check_min_px is not None
+            and self.near_check_search_px < self.near_check_min_px
+        ):
+            raise ValueError("near_check_search_px must reach near_check_min_px")
         return self
 
 

@@ -55,6 +55,7 @@ def test_exponent_floats_are_numbers_in_files_and_overrides(tmp_path):
         ("data.t0_s=5", None),
         ("tracker", "expected section.key=value"),
         ("tracker.mode.x=1", "config key 'tracker.mode'"),
+        ("disparity.near_check_search_px=30", "near_check_search_px must reach"),
     ],
 )
 def test_bad_overrides_name_the_key(override, message):
