@@ -342,7 +342,9 @@ class DisparityConfig(_Section):
         "surfaces are caught too)",
     )
     near_check_max_diff_px: float = Field(
-        15.0, gt=0, description="the near check's largest learned-classical difference, px"
+        15.0,
+        gt=0,
+        description="the near check's largest learned-classical difference, full-resolution px",
     )
 
     @model_validator(mode="after")
@@ -351,11 +353,13 @@ class DisparityConfig(_Section):
             raise ValueError("max_disparity_px must be greater than min_disparity_px")
         if self.gt_noise_px > 0 and self.method != DisparityMethod.gt:
             raise ValueError(f"gt_noise_px needs method gt (not {self.method.value})")
-        if (
-            self.near_check_min_px is not None
-            and self.near_check_search_px < self.near_check_min_px
+        if self.near_check_min_px is not None and (
+            self.near_check_search_px < self.near_check_min_px
+            or self.near_check_search_px <= self.min_disparity_px
         ):
-            raise ValueError("near_check_search_px must reach near_check_min_px")
+            raise ValueError(
+                "near_check_search_px must reach near_check_min_px and exceed min_disparity_px"
+            )
         return self
 
 

@@ -353,7 +353,8 @@ def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(
         assert matcher.num_checked == len(uv) and matcher.num_vetoed == 0
         # its classical search has its own reach; the learned answers keep theirs
         assert matcher.near_check.config.max_disparity_px == config.disparity.near_check_search_px
-        assert matcher.config.max_disparity_px == config.disparity.max_disparity_px
+        assert matcher.near_check.config is not matcher.config
+        assert matcher.config.max_disparity_px == EvvoConfig().disparity.max_disparity_px
         assert np.array_equal(checked, plain, equal_nan=True)
         assert np.array_equal(checked_sigma, plain_sigma, equal_nan=True)
 
