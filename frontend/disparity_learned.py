@@ -170,6 +170,11 @@ class LearnedMatcher:
     it did not help consistently; docs/benchmarks.md). The SBT-Max bins are normalised by the
     window, so a longer window at slow motion looks like the trained window at normal speed
     (as for the tracker's slow-motion steps).
+
+    The near check (``disparity.near_check_min_px``, on by default) runs the classical matcher
+    at the same features, its search reaching ``near_check_search_px``; where it finds a near
+    surface with a good score that the learned answer misses, the answer is NaN
+    (:meth:`_checked_near`; ``num_checked`` / ``num_vetoed`` count the features).
     """
 
     def __init__(self, seq, config, rect):
