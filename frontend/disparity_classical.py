@@ -114,13 +114,18 @@ class ClassicalMatcher:
         d, _ = self.scored(frame, uv_frame_rect)
         return d, np.full(len(d), self.config.classical_sigma_px)
 
-    def scored(self, frame, uv_frame_rect: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    def scored(
+        self, frame, uv_frame_rect: np.ndarray, frame_rect: np.ndarray | None = None
+    ) -> tuple[np.ndarray, np.ndarray]:
         """(disparity (N,) px, NaN under ``classical_min_score``; ZNCC score (N,)) of
-        rectified frame positions (N, 2); the frame's images are built once per frame."""
+        rectified frame positions (N, 2); the frame's images are built once per frame, from
+        ``frame_rect`` when the caller has rectified the frame already."""
         if self._cache is None or self._cache[0] != frame.t_us:
             w = self.events.read(max(0, frame.t_us - self.window_us), frame.t_us)
             xy = self.rect.event.rectify_events(w.x, w.y)
-            grad = gradient_image(self.rect.frame.rectify_image(frame.image))
+            if frame_rect is None:
+                frame_rect = self.rect.frame.rectify_image(frame.image)
+            grad = gradient_image(frame_rect)
             self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))
         _, grad, events = self._cache
         return match_disparity(grad, events, uv_frame_rect, self.rect, self.config)

@@ -253,7 +253,8 @@ class LearnedMatcher:
         surface (``near_check_min_px``, ``near_check_min_score``) that the learned answer
         misses by more than ``near_check_max_diff_px``."""
         c = self.config
-        d_classical, score = self.near_check.scored(frame, uv_frame_rect)
+        frame_rect = self._level(frame, 1)[0]  # rectified by the forward pass already
+        d_classical, score = self.near_check.scored(frame, uv_frame_rect, frame_rect)
         with np.errstate(invalid="ignore"):
             veto = (
                 (d_classical >= c.near_check_min_px)

@@ -361,7 +361,7 @@ def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(
         # classical answers: near and sure / near and unsure / far / near and agreeing / none
         classical = np.array([60.0, 60.0, 20.0, 60.0, np.nan])
         score = np.array([0.8, 0.4, 0.9, 0.8, np.nan])
-        matcher.near_check.scored = lambda frame, uv: (classical, score)
+        matcher.near_check.scored = lambda frame, uv, *rectified: (classical, score)
         learned = np.array([10.0, 10.0, 10.0, 50.0, 10.0])
         out = matcher._checked_near(frame, uv[:5], learned)
         assert np.isnan(out[0]) and np.array_equal(out[1:], learned[1:])
