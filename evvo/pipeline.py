@@ -22,7 +22,7 @@ from evvo.backend.odometry import Odometry
 from evvo.backend.smoother import PinholeCamera
 from evvo.config import DisparityMethod, EvvoConfig, TrackMode, config_to_dict
 from evvo.errors import ConfigError, EvvoError, SequenceError
-from evvo.frontend.depth import depth_source
+from evvo.frontend.depth import depth_source, disparity_matcher, matcher_counts
 from evvo.frontend.features import max_features, quality_level
 from evvo.frontend.track_sources import track_steps
 from evvo.outputs import KeyframeSink, LandmarkSink, output_lock
@@ -200,9 +200,10 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
         cameras = rig_cameras(seq, config)
         calib = {name: seq.calibration(name) for name in cameras}
         odometry = Odometry(cameras, config.backend)
-        depth = depth_source(seq, config)
+        matcher = disparity_matcher(seq, config)  # one for the tracker and the depth
+        depth = depth_source(seq, config, matcher)
         keyframes_only_at_frames = keyframes_at_frames_only(config)
-        steps = track_steps(seq, config, t0, t1)
+        steps = track_steps(seq, config, t0, t1, matcher)
         trajectory = TumWriter(out_dir / TRAJECTORY, "event camera pose: t tx ty tz qx qy qz qw")
         landmarks = LandmarkSink(out_dir / LANDMARKS)
         keyframes = KeyframeSink(out_dir / KEYFRAMES)
@@ -278,11 +279,14 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
             landmarks.close()
             if recorder is not None:
                 recorder.close()
-            _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_dir)
+            counts = matcher_counts(matcher)
+            _finish(info, odometry, counts, timer, wall, t0, t_done, trajectory, landmarks, out_dir)
     return info
 
 
-def _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_dir) -> None:
+def _finish(
+    info, odometry, depth_counts, timer, wall, t0, t_done, trajectory, landmarks, out_dir
+) -> None:
     # the depth look-ups for new landmarks run inside the backend's process(): count them once
     inside = timer.seconds.pop("depth_in_backend", 0.0)
     timer.seconds["backend"] -= inside
@@ -295,7 +299,7 @@ def _finish(info, odometry, timer, wall, t0, t_done, trajectory, landmarks, out_
         num_poses=trajectory.count,
         num_keyframes=odometry.counts.keyframes,
         num_landmarks=landmarks.count,
-        counts=asdict(odometry.counts),
+        counts={**asdict(odometry.counts), **depth_counts},
         num_failures=len(failures),
         failures=failures,
         timings_s={**{k: round(v, 4) for k, v in timer.seconds.items()}, "total": round(total, 4)},

@@ -153,14 +153,17 @@ class DisparityDepth:
 
     HISTORY = 4  # frames of disparity kept per track
 
-    def __init__(self, seq: Sequence, config: EvvoConfig, matcher_cls):
-        method = config.disparity.method.value
+    def __init__(self, seq: Sequence, config: EvvoConfig, matcher=None):
         self.rect = side_by_side_rectification(
-            seq, config, f"--disparity {method}", "; use --disparity gt"
+            seq, config, f"--disparity {config.disparity.method.value}", "; use --disparity gt"
         )
         self.frame_camera = config.data.frame_camera
         self.config = config.disparity
-        self.matcher = matcher_cls(seq, config, self.rect)
+        # ``(frame, uv_rect) -> (d, sigma)``: the run's shared matcher (see
+        # :func:`disparity_matcher`), else one of ``disparity.method`` of its own
+        if matcher is None:
+            matcher = matcher_class(config.disparity.method)(seq, config, self.rect)
+        self.matcher = matcher
         self._history: dict[int, list[tuple[int, float, float]]] = {}  # (t_us, d, sigma) px
         self._first_frame_us: int | None = None  # the first frame measured
 
@@ -261,22 +264,48 @@ class NoisyGTDepth:
         return z_noisy, z_noisy * self.noise_px / d
 
 
-def depth_source(seq: Sequence, config: EvvoConfig):
-    """The callable ``(step, mask) -> (depth_m, sigma_m)`` for ``disparity.method``."""
+def disparity_matcher(seq: Sequence, config: EvvoConfig):
+    """The matcher of a non-GT ``disparity.method`` on the side-by-side rig, for a run to build
+    once and hand to both :func:`depth_source` and the track source (the side-by-side network
+    tracker measures every track's disparity at each frame with it, and the depth reuses those
+    answers): one set of networks, one count of what the near check left out
+    (:func:`matcher_counts`). None for ``gt``; a :class:`~evvo.errors.ConfigError` on an
+    aligned rig, as :class:`DisparityDepth` gives."""
+    method = config.disparity.method
+    if method == DisparityMethod.gt:
+        return None
+    rect = side_by_side_rectification(
+        seq, config, f"--disparity {method.value}", "; use --disparity gt"
+    )
+    return matcher_class(method)(seq, config, rect)
+
+
+def matcher_counts(matcher) -> dict[str, int]:
+    """What a matcher counted over the run (``run.json`` ``counts``): the learned matcher's
+    near check, ``near_check_measured`` feature measurements at frames and
+    ``near_check_left_out`` of them left without a disparity; empty for the others."""
+    counts = getattr(matcher, "counts", None)
+    return counts() if counts is not None else {}
+
+
+def depth_source(seq: Sequence, config: EvvoConfig, matcher=None):
+    """The callable ``(step, mask) -> (depth_m, sigma_m)`` for ``disparity.method``; a non-GT
+    method measures with ``matcher`` when given (:func:`disparity_matcher`)."""
     method = config.disparity.method
     if method == DisparityMethod.gt:
         return (
             NoisyGTDepth(seq, config) if config.disparity.gt_noise_px > 0 else GTDepth(seq, config)
         )
-    return DisparityDepth(seq, config, matcher_class(method))
+    return DisparityDepth(seq, config, matcher)
 
 
-def disparity_source(seq: Sequence, config: EvvoConfig, rect):
+def disparity_source(seq: Sequence, config: EvvoConfig, rect, matcher=None):
     """The callable ``(frame, uv_frame_rect) -> (disparity_px, sigma_px)`` the side-by-side
-    tracker uses at every frame, for ``disparity.method`` (GT: sigma 0)."""
+    tracker uses at every frame, for ``disparity.method`` (GT: sigma 0); a non-GT method
+    measures with ``matcher`` when given (:func:`disparity_matcher`)."""
     method = config.disparity.method
     if method != DisparityMethod.gt:
-        return matcher_class(method)(seq, config, rect)
+        return matcher if matcher is not None else matcher_class(method)(seq, config, rect)
     gt = GTDisparity(GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera)
 
     def gt_disparity(frame, uv: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -272,6 +272,12 @@ class LearnedMatcher:
             )
         return np.where(veto, np.nan, d)
 
+    def counts(self) -> dict[str, int]:
+        """The near check's counts so far (``run.json``); empty when it is off."""
+        if self.near_check is None:
+            return {}
+        return {"near_check_measured": self.num_checked, "near_check_left_out": self.num_vetoed}
+
     def _predict(
         self, net, frame, uv_frame_rect: np.ndarray, k: int, d_min: float | np.ndarray
     ) -> tuple[np.ndarray, np.ndarray | None]:

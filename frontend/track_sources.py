@@ -121,8 +121,9 @@ def load_network(config: EvvoConfig):
     return net
 
 
-def rig_tracker(seq: Sequence, config: EvvoConfig, net, record_history: bool = False):
-    """A :class:`RigTracker` for the sequence's rig, with the configured disparity source."""
+def rig_tracker(seq: Sequence, config: EvvoConfig, net, record_history: bool = False, matcher=None):
+    """A :class:`RigTracker` for the sequence's rig, with the configured disparity source
+    (measuring with ``matcher`` when given: :func:`~evvo.frontend.depth.disparity_matcher`)."""
     from evvo.frontend.depth import disparity_source
     from evvo.frontend.rig_tracker import RigTracker
 
@@ -130,7 +131,7 @@ def rig_tracker(seq: Sequence, config: EvvoConfig, net, record_history: bool = F
     disparity = None
     if not seq.is_aligned_rig(ev_cam, fr_cam):
         rect = seq.rectification(ev_cam, fr_cam, config.data.rectify_alpha)
-        disparity = disparity_source(seq, config, rect)
+        disparity = disparity_source(seq, config, rect, matcher)
     return RigTracker(
         net,
         config.tracker,
@@ -143,15 +144,18 @@ def rig_tracker(seq: Sequence, config: EvvoConfig, net, record_history: bool = F
     )
 
 
-def network_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:
+def network_steps(
+    seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int, matcher=None
+) -> Iterator[TrackStep]:
     """The learned tracker (``events`` or ``hybrid``) at every event window; at each frame,
     KLT refinement (``hybrid``) and new features where tracks were lost. Works on both rigs
     (:mod:`evvo.frontend.rig_tracker`); positions are reported in the raw frame camera at
-    frames and in the raw event camera between them."""
+    frames and in the raw event camera between them. On the side-by-side rig the disparities
+    are measured with ``matcher`` when given (:func:`~evvo.frontend.depth.disparity_matcher`)."""
     from evvo.frontend.rig_tracker import drive
 
     ev_cam, fr_cam = config.data.event_camera, config.data.frame_camera
-    tracker = rig_tracker(seq, config, load_network(config))
+    tracker = rig_tracker(seq, config, load_network(config), matcher=matcher)
     ids_gen = _Ids()
 
     def start_new(frame, image, new):
@@ -189,6 +193,11 @@ STEP_SOURCES = {
 }
 
 
-def track_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:
-    """The steps of ``config.tracker.mode`` over [t0_us, t1_us)."""
+def track_steps(
+    seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int, matcher=None
+) -> Iterator[TrackStep]:
+    """The steps of ``config.tracker.mode`` over [t0_us, t1_us); the network modes measure
+    disparities with ``matcher`` when given (the run's shared one)."""
+    if config.tracker.mode.uses_network:
+        return network_steps(seq, config, t0_us, t1_us, matcher)
     return STEP_SOURCES[config.tracker.mode](seq, config, t0_us, t1_us)

@@ -103,6 +103,38 @@ def test_run_writes_outputs_that_evaluate(sim_root, tmp_path, tracks, disparity)
     assert report["ate_trans_rmse_m"] < bound * report["path_length_m"], report
 
 
+def test_hybrid_learned_run_shares_one_matcher_and_counts_the_near_check(
+    sim_root, tmp_path, monkeypatch
+):
+    """On the side-by-side rig the tracker and the depth measure with one learned matcher (one
+    set of networks), and run.json counts what its near check saw and left out; with the check
+    off there is nothing to count."""
+    from evvo.frontend import disparity_learned
+
+    built = []
+    init = disparity_learned.LearnedMatcher.__init__
+
+    def counting_init(self, *args, **kwargs):
+        built.append(self)
+        init(self, *args, **kwargs)
+
+    monkeypatch.setattr(disparity_learned.LearnedMatcher, "__init__", counting_init)
+    for near_check, name in (("45", "on"), ("null", "off")):
+        built.clear()
+        out = tmp_path / name
+        args = ["--tracks", "hybrid", "--disparity", "learned", "--json"]
+        result = _run(sim_root, out, *args, "--set", f"disparity.near_check_min_px={near_check}")
+        assert result.exit_code == 0, result.output
+        counts = json.loads(result.stdout)["counts"]
+        assert len(built) == 1
+        if name == "on":
+            # every track's disparity is measured at each frame: more than one per frame
+            assert counts["near_check_measured"] == built[0].num_checked > 10, counts
+            assert counts["near_check_left_out"] == built[0].num_vetoed <= built[0].num_checked
+        else:
+            assert "near_check_measured" not in counts and "near_check_left_out" not in counts
+
+
 def test_run_part_and_rerun_recording(sim_root, tmp_path):
     rrd = tmp_path / "rec.rrd"
     out = tmp_path / "part"
@@ -216,15 +248,12 @@ def test_depth_weights_and_rejects_by_each_disparitys_sigma(sim_root):
     from evvo.sequence.m3ed import Sequence
 
     class Matcher:  # disparity 5 px everywhere, sigma 0.5 / 1 / 3 px in turn
-        def __init__(self, seq, config, rect):
-            pass
-
         def __call__(self, frame, uv):
             return np.full(len(uv), 5.0), np.resize([0.5, 1.0, 3.0], len(uv))
 
     cfg = load_config(None, ["disparity.method=learned", "disparity.max_sigma_px=2.0"])
     with Sequence.open("m3ed/side", sim_root) as seq:
-        depth = DisparityDepth(seq, cfg, Matcher)
+        depth = DisparityDepth(seq, cfg, Matcher())
         frames = seq.frames("ovc/left")
         uv = np.array([[40.0, 40.0], [60.0, 50.0], [80.0, 60.0]])
         ids = np.arange(3)
@@ -246,9 +275,6 @@ def test_first_frame_starts_the_map_where_its_disparity_is_precise(sim_root):
     from evvo.sequence.m3ed import Sequence
 
     class Matcher:  # 5 px everywhere; sigma 0.25 px (5 %), then 1 px (20 %), then 0.25 px
-        def __init__(self, seq, config, rect):
-            pass
-
         def __call__(self, frame, uv):
             return np.full(len(uv), 5.0), np.resize([0.25, 1.0, 0.25], len(uv))
 
@@ -258,7 +284,7 @@ def test_first_frame_starts_the_map_where_its_disparity_is_precise(sim_root):
         )
         out = []
         with Sequence.open("m3ed/side", sim_root) as seq:
-            depth = DisparityDepth(seq, cfg, Matcher)
+            depth = DisparityDepth(seq, cfg, Matcher())
             frames = seq.frames("ovc/left")
             uv = np.array([[40.0, 40.0], [60.0, 50.0], [80.0, 60.0]])
             for k, ids in ((0, np.arange(2)), (1, np.arange(3)), (2, np.arange(3))):
