@@ -63,6 +63,7 @@ disparity:
   near_check_min_score: 0.5
   near_check_search_px: 150.0
   near_check_max_diff_px: 15.0
+  near_check_min_margin: 0.2
 backend:
   smoother: incremental
   factorization: qr

@@ -346,6 +346,14 @@ class DisparityConfig(_Section):
         gt=0,
         description="the near check's largest learned-classical difference, full-resolution px",
     )
+    near_check_min_margin: float | None = Field(
+        0.2,
+        ge=0,
+        description="the near check leaves a learned answer in place where the classical ZNCC "
+        "score at the learned disparity is within this of the classical match's score (both "
+        "are plausible there: a repeated texture, or an edge of the near object in the strip of "
+        "a far corner); null: every disagreement is left out",
+    )
 
     @model_validator(mode="after")
     def _check_range(self) -> DisparityConfig:

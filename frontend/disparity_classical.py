@@ -60,11 +60,15 @@ def match_disparity(
     uv_frame_rect: np.ndarray,
     rect: StereoRectification,
     config: DisparityConfig,
-) -> tuple[np.ndarray, np.ndarray]:
-    """Disparity (N,) px and ZNCC score (N,) of features at (N, 2) rectified frame positions."""
+    at_disparity_px: np.ndarray | None = None,
+) -> tuple[np.ndarray, ...]:
+    """Disparity (N,) px and ZNCC score (N,) of features at (N, 2) rectified frame positions;
+    with ``at_disparity_px`` (N,) also the score (N,) at those disparities (nearest integer;
+    NaN outside the searched range or where there is no match)."""
     n = len(uv_frame_rect)
     disparity = np.full(n, np.nan)
     score = np.full(n, np.nan)
+    score_at = np.full(n, np.nan)
     p = config.classical_patch_px
     d_lo = int(np.floor(config.min_disparity_px))
     d_hi = int(np.ceil(config.max_disparity_px))
@@ -85,6 +89,10 @@ def match_disparity(
         scores = cv2.matchTemplate(strip, template, cv2.TM_CCOEFF_NORMED).ravel()
         if sign < 0:
             scores = scores[::-1]  # index k <-> disparity d_lo + k
+        if at_disparity_px is not None and np.isfinite(at_disparity_px[i]):
+            j = int(np.round(at_disparity_px[i])) - d_lo
+            if 0 <= j < len(scores):
+                score_at[i] = float(scores[j])
         k = int(np.argmax(scores))
         offset = 0.0
         if 0 < k < len(scores) - 1:
@@ -96,7 +104,7 @@ def match_disparity(
         score[i] = float(scores[k])
     low = ~(score >= config.classical_min_score)
     disparity[low] = np.nan
-    return disparity, score
+    return (disparity, score) if at_disparity_px is None else (disparity, score, score_at)
 
 
 class ClassicalMatcher:
@@ -115,10 +123,15 @@ class ClassicalMatcher:
         return d, np.full(len(d), self.config.classical_sigma_px)
 
     def scored(
-        self, frame, uv_frame_rect: np.ndarray, frame_rect: np.ndarray | None = None
-    ) -> tuple[np.ndarray, np.ndarray]:
+        self,
+        frame,
+        uv_frame_rect: np.ndarray,
+        frame_rect: np.ndarray | None = None,
+        at_disparity_px: np.ndarray | None = None,
+    ) -> tuple[np.ndarray, ...]:
         """(disparity (N,) px, NaN under ``classical_min_score``; ZNCC score (N,)) of
-        rectified frame positions (N, 2); the frame's images are built once per frame, from
+        rectified frame positions (N, 2), and with ``at_disparity_px`` (N,) the score there
+        too (:func:`match_disparity`); the frame's images are built once per frame, from
         ``frame_rect`` when the caller has rectified the frame already."""
         if self._cache is None or self._cache[0] != frame.t_us:
             w = self.events.read(max(0, frame.t_us - self.window_us), frame.t_us)
@@ -128,4 +141,4 @@ class ClassicalMatcher:
             grad = gradient_image(frame_rect)
             self._cache = (frame.t_us, grad, event_count_image(xy, self.rect.size))
         _, grad, events = self._cache
-        return match_disparity(grad, events, uv_frame_rect, self.rect, self.config)
+        return match_disparity(grad, events, uv_frame_rect, self.rect, self.config, at_disparity_px)

@@ -251,16 +251,22 @@ class LearnedMatcher:
     def _checked_near(self, frame, uv_frame_rect: np.ndarray, d: np.ndarray) -> np.ndarray:
         """The learned disparities (N,) px, NaN where the classical matcher finds a near
         surface (``near_check_min_px``, ``near_check_min_score``) that the learned answer
-        misses by more than ``near_check_max_diff_px``."""
+        misses by more than ``near_check_max_diff_px``, and where the classical ZNCC score at
+        the learned disparity is more than ``near_check_min_margin`` below its best (a
+        learned answer the classical matcher also finds plausible stands)."""
         c = self.config
         frame_rect = self._level(frame, 1)[0]  # rectified by the forward pass already
-        d_classical, score = self.near_check.scored(frame, uv_frame_rect, frame_rect)
+        d_classical, score, score_at_learned = self.near_check.scored(
+            frame, uv_frame_rect, frame_rect, at_disparity_px=d
+        )
         with np.errstate(invalid="ignore"):
             veto = (
                 (d_classical >= c.near_check_min_px)
                 & (score >= c.near_check_min_score)
                 & ~(np.abs(d - d_classical) <= c.near_check_max_diff_px)
             )
+            if c.near_check_min_margin is not None:
+                veto &= ~(score_at_learned >= score - c.near_check_min_margin)
         self.num_checked += len(d)
         self.num_vetoed += int(veto.sum())
         if veto.any():

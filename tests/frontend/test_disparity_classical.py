@@ -35,6 +35,13 @@ def test_match_recovers_a_known_shift(axis, sign):
     d, score = match_disparity(grad, events, uv, _Rect(axis, sign), config)
     np.testing.assert_allclose(d, d_true, atol=0.25)
     assert (score > 0.9).all()
+    # the score at asked disparities: at the answer nearly the best, off it lower, none
+    # outside the searched range or where none is asked
+    at = np.array([d_true, d_true + 6.0, np.nan])
+    _, _, score_at = match_disparity(grad, events, uv, _Rect(axis, sign), config, at)
+    assert score_at[0] > 0.8 and score_at[1] < score[1] - 0.2 and np.isnan(score_at[2])
+    _, _, beyond = match_disparity(grad, events, uv, _Rect(axis, sign), config, np.full(3, 40.0))
+    assert np.isnan(beyond).all()
     flat = np.zeros_like(grad)  # no texture: no match
     d_flat, _ = match_disparity(flat, events, uv, _Rect(axis, sign), config)
     assert np.isnan(d_flat).all()

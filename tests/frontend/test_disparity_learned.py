@@ -155,8 +155,10 @@ def test_learned_disparity_on_a_downsampled_pair_is_in_full_resolution_pixels(he
     from evvo.sequence.tracks_gt import TracksGroundTruth
     from evvo.tools.evaluate.disparity import evaluate_disparity, gt_disparity_samples
 
-    native = evaluate_disparity(str(held_out), None, "learned")
-    config = EvvoConfig()
+    plain = EvvoConfig()
+    plain.disparity.near_check_min_px = None  # the network alone: the check keeps its own set
+    native = evaluate_disparity(str(held_out), None, "learned", plain)
+    config = plain.model_copy(deep=True)
     config.disparity.learned_downsample = 2
     config.disparity.learned_refine = False  # the downsampled pass alone
     half = evaluate_disparity(str(held_out), None, "learned", config)
@@ -358,14 +360,27 @@ def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(
         assert np.array_equal(checked, plain, equal_nan=True)
         assert np.array_equal(checked_sigma, plain_sigma, equal_nan=True)
 
-        # classical answers: near and sure / near and unsure / far / near and agreeing / none
-        classical = np.array([60.0, 60.0, 20.0, 60.0, np.nan])
-        score = np.array([0.8, 0.4, 0.9, 0.8, np.nan])
-        matcher.near_check.scored = lambda frame, uv, *rectified: (classical, score)
-        learned = np.array([10.0, 10.0, 10.0, 50.0, 10.0])
-        out = matcher._checked_near(frame, uv[:5], learned)
+        # classical answers: near and sure / near and unsure / far / near and agreeing / none /
+        # near and sure, but the learned answer scores nearly as well there
+        classical = np.array([60.0, 60.0, 20.0, 60.0, np.nan, 60.0])
+        score = np.array([0.8, 0.4, 0.9, 0.8, np.nan, 0.8])
+        at_learned = np.array([0.1, 0.1, 0.1, 0.1, np.nan, 0.7])
+        asked = []
+
+        def scored(frame, uv, frame_rect, at_disparity_px):
+            asked.append(at_disparity_px)
+            return classical, score, at_learned
+
+        matcher.near_check.scored = scored
+        learned = np.array([10.0, 10.0, 10.0, 50.0, 10.0, 10.0])
+        out = matcher._checked_near(frame, uv[:6], learned)
+        assert np.array_equal(asked[0], learned)  # the score is asked at the learned answers
         assert np.isnan(out[0]) and np.array_equal(out[1:], learned[1:])
         assert matcher.num_vetoed == 1
+        config.disparity.near_check_min_margin = None  # any disagreement is left out
+        out = matcher._checked_near(frame, uv[:6], learned)
+        assert np.isnan(out[[0, 5]]).all() and np.array_equal(out[1:5], learned[1:5])
+        config.disparity.near_check_min_margin = 0.2
         # the threshold of the difference
         config.disparity.near_check_max_diff_px = 5.0
-        assert np.isnan(matcher._checked_near(frame, uv[:5], learned)[3])
+        assert np.isnan(matcher._checked_near(frame, uv[:6], learned)[3])
