@@ -189,7 +189,7 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
     with Sequence.open(sequence, data_root) as seq:
         info["sequence"] = _sequence_key(sequence, seq)
         info["weights"] = network_weights(seq, config)
-        try:  # a rig that cannot be rectified fails below, inside the loop, with run.json
+        try:  # a rig that cannot be rectified fails below, with the matcher's or tracker's error
             info["effective"] = width_defaults(seq, config)
         except EvvoError:
             info["effective"] = {}

@@ -173,7 +173,8 @@ class LearnedMatcher:
 
     The near check (``disparity.near_check_min_px``, on by default) runs the classical matcher
     at the same features, its search reaching ``near_check_search_px``; where it finds a near
-    surface with a good score that the learned answer misses, the answer is NaN
+    surface with a good score that the learned answer misses, the answer is NaN, unless the
+    classical score at the learned answer is within ``near_check_min_margin`` of its best
     (:meth:`_checked_near`; ``num_checked`` / ``num_vetoed`` count the features).
     """
 

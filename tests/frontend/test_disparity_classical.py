@@ -42,6 +42,11 @@ def test_match_recovers_a_known_shift(axis, sign):
     assert score_at[0] > 0.8 and score_at[1] < score[1] - 0.2 and np.isnan(score_at[2])
     _, _, beyond = match_disparity(grad, events, uv, _Rect(axis, sign), config, np.full(3, 40.0))
     assert np.isnan(beyond).all()
+    # a search that starts at 5 px: the curve's first entry is 5 px; none asked below it
+    shifted = DisparityConfig(min_disparity_px=5.0, max_disparity_px=20.0)
+    at = np.array([d_true, 3.0, d_true + 6.0])
+    _, best, score_at = match_disparity(grad, events, uv, _Rect(axis, sign), shifted, at)
+    assert score_at[0] > 0.8 and np.isnan(score_at[1]) and score_at[2] < best[2] - 0.2
     flat = np.zeros_like(grad)  # no texture: no match
     d_flat, _ = match_disparity(flat, events, uv, _Rect(axis, sign), config)
     assert np.isnan(d_flat).all()
