@@ -82,6 +82,7 @@ class OdometryCounts:
     keyframes: int = 0
     pnp_ok: int = 0
     pnp_failed: int = 0
+    pnp_failed_between_frames: int = 0  # of them, steps tracked by events alone
     landmarks_created: int = 0
     landmarks_rejected: int = 0
     depth_rejected: int = 0
@@ -228,7 +229,10 @@ class Odometry:
                 # limit: the frame steps decide (any success resets both counts)
                 if pixel_sigma_px is None:
                     self._pnp_failures += 1
-                self._fail(t_us, "pnp", result.reason)
+                    self._fail(t_us, "pnp", result.reason)
+                else:
+                    self.counts.pnp_failed_between_frames += 1
+                    self._fail(t_us, "pnp", f"{result.reason}, between frames (event positions)")
         reason = keyframe_reason(
             self._ref, t_us, track_ids, uv_px, int(seen.sum()), self.config, camera
         )

@@ -551,6 +551,10 @@ def test_failed_steps_between_frames_do_not_restart_the_window():
 
     brief = run(12)
     assert brief.counts.pnp_failed >= 12 and not restarts(brief)
+    # run.json tells the failed steps between frames apart: 9 of the 12 lost steps
+    between = [f for f in brief.failures if f.detail.endswith("between frames (event positions)")]
+    assert len(between) == brief.counts.pnp_failed_between_frames >= 9
+    assert brief.counts.pnp_failed - brief.counts.pnp_failed_between_frames >= 3
     assert "5 PnP failures in a row" in restarts(run(40))
     assert "20 PnP failures in a row, between frames too" in restarts(run(40, frames=False))
 
