@@ -131,6 +131,8 @@ class SlidingWindow:
         self.retired = np.zeros(0, np.int64)  # landmarks the last update retired (behind)
         self._seen_by: dict[int, set[tuple[int, str]]] = {}  # landmark -> (keyframe, camera)
         self._to_pin: dict[int, np.ndarray] = {}  # retired landmarks, pinned in this update
+        # discarded landmarks still in the window (their old factors too): id -> estimate
+        self._discarded: dict[int, np.ndarray] = {}
         self._last_seen_s: dict[int, float] = {}
         self._last_keyframe: tuple[int, float] | None = None
         self.num_updates = 0
@@ -150,6 +152,7 @@ class SlidingWindow:
         self.retired = np.zeros(0, np.int64)
         self._seen_by = {}
         self._to_pin = {}
+        self._discarded = {}
         self._last_seen_s = {}
         self._last_keyframe = None
 
@@ -271,28 +274,39 @@ class SlidingWindow:
         camera). There gtsam's projection factors have no Jacobian (its cheirality case): with
         every one of them so, only the range factor would hold the landmark, and the next
         relinearisation would find the system indeterminate. A retired landmark gets no new
-        factor and is pinned (:meth:`_pin_removed`). Returns their ids (M,)."""
+        factor and is pinned (:meth:`_pin_removed`). A discarded landmark still in the window
+        can slide so too, held by its old factors alone: it is pinned the same way. Returns the
+        ids (M,) of the live landmarks retired."""
         behind = []
+        slid = [j for j, p in self._discarded.items() if self._behind_a_camera(j, p)]
+        for j in slid:
+            self._to_pin[j] = self._discarded.pop(j)
         for j, p_world in self.state.landmarks.items():
-            for k, camera in self._seen_by.get(j, ()):
-                T_world_body = self.state.poses.get(k)
-                if T_world_body is None:
-                    continue  # that keyframe left the window
-                T_cam_world = invert_se3(T_world_body @ self.cameras[camera].T_body_cam)
-                if (T_cam_world[:3, :3] @ p_world + T_cam_world[:3, 3])[2] < MIN_DEPTH_M:
-                    behind.append(j)
-                    break
-        if behind:
-            log.debug("landmarks behind a camera that saw them, retired: %s", behind)
+            if self._behind_a_camera(j, p_world):
+                behind.append(j)
+        if behind or slid:
+            log.debug("landmarks behind a camera that saw them, retired: %s %s", behind, slid)
         for j in behind:
             self._to_pin[j] = self.state.landmarks.pop(j)
         return np.array(behind, np.int64)
 
+    def _behind_a_camera(self, j: int, p_world: np.ndarray) -> bool:
+        """Whether landmark ``j`` at ``p_world`` lies behind a window camera that saw it."""
+        for k, camera in self._seen_by.get(j, ()):
+            T_world_body = self.state.poses.get(k)
+            if T_world_body is None:
+                continue  # that keyframe left the window
+            T_cam_world = invert_se3(T_world_body @ self.cameras[camera].T_body_cam)
+            if (T_cam_world[:3, :3] @ p_world + T_cam_world[:3, 3])[2] < MIN_DEPTH_M:
+                return True
+        return False
+
     def _pin_removed(self, graph: gtsam.NonlinearFactorGraph) -> None:
         """A weak prior at its estimate on each landmark just retired: its old factors stay,
         and with all of them without a Jacobian (the landmark behind the cameras) the prior
-        keeps it determined until it leaves the window. (Pinning the discarded outliers as
-        well changed no failure and made the tuning seeds slightly worse: docs/benchmarks.md.)"""
+        keeps it determined until it leaves the window. (Pinning every discarded outlier as
+        well changed no failure and made the tuning seeds slightly worse: docs/benchmarks.md;
+        only those that slide behind a camera are pinned.)"""
         noise = gtsam.noiseModel.Isotropic.Sigma(3, PIN_SIGMA_M)
         for j, p_world in self._to_pin.items():
             if j in self._last_seen_s:  # not marginalised yet
@@ -311,9 +325,12 @@ class SlidingWindow:
         return err
 
     def discard(self, ids: np.ndarray) -> None:
-        """Stop using landmarks (outliers): no new factors; the smoother marginalises them."""
+        """Stop using landmarks (outliers): no new factors; the smoother marginalises them
+        (until then they are watched for sliding behind a camera: :meth:`_retire_behind`)."""
         for j in ids.tolist():
-            self.state.landmarks.pop(int(j), None)
+            p_world = self.state.landmarks.pop(int(j), None)
+            if p_world is not None and int(j) in self._last_seen_s:
+                self._discarded[int(j)] = p_world
 
     @property
     def window_size(self) -> tuple[int, int]:
@@ -326,6 +343,7 @@ class SlidingWindow:
         for j in [j for j, seen in self._last_seen_s.items() if seen <= horizon]:
             self._last_seen_s.pop(j)
             self.state.landmarks.pop(j, None)
+            self._discarded.pop(j, None)
         if self._last_keyframe is not None and self._last_keyframe[1] <= horizon:
             # the previous keyframe leaves the window: the new one needs its own prior
             self._last_keyframe = None
@@ -349,6 +367,8 @@ class SlidingWindow:
             elif name == "l" and index in self.state.landmarks:  # discarded: not read back
                 value = landmarks[index] = np.asarray(estimate.atPoint3(key), np.float64)
             else:
+                if name == "l" and index in self._discarded:  # watched, not used
+                    self._discarded[index] = np.asarray(estimate.atPoint3(key), np.float64)
                 continue
             if not np.all(np.isfinite(value)) or np.abs(value).max() > MAX_COORDINATE_M:
                 raise BackendError(
@@ -360,7 +380,7 @@ class SlidingWindow:
         self._seen_by = {  # bounded: the window's landmarks, seen from the window's keyframes
             j: {(k, cam) for k, cam in seen if k in poses}
             for j, seen in self._seen_by.items()
-            if j in landmarks
+            if j in landmarks or j in self._discarded
         }
 
 

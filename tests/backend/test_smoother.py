@@ -91,10 +91,13 @@ def test_qr_solves_the_window_cholesky_finds_indeterminate():
     np.testing.assert_allclose(window.state.landmarks[1], [1.0, 0.0, 5.0], atol=1e-3)
 
 
-def _slide_behind_window(monkeypatch, smoother: str, retire: bool, factorization: str = "qr"):
+def _slide_behind_window(
+    monkeypatch, smoother: str, retire: bool, factorization: str = "qr", discard: bool = False
+):
     """A landmark with a nearly unknown depth (sigma 80 m at 5 m, as a far point's disparity
     gives) that a later range measurement pulls along its ray through the camera that saw it:
-    three keyframes on a rig whose camera is offset from the body. Returns the window."""
+    three keyframes on a rig whose camera is offset from the body; with ``discard`` the
+    landmark is discarded (an outlier) once pulled, before the third. Returns the window."""
     from evvo.backend.geometry import project_pinhole, transform_points
     from evvo.backend.smoother import (
         NewLandmarks,
@@ -137,6 +140,8 @@ def _slide_behind_window(monkeypatch, smoother: str, retire: bool, factorization
     # a precise range of 12 m from here: the slider's ray meets it 2 m behind the first camera
     pull = Ranges(ids[-1:], np.array([12.0]), np.array([0.01]))
     window.update(1, 0.5, T1, [observe(T1, far_only)], NewLandmarks.empty(), pull)
+    if discard:
+        window.discard(ids[-1:])
     T2 = T1.copy()
     T2[2, 3] = 10.5
     window.update(2, 0.9, T2, [observe(T2, far_only)], NewLandmarks.empty())
@@ -160,6 +165,29 @@ def test_a_landmark_behind_the_camera_that_saw_it_is_retired_and_the_window_goes
     window, slider, T2 = _slide_behind_window(monkeypatch, smoother, retire=True)
     assert window.retired.tolist() == [slider]  # at the third keyframe, once it slid
     assert slider not in window.state.landmarks and len(window.state.landmarks) == slider
+    assert np.linalg.norm(window.state.poses[2][:3, 3] - T2[:3, 3]) < 0.01
+
+
+def test_a_discarded_landmark_that_slides_behind_the_camera_is_pinned(monkeypatch):
+    """A landmark discarded as an outlier keeps its old factors until it leaves the window; if
+    it slides behind the camera that saw it, only its range factor holds it and iSAM2 with
+    Cholesky finds the system indeterminate (a restart of the window, as on `gt` + `learned`
+    seed 335 at 0.16 s). It is pinned as a retired one is, and the window goes on."""
+    from evvo.backend.smoother import SlidingWindow
+
+    pinned = []
+    pin = SlidingWindow._pin_removed
+
+    def recording_pin(self, graph):
+        pinned.extend(self._to_pin)
+        pin(self, graph)
+
+    monkeypatch.setattr(SlidingWindow, "_pin_removed", recording_pin)
+    window, slider, T2 = _slide_behind_window(
+        monkeypatch, "incremental", retire=True, factorization="cholesky", discard=True
+    )
+    assert pinned == [slider] and window.retired.tolist() == []  # its track is gone already
+    assert slider not in window.state.landmarks and not window._discarded
     assert np.linalg.norm(window.state.poses[2][:3, 3] - T2[:3, 3]) < 0.01
 
 
