@@ -161,9 +161,7 @@ class DisparityDepth:
         self.config = config.disparity
         # ``(frame, uv_rect) -> (d, sigma)``: the run's shared matcher (see
         # :func:`disparity_matcher`), else one of ``disparity.method`` of its own
-        if matcher is None:
-            matcher = matcher_class(config.disparity.method)(seq, config, self.rect)
-        self.matcher = matcher
+        self.matcher = matcher if matcher is not None else disparity_matcher(seq, config)
         self._history: dict[int, list[tuple[int, float, float]]] = {}  # (t_us, d, sigma) px
         self._first_frame_us: int | None = None  # the first frame measured
 

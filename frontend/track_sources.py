@@ -67,9 +67,12 @@ class _Ids:
         return out
 
 
-def gt_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:
+def gt_steps(
+    seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int, matcher=None
+) -> Iterator[TrackStep]:
     """GT tracks at every GT sample time in [t0_us, t1_us): in the frame camera (with the frame)
-    at frame times, so that a disparity module can measure them, in the event camera between."""
+    at frame times, so that a disparity module can measure them, in the event camera between
+    (``matcher``: unused, the tracks need no disparity)."""
     if not seq.paths.tracks_gt.is_file():
         raise GroundTruthError(
             f"{seq.paths.tracks_gt}: --tracks gt needs GT tracks (simulated sequences only)"
@@ -87,8 +90,11 @@ def gt_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Itera
         yield TrackStep(int(t), camera, idx[keep], uv[keep], frame, depth[keep])
 
 
-def klt_steps(seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int) -> Iterator[TrackStep]:
-    """KLT tracks from frame to frame of the frame camera, re-detecting lost features."""
+def klt_steps(
+    seq: Sequence, config: EvvoConfig, t0_us: int, t1_us: int, matcher=None
+) -> Iterator[TrackStep]:
+    """KLT tracks from frame to frame of the frame camera, re-detecting lost features
+    (``matcher``: unused, the tracks need no disparity)."""
     camera = config.data.frame_camera
     frames = seq.frames(camera)
     ids_gen = _Ids()
@@ -198,6 +204,4 @@ def track_steps(
 ) -> Iterator[TrackStep]:
     """The steps of ``config.tracker.mode`` over [t0_us, t1_us); the network modes measure
     disparities with ``matcher`` when given (the run's shared one)."""
-    if config.tracker.mode.uses_network:
-        return network_steps(seq, config, t0_us, t1_us, matcher)
-    return STEP_SOURCES[config.tracker.mode](seq, config, t0_us, t1_us)
+    return STEP_SOURCES[config.tracker.mode](seq, config, t0_us, t1_us, matcher)
