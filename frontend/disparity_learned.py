@@ -223,6 +223,9 @@ class LearnedMatcher:
             wide = config.model_copy(update={"disparity": self.config.model_copy(update=search)})
             self.near_check = ClassicalMatcher(seq, wide, rect)
         self.num_checked = self.num_vetoed = 0  # features the near check saw / left without
+        # the last call's check, (N,) each: learned answer, classical answer, its score, the
+        # classical score at the learned answer (None: no check in that call)
+        self.last_check: dict[str, np.ndarray] | None = None
         # (frame time, {factor: (image the network sees, its events (xy, t, p))})
         self._cache: tuple[int, dict[int, tuple]] | None = None
 
@@ -233,6 +236,7 @@ class LearnedMatcher:
         (``learned_sigma_scale * sqrt(2) * k b``), else ``k * learned_sigma_px``, for the
         downsampling factor k of the pass that answered (1 for the refining pass)."""
         n, k = len(uv_frame_rect), self.downsample
+        self.last_check = None
         if n == 0:
             return np.zeros(0), np.zeros(0)
         if not self._mirrors(frame.t_us) and frame.t_us - self.window_us < 0:
@@ -270,6 +274,12 @@ class LearnedMatcher:
                 veto &= ~(score_at_learned >= score - c.near_check_min_margin)
         self.num_checked += len(d)
         self.num_vetoed += int(veto.sum())
+        self.last_check = {
+            "learned_px": d.copy(),
+            "classical_px": d_classical,
+            "score": score,
+            "score_at_learned": score_at_learned,
+        }
         if veto.any():
             log.debug(
                 "near check at %d us: %d of %d disparities left out",

@@ -328,8 +328,10 @@ def eval_disparity(
         typer.Option(
             "--out",
             help="write metrics.json here, and points.csv: per point its GT and predicted "
-            "disparity, sigma, depth-edge flag, the events at its GT match and its gradient "
-            "share along the disparity axis",
+            "disparity, sigma, depth-edge flag, the events at its GT match, its gradient "
+            "share along the disparity axis and, with learned, what the near check saw (the "
+            "learned answer before it, the classical answer, its score and its score at the "
+            "learned answer)",
         ),
     ] = None,
     points: Annotated[

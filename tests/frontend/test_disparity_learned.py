@@ -348,6 +348,7 @@ def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(
         plain_matcher = LearnedMatcher(seq, config, rect)
         assert plain_matcher.near_check is None
         plain, plain_sigma = plain_matcher(frame, uv)
+        assert plain_matcher.last_check is None
         config.disparity.near_check_min_px = 45.0
         config.disparity.near_check_search_px = 150.0
         matcher = LearnedMatcher(seq, config, rect)
@@ -375,6 +376,10 @@ def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(
         learned = np.array([10.0, 10.0, 10.0, 50.0, 10.0, 10.0])
         out = matcher._checked_near(frame, uv[:6], learned)
         assert np.array_equal(asked[0], learned)  # the score is asked at the learned answers
+        # what it saw, for eval-disparity's points.csv
+        check = matcher.last_check
+        assert np.array_equal(check["learned_px"], learned)
+        assert np.array_equal(check["score_at_learned"], at_learned, equal_nan=True)
         assert np.isnan(out[0]) and np.array_equal(out[1:], learned[1:])
         assert matcher.num_vetoed == 1
         config.disparity.near_check_min_margin = None  # any disagreement is left out

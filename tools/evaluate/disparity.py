@@ -212,7 +212,8 @@ def evaluate_disparity(
             reference.append(d_gt)
             if context is not None:
                 on_edge = edge[-1] if corners is not None else None
-                rows += context.rows(image, t, uv, d_gt, d, sigma, on_edge)
+                check = getattr(matcher, "last_check", None)
+                rows += context.rows(image, t, uv, d_gt, d, sigma, on_edge, check)
     if not predicted:
         raise GroundTruthError(f"{sequence}: no GT track visible in both cameras at a frame")
     predicted, reference = np.concatenate(predicted), np.concatenate(reference)
@@ -274,10 +275,11 @@ class PointContext:
         k = downsample_factor(rect.focal_px, config.disparity.learned_downsample)
         self.side_px = self.PATCH_PX * k
 
-    def rows(self, image, t_us: int, uv, d_gt, d, sigma, on_edge) -> list[tuple]:
+    def rows(self, image, t_us: int, uv, d_gt, d, sigma, on_edge, check=None) -> list[tuple]:
         """One row per point (``POINTS_COLUMNS``) at frame time ``t_us``, rectified frame
         ``image`` (H, W), points (N, 2) with GT / predicted disparity and sigma (N,), depth-edge
-        flags (N,) or None."""
+        flags (N,) or None, and the learned matcher's near check of these points
+        (``LearnedMatcher.last_check``) or None (empty columns)."""
         from evvo.frontend.depth import pixel_values
         from evvo.frontend.disparity_classical import event_count_image
 
@@ -294,10 +296,14 @@ class PointContext:
         )
         events = pixel_values(boxed, match)
         flags = [""] * len(uv) if on_edge is None else [str(int(e)) for e in on_edge]
+        if check is None:
+            checked = [("",) * len(CHECK_COLUMNS)] * len(uv)
+        else:
+            checked = list(zip(*(check[key] for key in CHECK_COLUMNS.values()), strict=True))
         return [
-            (t_us * 1e-6, *p, g, e, s, f, n, a)
-            for p, g, e, s, f, n, a in zip(
-                np.asarray(uv).tolist(), d_gt, d, sigma, flags, events, along, strict=True
+            (t_us * 1e-6, *p, g, e, s, f, n, a, *c)
+            for p, g, e, s, f, n, a, c in zip(
+                np.asarray(uv).tolist(), d_gt, d, sigma, flags, events, along, checked, strict=True
             )
         ]
 
@@ -314,6 +320,14 @@ POINTS_COLUMNS = (
     "events_at_gt_match",
     "axis_gradient_share",
 )
+# the learned matcher's near check at each point (``LearnedMatcher.last_check``; empty when
+# there is none): column -> key
+CHECK_COLUMNS = {
+    "learned_before_check_px": "learned_px",
+    "check_classical_px": "classical_px",
+    "check_score": "score",
+    "check_score_at_learned": "score_at_learned",
+}
 _SOBEL = ((1, 0), (0, 1))  # (dx, dy): the gradient along u, along v
 
 
@@ -323,7 +337,7 @@ def write_points_csv(path: Path, rows: list[tuple]) -> None:
 
     with open(path, "w", newline="") as f:
         writer = csv.writer(f)
-        writer.writerow(POINTS_COLUMNS)
+        writer.writerow((*POINTS_COLUMNS, *CHECK_COLUMNS))
         writer.writerows(rows)
 
 

@@ -66,6 +66,8 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     events = np.array([float(r["events_at_gt_match"]) for r in table])
     assert np.all((share >= 0) & (share <= 1)) and np.nanmax(events) > 0
     assert len({r["t_s"] for r in table}) > 1
+    # the near-check columns: empty, the classical matcher has none
+    assert all(r["check_score_at_learned"] == "" and r["check_classical_px"] == "" for r in table)
     from typer.testing import CliRunner
 
     from evvo.cli import app
