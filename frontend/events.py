@@ -3,8 +3,8 @@
 SBT-Max (the paper's event representation): ``num_bins`` temporal bins x 2 polarities, channel
 ``2 * bin + polarity``; each pixel holds the normalised time ``(t - t0) / window`` in (0, 1] of
 the most recent event of that polarity in that bin, 0 where there is none. Only events near the
-features are touched: events are sorted by integer column once, each feature takes its column
-strip by binary search, and one scatter-max fills every patch.
+features are touched: events are sorted by integer pixel once, each feature takes the runs of
+its patch rows by binary search, and one scatter-max fills every patch.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import numpy as np
 from evvo.errors import TrackingError
 
 MAX_STRIP_PAIRS = 2_000_000  # (feature, event) pairs :func:`patch_cells` holds at once
+KEY_MAX_PX = 16_000  # pixel coordinates the sort key tells apart: [-2, KEY_MAX_PX]
 
 
 def sbt_max_patches(
@@ -94,53 +95,75 @@ def patch_event_counts(
 
 def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
     """Every (feature, event) pair with the event inside the feature's rows x size patch, and
-    the cell (row, col) it falls in: four (K,) int64 arrays. Events are sorted by integer
-    column once (numpy's radix sort of int16: several times faster than sorting the float
-    positions), each feature takes the columns its strip touches by binary search, then one
-    vectorised pass keeps the events inside, for chunks of features of at most about
-    ``MAX_STRIP_PAIRS`` strip pairs (bounded memory). The pairs' order within a cell is
-    unspecified."""
+    the cell (row, col) it falls in: four (K,) int64 arrays. Events are sorted by their
+    integer pixel, row-major, once; each row of a patch is then one run of that order, found
+    by binary search, so only the events in the patch's bounding pixels are paired with it
+    (not the whole image column above and below it) before the exact test on their float
+    positions. Chunks of features of at most about
+    ``MAX_STRIP_PAIRS`` candidate pairs keep the memory bounded. The pairs' order within a
+    cell is unspecified."""
     n = len(centers)
     empty = np.zeros(0, np.int64)
     if n == 0 or len(x) == 0:
         return empty, empty, empty, empty
-    ex = np.asarray(x, dtype=np.float64)
-    column = _int16_floor(ex)
-    order = np.argsort(column, kind="stable")
-    xs = column[order]
+    ex, ey = np.asarray(x), np.asarray(y)  # converted to float only where paired
+    keys = _pixel_key(_key_floor(ey), _key_floor(ex))
+    order = np.argsort(keys)  # the order within a pixel does not matter
+    keys = keys[order]
     left = centers[:, 0] - size / 2
-    # floor is monotone: an event in [left, left + size) has its column in these bounds
-    lo = np.searchsorted(xs, _int16_floor(left), side="left")
-    hi = np.searchsorted(xs, _int16_floor(left + size), side="right")
-    counts = hi - lo
+    top = centers[:, 1] - rows / 2
+    # floor is monotone: an event in [left, left + size) x [top, top + rows) has its integer
+    # column in [c0, c1] and its integer row in [r0, r0 + span)
+    c0, c1 = _key_floor(left), _key_floor(left + size)
+    span = rows + 1
+    patch_rows = _key_floor(top)[:, None] + np.arange(span, dtype=np.int32)  # (n, span)
+    lo = np.searchsorted(keys, _pixel_key(patch_rows, c0[:, None]), side="left")
+    hi = np.searchsorted(keys, _pixel_key(patch_rows, c1[:, None]), side="right")
+    counts = (hi - lo).ravel()  # (n * span,): one run per patch row
     if counts.sum() == 0:
         return empty, empty, empty, empty
-    ey = np.asarray(y, dtype=np.float64)
-    top = centers[:, 1] - rows / 2
-    # the strips' pairs in chunks of features of at most about MAX_STRIP_PAIRS (dense events
-    # and many features: hundreds of MB of pairs, of which a few per cent lie inside)
-    ends = np.cumsum(counts)
+    per_feature = counts.reshape(n, span).sum(axis=1)
+    ends = np.cumsum(per_feature)
     cuts = np.searchsorted(ends, np.arange(MAX_STRIP_PAIRS, ends[-1], MAX_STRIP_PAIRS), "right")
     parts = []
     for a, b in zip(np.r_[0, cuts], np.r_[cuts, n], strict=True):
         if b > a:
-            chunk = np.arange(a, b)
+            runs = slice(a * span, b * span)
+            feature = np.repeat(np.arange(a, b), span)  # the feature of each run
             parts.append(
-                _pairs_inside(chunk, lo[a:b], counts[a:b], order, ex, ey, left, top, rows, size)
+                _pairs_inside(
+                    feature, lo.ravel()[runs], counts[runs], order, ex, ey, left, top, rows, size
+                )
             )
     return tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
 
 
-def _pairs_inside(features, lo, counts, order, ex, ey, left, top, rows: int, size: int):
-    """The (feature, event, row, col) of the events inside the patches of ``features`` (M,),
-    from their column strips ``order[lo:lo + counts]``, without a Python loop."""
-    feature = np.repeat(features, counts)
+def _pairs_inside(run_feature, lo, counts, order, ex, ey, left, top, rows: int, size: int):
+    """The (feature, event, row, col) of the events inside the patches, from runs
+    ``order[lo:lo + counts]`` (M,) of candidate events, run ``k`` belonging to feature
+    ``run_feature[k]``; without a Python loop."""
+    feature = np.repeat(run_feature, counts)
     starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
     event = order[np.arange(counts.sum()) + starts]
-    col = np.floor(ex[event] - left[feature]).astype(np.int64)
-    row = np.floor(ey[event] - top[feature]).astype(np.int64)
+    with np.errstate(invalid="ignore"):  # NaN positions cast to a value outside
+        col = np.floor(ex[event] - left[feature]).astype(np.int64)
+        row = np.floor(ey[event] - top[feature]).astype(np.int64)
     inside = (row >= 0) & (row < rows) & (col >= 0) & (col < size)
     return feature[inside], event[inside], row[inside], col[inside]
+
+
+def _key_floor(v) -> np.ndarray:
+    """floor(v) as int32, clipped to [-2, KEY_MAX_PX] (NaN to -2): the pixel index the sort
+    key uses. Clipping is monotone, so an event inside a patch stays among its candidates."""
+    v = np.asarray(v)
+    if v.dtype.kind in "iub":
+        return np.clip(v, -2, KEY_MAX_PX).astype(np.int32)
+    return np.fmin(np.fmax(np.floor(v), -2), KEY_MAX_PX).astype(np.int32)  # fmax: NaN -> -2
+
+
+def _pixel_key(row: np.ndarray, column: np.ndarray) -> np.ndarray:
+    """Pixel indices from :func:`_key_floor` (any shape) as one int32 that sorts row-major."""
+    return (row + 2) * np.int32(KEY_MAX_PX + 3) + (column + 2)
 
 
 def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, num_bins=5):
@@ -161,8 +184,3 @@ def sbt_max_patches_loop(x, y, t_us, p, t0_us, t1_us, centers, patch_size=31, nu
                 c = 2 * b + int(pi)
                 out[k, c, row, col] = max(out[k, c, row, col], max(tau, 1e-6))
     return out
-
-
-def _int16_floor(v: np.ndarray) -> np.ndarray:
-    """floor(v) as int16, clipped to its range (far beyond any image; NaN to its bottom)."""
-    return np.clip(np.nan_to_num(np.floor(v), nan=-32768.0), -32768, 32767).astype(np.int16)

@@ -109,3 +109,26 @@ def test_patch_cells_in_chunks_give_the_same_pairs(monkeypatch):
     assert len(whole[0]) > 1000
     for a, b in zip(whole, chunked, strict=True):
         np.testing.assert_array_equal(a, b)
+
+
+def test_patch_cells_at_row_ends_nan_and_far_positions_match_a_brute_force_count():
+    """The row-major search must neither lose nor add events on a patch's first and last rows
+    (tops on an integer and just below one), and NaN or far-off positions (beyond the sort
+    key's range) are never inside a patch near the image."""
+    rng = np.random.default_rng(11)
+    centers = np.column_stack([rng.uniform(0, 60, 6), rng.uniform(0, 40, 6)])
+    centers[:3, 1] = np.floor(centers[:3, 1]) + 0.5  # top = v - 7.5 on an integer
+    top = centers[:, 1] - 7.5
+    ends_y = np.concatenate([top, top + 15 - 1e-3, top + 15, top - 1e-3])
+    ends_x = np.tile(centers[:, 0], 4)
+    x = np.concatenate([rng.uniform(-3, 63, 2000), ends_x, [np.nan, 5.0, 40_000.0, -40_000.0]])
+    y = np.concatenate([rng.uniform(-3, 43, 2000), ends_y, [5.0, np.nan, 10.0, 10.0]])
+    far = np.array([[np.nan, 10.0], [40_000.0, 10.0]])
+    counts = patch_event_counts(x, y, np.vstack([centers, far]), 15)
+    left, tops = centers[:, :1] - 7.5, centers[:, 1:] - 7.5
+    with np.errstate(invalid="ignore"):
+        col, row = np.floor(x[None] - left), np.floor(y[None] - tops)
+        brute = ((col >= 0) & (col < 15) & (row >= 0) & (row < 15)).sum(1)
+    np.testing.assert_array_equal(counts[:6], brute)
+    assert counts[6] == 0  # a NaN centre sees nothing
+    assert counts[7] == 1  # the event at 40,000 px is in the patch there, nothing else
