@@ -35,6 +35,7 @@ tracker:
   max_window_us: 40000
   device: cpu
   num_threads: null
+  precision: float32
 disparity:
   method: classical
   preset: cpu

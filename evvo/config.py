@@ -71,6 +71,13 @@ class NetworkPreset(str, enum.Enum):
     cpu = "cpu"  # narrow widths, trainable and fast on a 2-core CPU
 
 
+class Precision(str, enum.Enum):
+    """The number format of the networks' convolutions and matrix products at inference."""
+
+    float32 = "float32"
+    bfloat16 = "bfloat16"
+
+
 class SmootherKind(str, enum.Enum):
     incremental = "incremental"  # gtsam.IncrementalFixedLagSmoother (ISAM2)
     batch = "batch"  # gtsam.BatchFixedLagSmoother (Levenberg-Marquardt)
@@ -205,6 +212,14 @@ class TrackerConfig(_Section):
         le=256,
         description="torch CPU threads of both networks, set when one loads; null keeps "
         "torch's own (one per core, or the share a batch worker was given)",
+    )
+    precision: Precision = Field(
+        Precision.float32,
+        strict=False,
+        description="number format of both networks' convolutions and matrix products "
+        "(torch autocast): bfloat16 runs them 1.5-2x faster at 64-256 features on a CPU with "
+        "AVX512-BF16 or AMX (checked when a network loads), a tracker step about 0.005 px off "
+        "float32's (docs/benchmarks.md, 'bfloat16 inference')",
     )
 
 

@@ -15,6 +15,7 @@ import numpy as np
 import torch
 
 from evvo.frontend.events import patch_event_counts, sbt_max_patches
+from evvo.frontend.weights import inference_precision
 from evvo.sequence.rectify import DisparityAxis
 
 log = logging.getLogger(__name__)
@@ -190,6 +191,7 @@ class LearnedMatcher:
         self.rect = rect
         self.config = config.disparity
         self.device = inference_device(config.tracker)
+        self.precision = config.tracker.precision  # of both networks
         self.downsample = downsample_factor(rect.focal_px, self.config.learned_downsample)
         self.net = load_disparity_weights(config.disparity, self.device, self.downsample)
         # weights that do not record their window predate the record: trained on 20 ms
@@ -318,11 +320,13 @@ class LearnedMatcher:
             net.num_bins,
             patch=net.patch,
         )
-        out, scale = net.predict(
-            torch.from_numpy(template).to(self.device), torch.from_numpy(strip).to(self.device)
-        )
-        d = k * (d_min + out.cpu().numpy().astype(np.float64))
-        return d, None if scale is None else k * scale.cpu().numpy().astype(np.float64)
+        with inference_precision(self.precision, self.device):
+            out, scale = net.predict(
+                torch.from_numpy(template).to(self.device),
+                torch.from_numpy(strip).to(self.device),
+            )
+        d = k * (d_min + out.float().cpu().numpy().astype(np.float64))
+        return d, None if scale is None else k * scale.float().cpu().numpy().astype(np.float64)
 
     def _mirrors(self, t_us: int) -> bool:
         """Whether the frame at ``t_us`` sees the mirrored window after it (no full trained

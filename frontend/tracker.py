@@ -56,6 +56,7 @@ from evvo.frontend import klt
 from evvo.frontend.events import patch_cells, sbt_max_from_cells
 from evvo.frontend.features import by_image_width
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerState
+from evvo.frontend.weights import inference_precision
 
 MAX_SUBSTEPS = 4  # network steps one event window may be split into at fast motion
 # the defaults of ``tracker.max_step_motion_px`` and ``tracker.max_patch_shift_px`` (null) from
@@ -173,7 +174,8 @@ class HybridTracker:
             self._speed_px_per_us = 0.0  # a fresh set: no speed from tracks long gone
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         offset = np.zeros_like(uv) if offset is None else np.asarray(offset, np.float64)
-        enc = self.net.encode_template(templates_from_frame(frame, uv + offset).to(self.device))
+        with inference_precision(self.config.precision, self.device):
+            enc = self.net.encode_template(templates_from_frame(frame, uv + offset).to(self.device))
         t = self.tracks
         if t.template is None:
             t.template = enc
@@ -264,8 +266,10 @@ class HybridTracker:
         patches = sbt_max_from_cells(
             cells, t_us_events, p, t0_us, t1_us, len(t), (PATCH, PATCH), self.config.num_bins
         )
-        delta, t.state = self.net(t.template, torch.from_numpy(patches).to(self.device), t.state)
-        delta = delta.cpu().numpy().astype(np.float64)
+        with inference_precision(self.config.precision, self.device):
+            events = torch.from_numpy(patches).to(self.device)
+            delta, t.state = self.net(t.template, events, t.state)
+        delta = delta.float().cpu().numpy().astype(np.float64)
         new = t.uv + delta
         moved = np.linalg.norm(delta, axis=1)
         ok = (moved <= self.config.max_step_px) & self._inside(new)

@@ -17,12 +17,13 @@ files beside them.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 from pathlib import Path
 
 import torch
 
-from evvo.config import DisparityConfig, NetworkPreset, TrackerConfig
+from evvo.config import DisparityConfig, NetworkPreset, Precision, TrackerConfig
 from evvo.errors import ConfigError
 
 log = logging.getLogger(__name__)
@@ -64,9 +65,39 @@ def inference_device(config: TrackerConfig) -> torch.device:
         raise ConfigError(
             f"tracker.device={config.device}: torch sees {torch.cuda.device_count()} CUDA device(s)"
         )
+    _check_precision(config, device)
     if config.num_threads is not None:  # only once the device is known to be usable
         torch.set_num_threads(config.num_threads)
     return device
+
+
+def inference_precision(precision: Precision | str, device: torch.device):
+    """A context manager that runs a network's forward in ``precision`` (``tracker.precision``)
+    on ``device`` (torch autocast; float32 runs as it is): a new one per call."""
+    if Precision(precision) == Precision.float32:
+        return contextlib.nullcontext()
+    return torch.autocast(device.type, dtype=torch.bfloat16)
+
+
+def native_bfloat16(device: torch.device | str) -> bool:
+    """Whether ``device`` computes bfloat16 natively (a CPU with AVX512-BF16 or AMX, a CUDA
+    device that supports it)."""
+    device = torch.device(device)
+    if device.type == "cpu":
+        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
+    return device.type == "cuda" and torch.cuda.is_bf16_supported()
+
+
+def _check_precision(config: TrackerConfig, device: torch.device) -> None:
+    """bfloat16 where this device computes it natively, else a one-line :class:`ConfigError`
+    (emulated bfloat16 on a CPU without it is many times slower than float32)."""
+    if config.precision == Precision.float32:
+        return
+    if not native_bfloat16(device):
+        raise ConfigError(
+            f"tracker.precision=bfloat16: {device.type} here has no native bfloat16 (a CPU "
+            "needs AVX512-BF16 or AMX); use tracker.precision=float32"
+        )
 
 
 def load_tracker_weights(config: TrackerConfig):

@@ -129,3 +129,38 @@ def test_the_tracker_runs_on_cuda():
     t, p = np.sort(rng.integers(0, 10_000, 2000)), rng.integers(0, 2, 2000)
     tracker.step(x, y, t, p, 0, 10_000)
     assert np.isfinite(tracker.tracks.uv).all()
+
+
+def _tracker_step(precision: str) -> np.ndarray:
+    """Two tracks of the committed network after one step on random events, (2, 2) px."""
+    from evvo.frontend.tracker import HybridTracker
+
+    config = EvvoConfig().tracker
+    config.mode, config.precision = TrackMode.events, precision
+    tracker = HybridTracker(load_tracker_weights(config), config, (64, 64))
+    frame = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
+    tracker.add(np.array([0, 1]), np.array([[20.0, 20.0], [40.0, 40.0]]), frame, 0)
+    rng = np.random.default_rng(1)
+    x, y = rng.integers(0, 64, 4000), rng.integers(0, 64, 4000)
+    t, p = np.sort(rng.integers(0, 10_000, 4000)), rng.integers(0, 2, 4000)
+    tracker.step(x, y, t, p, 0, 10_000)
+    return tracker.tracks.uv.copy()
+
+
+@pytest.mark.skipif(
+    not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="needs a CPU with native bfloat16"
+)
+def test_bfloat16_tracker_steps_stay_near_float32():
+    exact, fast = _tracker_step("float32"), _tracker_step("bfloat16")
+    assert fast.dtype == np.float64 and np.isfinite(fast).all()
+    assert np.abs(fast - exact).max() < 0.1  # px; ~0.005 px per step on average
+    assert not np.array_equal(fast, exact)  # it did run in bfloat16
+
+
+def test_bfloat16_without_native_support_is_a_one_line_config_error(monkeypatch):
+    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    config = EvvoConfig().tracker
+    config.precision = "bfloat16"
+    with pytest.raises(ConfigError, match="tracker.precision=bfloat16") as caught:
+        inference_device(config)
+    assert "\n" not in str(caught.value)

@@ -46,6 +46,13 @@ def test_bench_quick_reports_every_figure(tmp_path):
         ("paper", 16),
     }
     assert all(r["step_ms"] > 0 for r in latency["tracker"])
+    # bfloat16 rows for the cpu preset where this CPU computes it natively (tracker.precision)
+    from evvo.frontend.weights import native_bfloat16
+
+    expected = {("cpu", "float32"), ("paper", "float32")}
+    expected |= {("cpu", "bfloat16")} if native_bfloat16("cpu") else set()
+    for rows in (latency["tracker"], latency["disparity"]):
+        assert {(r["preset"], r["precision"]) for r in rows} == expected
     backend = full["backend"]["rows"]
     assert {r["smoother"] for r in backend} == {"incremental", "batch"}
     for r in backend:

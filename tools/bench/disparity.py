@@ -17,7 +17,7 @@ import torch
 from evvo.config import EvvoConfig
 from evvo.frontend.nets.blocks import for_inference
 from evvo.frontend.nets.disparity_net import DisparityNet
-from evvo.tools.bench.tracking import latency_table, median_ms
+from evvo.tools.bench.tracking import in_precision, latency_table, median_ms, precisions_to_time
 from evvo.tools.evaluate.disparity import evaluate_disparity
 from evvo.tools.simulate.config import build_config
 from evvo.tools.simulate.run import cached_sequence
@@ -65,18 +65,21 @@ def latency(
     tracks=(16, 64, 256), presets=("cpu", "paper"), repeats=5, device: str = "cpu"
 ) -> list[dict]:
     """Median time of one batched forward for N tracks, 2 CPU threads or on ``device``, with
-    each preset's input sizes (``paper``: 63x63 template, 126x63 strip)."""
+    each preset's input sizes (``paper``: 63x63 template, 126x63 strip); the ``cpu`` preset
+    also in bfloat16 where ``device`` computes it natively (``tracker.precision``)."""
     torch.set_num_threads(2)
     out = []
-    for preset in presets:
+    for preset, precision in precisions_to_time(presets, device):
         net = for_inference(DisparityNet.from_preset(preset)).to(device)
         for n in tracks:
             p = net.patch
             template = torch.rand(n, 3, p, p, device=device)
             strip = torch.rand(n, 2 * net.num_bins, 2 * p, p, device=device)
-            forward = functools.partial(net, template, strip)
+            forward = functools.partial(in_precision, precision, device, net, template, strip)
             ms = median_ms(forward, repeats, device, budget_s=LATENCY_BUDGET_S)
-            out.append({"preset": preset, "tracks": n, "device": device, "ms": ms})
+            out.append(
+                {"preset": preset, "tracks": n, "device": device, "precision": precision, "ms": ms}
+            )
     return out
 
 

@@ -20,6 +20,7 @@ import torch
 from evvo.config import TrackerConfig
 from evvo.frontend.nets.blocks import for_inference
 from evvo.frontend.nets.tracker_net import TrackerNet
+from evvo.frontend.weights import inference_precision, native_bfloat16
 from evvo.sequence.tracks_gt import TracksGroundTruth
 from evvo.tools.evaluate.tracking import evaluate_tracks
 from evvo.tools.simulate.config import build_config
@@ -97,18 +98,45 @@ def step_latency(
     features=(16, 64, 256), presets=("cpu", "paper"), repeats=5, device: str = "cpu"
 ) -> list[dict]:
     """Median time of one batched tracker step (template encoded once), 2 CPU threads or on
-    ``device`` (e.g. ``cuda``, synchronised); the network as the pipeline runs it."""
+    ``device`` (e.g. ``cuda``, synchronised); the network as the pipeline runs it, in float32,
+    and for the ``cpu`` preset also in bfloat16 where ``device`` computes it natively
+    (``tracker.precision``)."""
     torch.set_num_threads(2)
     out = []
-    for preset in presets:
+    for preset, precision in precisions_to_time(presets, device):
         net = for_inference(TrackerNet.from_preset(preset)).to(device)
         for n in features:
-            template = net.encode_template(torch.rand(n, 1, 31, 31, device=device))
-            events = torch.rand(n, 10, 31, 31, device=device)
-            _, state = net(template, events)  # warm-up, state allocated
-            ms = median_ms(functools.partial(net, template, events, state), repeats, device)
-            out.append({"preset": preset, "features": n, "device": device, "step_ms": ms})
+            with inference_precision(precision, torch.device(device)):
+                template = net.encode_template(torch.rand(n, 1, 31, 31, device=device))
+                events = torch.rand(n, 10, 31, 31, device=device)
+                _, state = net(template, events)  # warm-up, state allocated
+            step = functools.partial(in_precision, precision, device, net, template, events, state)
+            ms = median_ms(step, repeats, device)
+            out.append(
+                {
+                    "preset": preset,
+                    "features": n,
+                    "device": device,
+                    "precision": precision,
+                    "step_ms": ms,
+                }
+            )
     return out
+
+
+def in_precision(precision: str, device: str, fn, *args):
+    """``fn(*args)`` in ``precision`` on ``device`` (:func:`inference_precision`)."""
+    with inference_precision(precision, torch.device(device)):
+        return fn(*args)
+
+
+def precisions_to_time(presets, device: str) -> list[tuple[str, str]]:
+    """(preset, precision) pairs a latency benchmark times: every preset in float32, the
+    ``cpu`` one also in bfloat16 where ``device`` computes it natively."""
+    pairs = [(preset, "float32") for preset in presets]
+    if "cpu" in presets and native_bfloat16(device):
+        pairs.insert(list(presets).index("cpu") + 1, ("cpu", "bfloat16"))
+    return pairs
 
 
 def median_ms(fn, repeats: int, device: str = "cpu", budget_s: float | None = None) -> float:
@@ -152,9 +180,11 @@ def latency_table(rows: list[dict], keys: tuple[str, str, str], paper: tuple[str
     """Markdown table of latency rows: ``keys`` = (count key, ms key, ms column title);
     ``paper`` = (the paper's count, its GPU ms) as the reference row."""
     count, ms, title = keys
-    lines = [f"| preset | {count} | device | {title} |", "|---|---|---|---|"]
+    lines = [f"| preset | {count} | device | precision | {title} |", "|---|---|---|---|---|"]
     lines += [
-        f"| {r['preset']} | {r[count]} | {r.get('device', 'cpu')} | {r[ms]:.1f} |" for r in rows
+        f"| {r['preset']} | {r[count]} | {r.get('device', 'cpu')} | "
+        f"{r.get('precision', 'float32')} | {r[ms]:.1f} |"
+        for r in rows
     ]
-    lines.append(f"| paper (GPU, reference) | {paper[0]} | cuda | {paper[1]:g} |")
+    lines.append(f"| paper (GPU, reference) | {paper[0]} | cuda | not stated | {paper[1]:g} |")
     return "\n".join(lines)
