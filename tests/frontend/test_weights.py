@@ -116,27 +116,15 @@ def test_the_learned_matcher_puts_its_network_on_the_tracker_device(monkeypatch)
 
 @pytest.mark.skipif(not torch.cuda.is_available(), reason="needs a CUDA device")
 def test_the_tracker_runs_on_cuda():
-    from evvo.frontend.tracker import HybridTracker
-
-    config = EvvoConfig().tracker
-    config.device, config.mode = "cuda", TrackMode.events
-    net = load_tracker_weights(config)
-    tracker = HybridTracker(net, config, (64, 64))
-    frame = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
-    tracker.add(np.array([0, 1]), np.array([[20.0, 20.0], [40.0, 40.0]]), frame, 0)
-    rng = np.random.default_rng(1)
-    x, y = rng.integers(0, 64, 2000), rng.integers(0, 64, 2000)
-    t, p = np.sort(rng.integers(0, 10_000, 2000)), rng.integers(0, 2, 2000)
-    tracker.step(x, y, t, p, 0, 10_000)
-    assert np.isfinite(tracker.tracks.uv).all()
+    assert np.isfinite(_tracker_step("float32", device="cuda")).all()
 
 
-def _tracker_step(precision: str) -> np.ndarray:
+def _tracker_step(precision: str, device: str = "cpu") -> np.ndarray:
     """Two tracks of the committed network after one step on random events, (2, 2) px."""
     from evvo.frontend.tracker import HybridTracker
 
     config = EvvoConfig().tracker
-    config.mode, config.precision = TrackMode.events, precision
+    config.mode, config.precision, config.device = TrackMode.events, precision, device
     tracker = HybridTracker(load_tracker_weights(config), config, (64, 64))
     frame = (np.random.default_rng(0).random((64, 64)) * 255).astype(np.uint8)
     tracker.add(np.array([0, 1]), np.array([[20.0, 20.0], [40.0, 40.0]]), frame, 0)
