@@ -217,8 +217,9 @@ class TrackerConfig(_Section):
         Precision.float32,
         strict=False,
         description="number format of both networks' convolutions and matrix products "
-        "(torch autocast): bfloat16 runs them 1.5-2x faster at 64-256 features on a CPU with "
-        "AVX512-BF16 or AMX (checked when a network loads), a tracker step about 0.005 px off "
+        "(torch autocast): bfloat16 runs a tracker step 1.6-2.2x and a disparity forward "
+        "1.3-1.6x faster at 64-256 features on a CPU with AVX512-BF16 or AMX (checked when a "
+        "network loads; refused where it would be emulated), a tracker step about 0.005 px off "
         "float32's (docs/benchmarks.md, 'bfloat16 inference')",
     )
 

@@ -13,8 +13,9 @@ import numpy as np
 
 from evvo.errors import TrackingError
 
-MAX_STRIP_PAIRS = 2_000_000  # (feature, event) pairs :func:`patch_cells` holds at once
+MAX_CANDIDATE_PAIRS = 2_000_000  # (feature, event) candidates :func:`patch_cells` holds at once
 KEY_MAX_PX = 16_000  # pixel coordinates the sort key tells apart: [-2, KEY_MAX_PX]
+assert (KEY_MAX_PX + 3) ** 2 < 2**31, "the row-major pixel key must fit an int32"
 
 
 def sbt_max_patches(
@@ -100,7 +101,7 @@ def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
     by binary search, so only the events in the patch's bounding pixels are paired with it
     (not the whole image column above and below it) before the exact test on their float
     positions. Chunks of features of at most about
-    ``MAX_STRIP_PAIRS`` candidate pairs keep the memory bounded. The pairs' order within a
+    ``MAX_CANDIDATE_PAIRS`` candidate pairs keep the memory bounded. The pairs' order within a
     cell is unspecified."""
     n = len(centers)
     empty = np.zeros(0, np.int64)
@@ -124,7 +125,9 @@ def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
         return empty, empty, empty, empty
     per_feature = counts.reshape(n, span).sum(axis=1)
     ends = np.cumsum(per_feature)
-    cuts = np.searchsorted(ends, np.arange(MAX_STRIP_PAIRS, ends[-1], MAX_STRIP_PAIRS), "right")
+    cuts = np.searchsorted(
+        ends, np.arange(MAX_CANDIDATE_PAIRS, ends[-1], MAX_CANDIDATE_PAIRS), "right"
+    )
     parts = []
     for a, b in zip(np.r_[0, cuts], np.r_[cuts, n], strict=True):
         if b > a:
@@ -145,11 +148,16 @@ def _pairs_inside(run_feature, lo, counts, order, ex, ey, left, top, rows: int, 
     feature = np.repeat(run_feature, counts)
     starts = np.repeat(lo - np.concatenate([[0], np.cumsum(counts)[:-1]]), counts)
     event = order[np.arange(counts.sum()) + starts]
-    with np.errstate(invalid="ignore"):  # NaN positions cast to a value outside
-        col = np.floor(ex[event] - left[feature]).astype(np.int64)
-        row = np.floor(ey[event] - top[feature]).astype(np.int64)
+    col = np.floor(ex[event] - left[feature])
+    row = np.floor(ey[event] - top[feature])
+    # compared as floats, before any cast: NaN is never inside (its int cast is platform-defined)
     inside = (row >= 0) & (row < rows) & (col >= 0) & (col < size)
-    return feature[inside], event[inside], row[inside], col[inside]
+    return (
+        feature[inside],
+        event[inside],
+        row[inside].astype(np.int64),
+        col[inside].astype(np.int64),
+    )
 
 
 def _key_floor(v) -> np.ndarray:

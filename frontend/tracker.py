@@ -175,7 +175,9 @@ class HybridTracker:
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         offset = np.zeros_like(uv) if offset is None else np.asarray(offset, np.float64)
         with inference_precision(self.config.precision, self.device):
-            enc = self.net.encode_template(templates_from_frame(frame, uv + offset).to(self.device))
+            templates = templates_from_frame(frame, uv + offset).to(self.device)
+            enc = self.net.encode_template(templates)
+        enc = tuple(part.float() for part in enc)  # stored in float32 whatever the precision
         t = self.tracks
         if t.template is None:
             t.template = enc
@@ -268,7 +270,8 @@ class HybridTracker:
         )
         with inference_precision(self.config.precision, self.device):
             events = torch.from_numpy(patches).to(self.device)
-            delta, t.state = self.net(t.template, events, t.state)
+            delta, state = self.net(t.template, events, t.state)
+        t.state = state.float()  # carried between steps in float32 whatever tracker.precision
         delta = delta.float().cpu().numpy().astype(np.float64)
         new = t.uv + delta
         moved = np.linalg.norm(delta, axis=1)

@@ -96,6 +96,13 @@ class RecurrentState:
         attention = None if self.attention is None else self.attention[keep]
         return RecurrentState(lstm, attention)
 
+    def float(self) -> RecurrentState:
+        """The same state in float32 (a forward under bfloat16 autocast returns bfloat16 parts;
+        the state carried between steps keeps float32's precision)."""
+        lstm = None if self.lstm is None else (self.lstm[0].float(), self.lstm[1].float())
+        attention = None if self.attention is None else self.attention.float()
+        return RecurrentState(lstm, attention)
+
 
 class FrameAttention(nn.Module):
     """Shares information across the features of one frame (paper, Eq. frame attention).

@@ -80,23 +80,48 @@ def inference_precision(precision: Precision | str, device: torch.device):
 
 
 def native_bfloat16(device: torch.device | str) -> bool:
-    """Whether ``device`` computes bfloat16 natively (a CPU with AVX512-BF16 or AMX, a CUDA
-    device that supports it)."""
+    """Whether ``device`` computes bfloat16 natively: a CPU with AVX512-BF16 or AMX (x86) or
+    the BF16 extension (aarch64), a CUDA device of compute capability 8 or more (Ampere on);
+    elsewhere torch emulates it, several times slower than float32."""
     device = torch.device(device)
-    if device.type == "cpu":
-        return bool(torch.ops.mkldnn._is_mkldnn_bf16_supported())
-    return device.type == "cuda" and torch.cuda.is_bf16_supported()
+    if device.type == "cuda":
+        return torch.cuda.get_device_capability(device)[0] >= 8
+    if device.type != "cpu":
+        return False
+    x86 = any(
+        getattr(torch.cpu, name, lambda: False)()
+        for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    )
+    return x86 or "bf16" in _cpu_flags()
+
+
+def _cpu_flags() -> set[str]:
+    """The CPU's feature flags from /proc/cpuinfo (Linux; empty elsewhere)."""
+    try:
+        text = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return set()
+    flags: set[str] = set()
+    for line in text.splitlines():
+        key, _, value = line.partition(":")
+        if key.strip() in ("flags", "Features"):
+            flags.update(value.split())
+    return flags
 
 
 def _check_precision(config: TrackerConfig, device: torch.device) -> None:
     """bfloat16 where this device computes it natively, else a one-line :class:`ConfigError`
-    (emulated bfloat16 on a CPU without it is many times slower than float32)."""
+    (emulated bfloat16 is several times slower than float32)."""
     if config.precision == Precision.float32:
         return
     if not native_bfloat16(device):
+        needs = {
+            "cpu": "a CPU needs AVX512-BF16 or AMX (x86) or BF16 (aarch64)",
+            "cuda": "a CUDA device needs compute capability 8.0 or more",
+        }.get(device.type, f"evvo runs it on cpu and cuda only, not {device.type}")
         raise ConfigError(
-            f"tracker.precision=bfloat16: {device.type} here has no native bfloat16 (a CPU "
-            "needs AVX512-BF16 or AMX); use tracker.precision=float32"
+            f"tracker.precision=bfloat16: no native bfloat16 on {device} here ({needs}); use "
+            "tracker.precision=float32"
         )
 
 

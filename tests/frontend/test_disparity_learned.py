@@ -389,3 +389,33 @@ def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(
         # the threshold of the difference
         config.disparity.near_check_max_diff_px = 5.0
         assert np.isnan(matcher._checked_near(frame, uv[:6], learned)[3])
+
+
+def test_bfloat16_learned_disparity_comes_back_as_float64_near_float32(held_out):
+    """``tracker.precision=bfloat16`` runs the disparity network under autocast: its answers
+    come back in float64, within a fraction of a pixel of float32's at most corners."""
+    import numpy as np
+
+    from evvo.config import EvvoConfig
+    from evvo.frontend.disparity_learned import LearnedMatcher
+    from evvo.frontend.features import detect
+    from evvo.frontend.weights import native_bfloat16
+    from evvo.sequence.m3ed import Sequence
+
+    if not native_bfloat16("cpu"):
+        pytest.skip("needs a CPU with native bfloat16")
+    answers = {}
+    with Sequence.open(held_out) as seq:
+        for precision in ("float32", "bfloat16"):
+            config = EvvoConfig()
+            config.tracker.precision = precision
+            rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
+            frame = seq.frames(config.data.frame_camera)[5]
+            uv = detect(frame.image, config.features).astype(np.float64)
+            answers[precision] = LearnedMatcher(seq, config, rect)(frame, uv)
+    (d32, _), (d16, s16) = answers["float32"], answers["bfloat16"]
+    assert d16.dtype == s16.dtype == np.float64 and len(d16) >= 10
+    both = np.isfinite(d32) & np.isfinite(d16)
+    assert both.mean() > 0.8
+    assert np.median(np.abs(d16 - d32)[both]) < 0.3  # px
+    assert not np.array_equal(d16, d32)

@@ -104,7 +104,7 @@ def test_patch_cells_in_chunks_give_the_same_pairs(monkeypatch):
     x, y = rng.uniform(0, 200, 20_000), rng.uniform(0, 100, 20_000)
     centers = np.column_stack([rng.uniform(0, 200, 50), rng.uniform(0, 100, 50)])
     whole = events.patch_cells(x, y, centers, 21, 11)
-    monkeypatch.setattr(events, "MAX_STRIP_PAIRS", 3_000)  # about 3 features per chunk
+    monkeypatch.setattr(events, "MAX_CANDIDATE_PAIRS", 3_000)  # about 3 features per chunk
     chunked = events.patch_cells(x, y, centers, 21, 11)
     assert len(whole[0]) > 1000
     for a, b in zip(whole, chunked, strict=True):

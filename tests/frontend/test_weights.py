@@ -8,7 +8,12 @@ import torch
 
 from evvo.config import EvvoConfig, TrackMode
 from evvo.errors import ConfigError
-from evvo.frontend.weights import inference_device, load_disparity_weights, load_tracker_weights
+from evvo.frontend.weights import (
+    inference_device,
+    load_disparity_weights,
+    load_tracker_weights,
+    native_bfloat16,
+)
 
 
 @pytest.fixture
@@ -135,9 +140,7 @@ def _tracker_step(precision: str, device: str = "cpu") -> np.ndarray:
     return tracker.tracks.uv.copy()
 
 
-@pytest.mark.skipif(
-    not torch.ops.mkldnn._is_mkldnn_bf16_supported(), reason="needs a CPU with native bfloat16"
-)
+@pytest.mark.skipif(not native_bfloat16("cpu"), reason="needs a CPU with native bfloat16")
 def test_bfloat16_tracker_steps_stay_near_float32():
     exact, fast = _tracker_step("float32"), _tracker_step("bfloat16")
     assert fast.dtype == np.float64 and np.isfinite(fast).all()
@@ -146,9 +149,28 @@ def test_bfloat16_tracker_steps_stay_near_float32():
 
 
 def test_bfloat16_without_native_support_is_a_one_line_config_error(monkeypatch):
-    monkeypatch.setattr(torch.ops.mkldnn, "_is_mkldnn_bf16_supported", lambda: False)
+    from evvo.frontend import weights
+
+    monkeypatch.setattr(weights, "native_bfloat16", lambda device: False)
     config = EvvoConfig().tracker
     config.precision = "bfloat16"
-    with pytest.raises(ConfigError, match="tracker.precision=bfloat16") as caught:
+    with pytest.raises(ConfigError, match="tracker.precision=bfloat16: no native") as caught:
         inference_device(config)
-    assert "\n" not in str(caught.value)
+    assert "\n" not in str(caught.value) and "AVX512-BF16" in str(caught.value)
+
+
+def test_an_avx512_cpu_without_bf16_has_no_native_bfloat16(monkeypatch):
+    """AVX512 alone (Skylake to Ice Lake) emulates bfloat16: only AVX512-BF16, AMX or
+    aarch64's BF16 count."""
+    from evvo.frontend import weights
+
+    for name in ("_is_avx512_bf16_supported", "_is_amx_tile_supported"):
+        monkeypatch.setattr(torch.cpu, name, lambda: False, raising=False)
+    monkeypatch.setattr(weights, "_cpu_flags", lambda: {"avx512f", "avx512bw", "avx512vl"})
+    assert not weights.native_bfloat16("cpu")
+    monkeypatch.setattr(weights, "_cpu_flags", lambda: {"fp", "asimd", "bf16"})  # aarch64
+    assert weights.native_bfloat16("cpu")
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: True, raising=False)
+    monkeypatch.setattr(weights, "_cpu_flags", set)
+    assert weights.native_bfloat16("cpu")
+    assert not weights.native_bfloat16("meta")  # neither cpu nor cuda
