@@ -278,11 +278,12 @@ class SlidingWindow:
         can slide so too, held by its old factors alone: it is pinned the same way. Returns the
         ids (M,) of the live landmarks retired."""
         behind = []
-        slid = [j for j, p in self._discarded.items() if self._behind_a_camera(j, p)]
+        views: dict = {}  # (keyframe, camera) -> T_cam_world, for this call
+        slid = [j for j, p in self._discarded.items() if self._behind_a_camera(j, p, views)]
         for j in slid:
             self._to_pin[j] = self._discarded.pop(j)
         for j, p_world in self.state.landmarks.items():
-            if self._behind_a_camera(j, p_world):
+            if self._behind_a_camera(j, p_world, views):
                 behind.append(j)
         if behind or slid:
             log.debug("landmarks behind a camera that saw them, retired: %s %s", behind, slid)
@@ -290,13 +291,17 @@ class SlidingWindow:
             self._to_pin[j] = self.state.landmarks.pop(j)
         return np.array(behind, np.int64)
 
-    def _behind_a_camera(self, j: int, p_world: np.ndarray) -> bool:
-        """Whether landmark ``j`` at ``p_world`` lies behind a window camera that saw it."""
+    def _behind_a_camera(self, j: int, p_world: np.ndarray, views: dict) -> bool:
+        """Whether landmark ``j`` at ``p_world`` lies behind a window camera that saw it
+        (``views``: the cameras' ``T_cam_world`` by (keyframe, camera), filled as needed)."""
         for k, camera in self._seen_by.get(j, ()):
-            T_world_body = self.state.poses.get(k)
-            if T_world_body is None:
-                continue  # that keyframe left the window
-            T_cam_world = invert_se3(T_world_body @ self.cameras[camera].T_body_cam)
+            T_cam_world = views.get((k, camera))
+            if T_cam_world is None:
+                T_world_body = self.state.poses.get(k)
+                if T_world_body is None:
+                    continue  # that keyframe left the window
+                T_cam_world = invert_se3(T_world_body @ self.cameras[camera].T_body_cam)
+                views[(k, camera)] = T_cam_world
             if (T_cam_world[:3, :3] @ p_world + T_cam_world[:3, 3])[2] < MIN_DEPTH_M:
                 return True
         return False
