@@ -50,7 +50,8 @@ def event_count_image(xy_rect: np.ndarray, size: tuple[int, int]) -> np.ndarray:
         col = np.round(xy_rect[:, 0]).astype(np.int64)
         row = np.round(xy_rect[:, 1]).astype(np.int64)
         ok = (col >= 0) & (col < w) & (row >= 0) & (row < h)
-        np.add.at(img, (row[ok], col[ok]), 1.0)
+        counts = np.bincount(row[ok] * w + col[ok], minlength=h * w)  # faster than add.at
+        img = counts.reshape(h, w).astype(np.float32)
     return cv2.GaussianBlur(img, (0, 0), 1.0)
 
 
