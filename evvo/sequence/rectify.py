@@ -91,7 +91,8 @@ class RectifiedCamera:
         y = np.asarray(y)
         if x.size and (int(x.max()) >= width or int(y.max()) >= height):
             raise CalibrationError(f"{self.calib.name}: event outside the {width}x{height} sensor")
-        return self._lut[y.astype(np.int64) * width + x]
+        # np.take: several times faster than fancy indexing of the (W*H, 2) table's rows
+        return np.take(self._lut, y.astype(np.int64) * width + x, axis=0)
 
 
 @dataclass
