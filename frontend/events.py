@@ -118,9 +118,9 @@ def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
     c0, c1 = _key_floor(left), _key_floor(left + size)
     span = rows + 1
     patch_rows = _key_floor(top)[:, None] + np.arange(span, dtype=np.int32)  # (n, span)
-    lo = np.searchsorted(keys, _pixel_key(patch_rows, c0[:, None]), side="left")
-    hi = np.searchsorted(keys, _pixel_key(patch_rows, c1[:, None]), side="right")
-    counts = (hi - lo).ravel()  # (n * span,): one run per patch row
+    lo = np.searchsorted(keys, _pixel_key(patch_rows, c0[:, None]), side="left").ravel()
+    hi = np.searchsorted(keys, _pixel_key(patch_rows, c1[:, None]), side="right").ravel()
+    counts = hi - lo  # (n * span,): one run per patch row
     if counts.sum() == 0:
         return empty, empty, empty, empty
     per_feature = counts.reshape(n, span).sum(axis=1)
@@ -134,9 +134,7 @@ def patch_cells(x, y, centers: np.ndarray, rows: int, size: int):
             runs = slice(a * span, b * span)
             feature = np.repeat(np.arange(a, b), span)  # the feature of each run
             parts.append(
-                _pairs_inside(
-                    feature, lo.ravel()[runs], counts[runs], order, ex, ey, left, top, rows, size
-                )
+                _pairs_inside(feature, lo[runs], counts[runs], order, ex, ey, left, top, rows, size)
             )
     return tuple(np.concatenate(arrays) for arrays in zip(*parts, strict=True))
 

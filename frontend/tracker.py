@@ -174,8 +174,8 @@ class HybridTracker:
             self._speed_px_per_us = 0.0  # a fresh set: no speed from tracks long gone
         uv = np.asarray(uv, np.float64).reshape(-1, 2)
         offset = np.zeros_like(uv) if offset is None else np.asarray(offset, np.float64)
+        templates = templates_from_frame(frame, uv + offset).to(self.device)
         with inference_precision(self.config.precision, self.device):
-            templates = templates_from_frame(frame, uv + offset).to(self.device)
             enc = self.net.encode_template(templates)
         enc = tuple(part.float() for part in enc)  # stored in float32 whatever the precision
         t = self.tracks
@@ -268,8 +268,8 @@ class HybridTracker:
         patches = sbt_max_from_cells(
             cells, t_us_events, p, t0_us, t1_us, len(t), (PATCH, PATCH), self.config.num_bins
         )
+        events = torch.from_numpy(patches).to(self.device)
         with inference_precision(self.config.precision, self.device):
-            events = torch.from_numpy(patches).to(self.device)
             delta, state = self.net(t.template, events, t.state)
         t.state = state.float()  # carried between steps in float32 whatever tracker.precision
         delta = delta.float().cpu().numpy().astype(np.float64)
