@@ -57,6 +57,7 @@ from evvo.sequence.calib import invert_se3
 log = logging.getLogger(__name__)
 
 MAX_CONSECUTIVE_PNP_FAILURES = 5  # at frames (or every step without event-only steps)
+MAX_LISTED_FAILURES = 1000  # run.json lists the first ones; its counts keep the total
 # PnP failures in a row, between frames included, that restart the window all the same (the
 # frames may have stopped while the events go on: the prediction must not extrapolate a loss)
 MAX_CONSECUTIVE_STEP_FAILURES = 20
@@ -142,7 +143,8 @@ class Odometry:
         self.config = config
         self.window = SlidingWindow(cameras, config)
         self.counts = OdometryCounts()
-        self.failures: list[Failure] = []
+        self.failures: list[Failure] = []  # the first MAX_LISTED_FAILURES of them
+        self.failures_by_kind: dict[str, int] = {}  # all of them
         self.keyframes: list[tuple[int, int]] = []  # (keyframe index, t_us)
         self._track_landmark: dict[int, int] = {}
         self._range_rel_sigma: dict[int, float] = {}  # landmark -> range sigma / range at creation
@@ -633,5 +635,6 @@ class Odometry:
         self.counts.resets += 1
 
     def _fail(self, t_us: int, kind: str, detail: str) -> None:
-        if len(self.failures) < 1000:  # bounded on long sequences; counts keep the total
+        self.failures_by_kind[kind] = self.failures_by_kind.get(kind, 0) + 1
+        if len(self.failures) < MAX_LISTED_FAILURES:  # bounded on long sequences
             self.failures.append(Failure(t_us, kind, detail))

@@ -72,12 +72,13 @@ def _lock_holder(path: Path) -> int | str | None:
 
 
 class LandmarkSink:
-    """Collects landmark estimates; those that leave the window go to disk for good."""
+    """Collects landmark estimates; those that leave the window go to disk for good
+    (``write=False``: only counted, no file)."""
 
-    def __init__(self, path: Path):
+    def __init__(self, path: Path, write: bool = True):
         self.path = path
         self._side = path.with_name(path.name + ".partial")
-        self._file = self._side.open("wb")
+        self._file = self._side.open("wb") if write else None
         self._live: dict[int, np.ndarray] = {}
         self.count = 0
 
@@ -87,10 +88,12 @@ class LandmarkSink:
         self._dump([self._live.pop(j) for j in gone])
         self._live.update({j: p.copy() for j, p in live.items()})
 
-    def close(self) -> Path:
-        """Write ``landmarks.ply`` (binary little-endian float32 x y z)."""
+    def close(self) -> Path | None:
+        """Write ``landmarks.ply`` (binary little-endian float32 x y z); None without a file."""
         self._dump(list(self._live.values()))
         self._live.clear()
+        if self._file is None:
+            return None
         self._file.close()
         points = np.fromfile(self._side, dtype="<f4").reshape(-1, 3)
         header = (
@@ -107,15 +110,18 @@ class LandmarkSink:
     def _dump(self, points: list[np.ndarray]) -> None:
         finite = [p for p in points if np.all(np.isfinite(p))]
         if finite:
-            self._file.write(np.asarray(finite, "<f4").tobytes())
+            if self._file is not None:
+                self._file.write(np.asarray(finite, "<f4").tobytes())
             self.count += len(finite)
 
 
 class KeyframeSink:
-    """Keyframe poses: written to ``keyframes.tum`` once they leave the window (final)."""
+    """Keyframe poses: written to ``keyframes.tum`` once they leave the window (final;
+    ``write=False``: no file)."""
 
-    def __init__(self, path: Path):
-        self._writer = TumWriter(path, "keyframes: timestamp tx ty tz qx qy qz qw")
+    def __init__(self, path: Path, write: bool = True):
+        header = "keyframes: timestamp tx ty tz qx qy qz qw"
+        self._writer = TumWriter(path, header) if write else None
         self._pending: dict[int, tuple[int, np.ndarray]] = {}
         self._localised: dict[int, np.ndarray] = {}  # t_us -> the pose written instead
 
@@ -138,11 +144,14 @@ class KeyframeSink:
     def close(self) -> None:
         for k in sorted(self._pending):
             self._write(k)
-        self._writer.close()
+        if self._writer is not None:
+            self._writer.close()
 
     def _write(self, k: int) -> None:
         t_us, T = self._pending.pop(k)
-        self._writer.write(t_us * 1e-6, self._localised.pop(t_us, T))
+        T = self._localised.pop(t_us, T)
+        if self._writer is not None:
+            self._writer.write(t_us * 1e-6, T)
 
 
 def read_ply_points(path: Path) -> np.ndarray:

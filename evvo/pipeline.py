@@ -3,8 +3,9 @@
 The loop reads as the data flow: the track source yields a :class:`TrackStep` per tracker step,
 its raw pixels are undistorted for the camera they lie in, the odometry turns them (with depths
 for new landmarks) into the pose of the left event camera, and the outputs are streamed. World
-is the event camera at the first processed step. ``run.json`` is written even when the run
-fails, with what was done until then.
+is the event camera at the first processed step. Once processing starts, ``run.json`` is
+written even when the run fails or is interrupted, with what was done until then (its
+``status``: ok, failed or interrupted).
 """
 
 from __future__ import annotations
@@ -205,8 +206,8 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
         keyframes_only_at_frames = keyframes_at_frames_only(config)
         steps = track_steps(seq, config, t0, t1, matcher)
         trajectory = TumWriter(out_dir / TRAJECTORY, "event camera pose: t tx ty tz qx qy qz qw")
-        landmarks = LandmarkSink(out_dir / LANDMARKS)
-        keyframes = KeyframeSink(out_dir / KEYFRAMES)
+        landmarks = LandmarkSink(out_dir / LANDMARKS, config.output.write_landmarks)
+        keyframes = KeyframeSink(out_dir / KEYFRAMES, config.output.write_keyframes)
         keyframe_times: dict[int, int] = {}
         if recorder is not None:
             recorder.attach(seq, config, t0)
@@ -268,19 +269,27 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
         except EvvoError as err:
             info.update(status="failed", error=str(err).splitlines()[0])
             raise
+        except KeyboardInterrupt:
+            info.update(status="interrupted", error="interrupted (Ctrl-C)")
+            raise
         except Exception as err:
             info.update(status="failed", error=f"internal error: {type(err).__name__}: {err}")
             raise
         finally:
             bar.close()
-            emit(odometry.release_held())  # a run that never made a map, or stopped
-            trajectory.close()
-            keyframes.close()
-            landmarks.close()
-            if recorder is not None:
-                recorder.close()
-            counts = matcher_counts(matcher)
-            _finish(info, odometry, counts, timer, wall, t0, t_done, trajectory, landmarks, out_dir)
+            try:  # what was done is written, whatever stopped the run
+                emit(odometry.release_held())  # a run that never made a map, or stopped
+                for sink in (trajectory, keyframes, landmarks, recorder):
+                    if sink is not None:
+                        sink.close()
+            except Exception as err:
+                info.update(status="failed", error=f"writing outputs: {type(err).__name__}: {err}")
+                raise
+            finally:
+                counts = matcher_counts(matcher)
+                _finish(
+                    info, odometry, counts, timer, wall, t0, t_done, trajectory, landmarks, out_dir
+                )
     return info
 
 
@@ -300,18 +309,30 @@ def _finish(
         num_keyframes=odometry.counts.keyframes,
         num_landmarks=landmarks.count,
         counts={**asdict(odometry.counts), **depth_counts},
-        num_failures=len(failures),
-        failures=failures,
+        num_failures=sum(odometry.failures_by_kind.values()),
+        failures_by_kind=dict(odometry.failures_by_kind),
+        failures=failures,  # the first MAX_LISTED_FAILURES
         timings_s={**{k: round(v, 4) for k, v in timer.seconds.items()}, "total": round(total, 4)},
         realtime_factor=total / processed_s if processed_s > 0 else None,
         peak_rss_mb=peak_rss_mb(),
-        outputs={"trajectory": TRAJECTORY, "keyframes": KEYFRAMES, "landmarks": LANDMARKS},
+        outputs=written_outputs(info["config"]["output"]),
     )
-    if info["status"] == "ok" and trajectory.count == 0:
+    no_step = info["status"] == "ok" and trajectory.count == 0
+    if no_step:
         info.update(status="failed", error="no tracker step in the processed time span")
     (out_dir / RUN_INFO).write_text(json.dumps(info, indent=2, default=_json_default))
-    if info["status"] == "ok" and trajectory.count == 0:
+    if no_step:
         raise SequenceError(f"{info['sequence']}: no tracker step between t0 and t1")
+
+
+def written_outputs(output: dict) -> dict[str, str]:
+    """run.json ``outputs``: the files a run writes beside it, by the ``output`` config."""
+    out = {"trajectory": TRAJECTORY}
+    if output["write_keyframes"]:
+        out["keyframes"] = KEYFRAMES
+    if output["write_landmarks"]:
+        out["landmarks"] = LANDMARKS
+    return out
 
 
 def _sequence_key(sequence: str, seq: Sequence) -> str:

@@ -11,9 +11,11 @@ class ProgressBar:
         self._label = label
         if not enabled:
             return
+        from rich.console import Console
         from rich.progress import Progress
 
-        self._bar = Progress(transient=True)
+        # on stderr: stdout stays for results (rich draws nothing where stderr is no terminal)
+        self._bar = Progress(console=Console(stderr=True), transient=True)
         self._bar.start()
         self._task = self._bar.add_task(label, total=total)
 

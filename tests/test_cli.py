@@ -222,3 +222,29 @@ def test_debug_shows_traceback(tmp_path):
 def test_help_documents_exit_codes():
     result = runner.invoke(app, ["--help"])
     assert result.exit_code == 0 and "Exit codes" in result.stdout
+
+
+def test_run_summary_without_sequence_time_and_with_failures_past_the_listed_ones(tmp_path):
+    """One step at t0 processes no sequence time (no real-time factor); the failure summary
+    counts from ``failures_by_kind``, not from the (bounded) list."""
+    from evvo.cli.run import format_run
+
+    result = {
+        "processed_s": 0.0,
+        "sequence": "m3ed/x",
+        "tracks": "klt",
+        "disparity": "classical",
+        "num_poses": 1,
+        "num_keyframes": 1,
+        "num_landmarks": 0,
+        "timings_s": {"frontend": 0.1, "total": 0.2},
+        "realtime_factor": None,
+        "peak_rss_mb": 100.0,
+        "num_failures": 1003,
+        "failures_by_kind": {"pnp": 1003},
+        "failures": [{"t_s": 0.0, "kind": "pnp", "detail": "3 inliers"}],
+        "outputs": {"trajectory": "trajectory.tum"},
+    }
+    text = format_run(result, tmp_path)
+    assert "no sequence time processed" in text and "struggled: 1003 pnp" in text
+    assert "(trajectory.tum, run.json)" in text

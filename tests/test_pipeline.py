@@ -185,6 +185,7 @@ def test_run_events_mode_on_the_aligned_rig(sim_root, tmp_path):
     ("args", "message"),
     [
         (["--t0", "5", "--t1", "6"], "nothing to process"),
+        (["--tracks", "klt", "--t0", "0.101", "--t1", "0.102"], "no tracker step"),
         (["--disparity", "learned", "--set", "disparity.checkpoint=no.pt"], "no disparity weights"),
         (["--tracks", "warp"], "config key 'tracker.mode'"),
         (["--rerun", "x.txt"], "must end in .rrd"),
@@ -535,3 +536,47 @@ def test_a_second_run_into_the_same_folder_is_refused(sim_root, tmp_path):
     result = _run(sim_root, out, "--tracks", "gt", "--disparity", "gt")
     assert result.exit_code == 0, result.output
     assert (out / "trajectory.tum").exists() and not (out / LOCK).exists()
+
+
+def test_outputs_switched_off_are_not_written(sim_root, tmp_path):
+    out = tmp_path / "lean"
+    result = _run(
+        sim_root,
+        out,
+        "--tracks",
+        "gt",
+        "--disparity",
+        "gt",
+        "--set",
+        "output.write_landmarks=false",
+        "--set",
+        "output.write_keyframes=false",
+    )
+    assert result.exit_code == 0, result.output
+    assert sorted(p.name for p in out.iterdir()) == ["run.json", "trajectory.tum"]
+    info = json.loads((out / "run.json").read_text())
+    assert info["outputs"] == {"trajectory": "trajectory.tum"} and info["num_landmarks"] > 0
+    assert "(trajectory.tum, run.json)" in result.stdout
+
+
+def test_an_interrupted_run_keeps_what_it_wrote(sim_root, tmp_path, monkeypatch):
+    """Ctrl-C mid-run: the poses so far are in trajectory.tum, run.json says interrupted."""
+    from evvo.backend.odometry import Odometry
+
+    process = Odometry.process
+    calls = []
+
+    def interrupting(self, *args, **kwargs):
+        calls.append(1)
+        if len(calls) == 8:
+            raise KeyboardInterrupt
+        return process(self, *args, **kwargs)
+
+    monkeypatch.setattr(Odometry, "process", interrupting)
+    out = tmp_path / "stopped"
+    result = _run(sim_root, out, "--tracks", "gt", "--disparity", "gt")
+    assert result.exit_code != 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "interrupted" and info["num_poses"] == 7
+    assert len(read_tum(out / "trajectory.tum")) == 7
+    assert (out / "landmarks.ply").is_file() and not list(out.glob("*.partial"))

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import sys
 from collections.abc import Callable
 from pathlib import Path
 from typing import Annotated, Any, TypeVar
@@ -91,6 +92,12 @@ def handle_errors(func: F) -> F:
             _fail(RuntimeError(f"internal error: {type(err).__name__}: {err}"), 1)
 
     return wrapper  # type: ignore[return-value]
+
+
+def show_progress(json_out: bool) -> bool:
+    """Whether long work shows a progress bar: on a terminal (stdout), never with ``--json``
+    (the bar itself draws on stderr, so it never mixes with printed results)."""
+    return not json_out and sys.stdout.isatty()
 
 
 def print_json(data: Any) -> None:

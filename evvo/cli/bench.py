@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import json
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -17,6 +16,7 @@ from evvo.cli.base import (
     app,
     handle_errors,
     print_json,
+    show_progress,
 )
 
 
@@ -168,16 +168,13 @@ def bench(
     else:
         from evvo.tools.bench.run import SECTIONS, run_bench
 
-        try:
-            result, text = run_bench(
-                tuple(only) if only else SECTIONS,
-                quick,
-                num_events,
-                workdir,
-                progress=not json_out and sys.stderr.isatty(),
-            )
-        except ValueError as err:
-            raise typer.BadParameter(str(err), param_hint="--only") from None
+        result, text = run_bench(
+            tuple(only) if only else SECTIONS,
+            quick,
+            num_events,
+            workdir,
+            progress=show_progress(json_out),
+        )
     if out is not None:
         out.parent.mkdir(parents=True, exist_ok=True)
         out.write_text(json.dumps(result, indent=2))

@@ -22,6 +22,7 @@ from evvo.cli.base import (
     handle_errors,
     print_json,
     run_config,
+    show_progress,
 )
 
 if TYPE_CHECKING:
@@ -278,11 +279,10 @@ def _eval_pipeline_tracks(
     slip_px: float,
     json_out: bool,
 ) -> None:
-    import sys
 
     from evvo.tools.evaluate.pipeline_tracks import KLT_CLASSES, evaluate_pipeline_tracks
 
-    show_bar = cfg.output.progress and not json_out and sys.stderr.isatty()
+    show_bar = cfg.output.progress and show_progress(json_out)
     result = evaluate_pipeline_tracks(sequence, cfg, data_root, out, slip_px, show_bar)
     if json_out:
         print_json(result)

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -22,6 +21,7 @@ from evvo.cli.base import (
     handle_errors,
     print_json,
     run_config,
+    show_progress,
 )
 
 
@@ -57,7 +57,7 @@ def run(
     if rerun_file is None and cfg.output.rerun_path is not None:
         rerun_file = cfg.output.rerun_path
     out = out if out is not None else Path("runs") / resolve_sequence(sequence, data_root).name
-    show_bar = cfg.output.progress and not json_out and sys.stderr.isatty()
+    show_bar = cfg.output.progress and show_progress(json_out)
     recorder = None
     if rerun_file is not None:
         from evvo.recording import RunRecorder
@@ -73,21 +73,22 @@ def run(
 def format_run(result: dict, out: Path) -> str:
     t = result["timings_s"]
     stages = ", ".join(f"{k} {v:.2f} s" for k, v in t.items() if k != "total")
+    rtf = result["realtime_factor"]  # None when no sequence time passed (one step at t0)
+    realtime = "no sequence time processed" if rtf is None else f"{rtf:.2f} x real time"
     lines = [
         f"{result['processed_s']:.2f} s of {Path(result['sequence']).name} with "
         f"{result['tracks']} tracks and {result['disparity']} disparity: {result['num_poses']} "
         f"poses, {result['num_keyframes']} keyframes, {result['num_landmarks']} landmarks",
-        f"compute {t['total']:.2f} s = {result['realtime_factor']:.2f} x real time ({stages}); "
+        f"compute {t['total']:.2f} s = {realtime} ({stages}); "
         f"peak memory {result['peak_rss_mb']:.0f} MB",
     ]
     if result["num_failures"]:
-        kinds: dict[str, int] = {}
-        for f in result["failures"]:
-            kinds[f["kind"]] = kinds.get(f["kind"], 0) + 1
+        kinds = result["failures_by_kind"]
         first = result["failures"][0]
         lines.append(
             f"struggled: {', '.join(f'{n} {k}' for k, n in kinds.items())} (first at "
             f"{first['t_s']:.3f} s: {first['detail']})"
         )
-    lines.append(f"wrote {out}/ (trajectory.tum, keyframes.tum, landmarks.ply, run.json)")
+    files = ", ".join([*result["outputs"].values(), "run.json"])
+    lines.append(f"wrote {out}/ ({files})")
     return "\n".join(lines)

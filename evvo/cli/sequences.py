@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -18,6 +17,7 @@ from evvo.cli.base import (
     app,
     handle_errors,
     print_json,
+    show_progress,
 )
 
 
@@ -114,7 +114,7 @@ def simulate(
         track_rate_hz=track_rate,
         near_objects=near_objects,
     )
-    result = run_simulation(cfg, out, progress=not json_out and sys.stderr.isatty())
+    result = run_simulation(cfg, out, progress=show_progress(json_out))
     summary = result.to_dict(cfg.duration_s)
     if json_out:
         print_json(summary)
@@ -192,7 +192,7 @@ def demo(
     --json prints the evaluation of the default mode with every mode's row under "runs"."""
     from evvo.demo import format_demo, run_demo
 
-    result = run_demo(out, cache, progress=not json_out and sys.stderr.isatty())
+    result = run_demo(out, cache, progress=show_progress(json_out))
     if json_out:
         print_json(result)
         return

@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import sys
 from pathlib import Path
 from typing import Annotated
 
@@ -13,6 +12,7 @@ from evvo.cli.base import (
     app,
     handle_errors,
     print_json,
+    show_progress,
 )
 from evvo.errors import ConfigError
 
@@ -50,7 +50,7 @@ def _train(
     from evvo.tools.train.launch import run_training, trainer
 
     cfg = trainer(module)[0](config_file)
-    progress = not json_out and sys.stderr.isatty()
+    progress = show_progress(json_out)
     summary = run_training(module, cfg, out, resume, progress, ddp)
     if json_out and summary is not None:
         print_json(summary)
@@ -105,7 +105,7 @@ def _validate_tracker(config_file: Path, weights: Path, json_out: bool) -> None:
     from evvo.tools.train.tracker import load_train_config, validate_weights
 
     cfg = load_train_config(config_file)
-    v = validate_weights(cfg, weights, progress=not json_out and sys.stderr.isatty())
+    v = validate_weights(cfg, weights, progress=show_progress(json_out))
     if json_out:
         print_json(v)
         return

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
+import cv2
 import h5py
 import numpy as np
 
@@ -14,7 +15,8 @@ from evvo.sequence.calib import check_rigid
 
 @dataclass(frozen=True)
 class Frame:
-    """One grayscale image on the raw (distorted) grid.
+    """One grayscale image on the raw (distorted) grid (a colour camera's, ``/ovc/rgb``,
+    converted from BGR).
 
     Attributes:
         index: frame number in the file.
@@ -30,7 +32,10 @@ class Frame:
 
 
 class FrameStream:
-    """Lazy access to one frame camera; frames are read one at a time."""
+    """Lazy access to one frame camera; frames are read one at a time, as grayscale.
+
+    ``/<camera>/data`` is (F, H, W, 1) uint8 (``ovc/left``, ``ovc/right``) or (F, H, W, 3)
+    uint8 BGR (``ovc/rgb``; ``channels`` says which)."""
 
     def __init__(self, group: h5py.Group, ts: h5py.Dataset, name: str):
         self.name = name
@@ -39,12 +44,13 @@ class FrameStream:
         if (
             self._data.dtype != np.uint8
             or len(shape) not in (3, 4)
-            or (len(shape) == 4 and shape[3] != 1)
+            or (len(shape) == 4 and shape[3] not in (1, 3))
         ):
             raise SequenceError(
-                f"{h5.describe(self._data)}: expected (F, H, W, 1) uint8 frames, "
-                f"got {shape} {self._data.dtype}"
+                f"{h5.describe(self._data)}: expected (F, H, W, 1) or (F, H, W, 3) uint8 "
+                f"frames, got {shape} {self._data.dtype}"
             )
+        self.channels = int(shape[3]) if len(shape) == 4 else 1
         self.ts_us = read_times_us(ts)
         if len(self.ts_us) != shape[0]:
             raise SequenceError(
@@ -62,6 +68,8 @@ class FrameStream:
             raise SequenceError(f"{h5.describe(self._data)}: frame {index} out of range ({n})")
         index %= n
         image = h5.read(self._data, np.s_[index])
+        if self.channels == 3:
+            image = cv2.cvtColor(image.reshape(self.height, self.width, 3), cv2.COLOR_BGR2GRAY)
         return Frame(
             index, int(self.ts_us[index]), image.reshape(self.height, self.width), self.name
         )

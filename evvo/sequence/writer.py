@@ -117,35 +117,43 @@ class M3EDWriter:
         self._appenders[calib.name] = EventAppender(group)
         return self._appenders[calib.name]
 
-    def add_frame_camera(self, calib: CameraCalibration, frames: np.ndarray | None = None) -> None:
-        """Create ``/<camera>/data`` (F, H, W, 1) uint8, optionally with a first batch of frames."""
+    def add_frame_camera(
+        self, calib: CameraCalibration, frames: np.ndarray | None = None, channels: int = 1
+    ) -> None:
+        """Create ``/<camera>/data`` (F, H, W, channels) uint8 (1: grayscale, 3: BGR as
+        ``/ovc/rgb``), optionally with a first batch of frames."""
+        if channels not in (1, 3):
+            raise SequenceError(f"{calib.name}: frames have 1 or 3 channels, not {channels}")
         group = self.file.require_group(calib.name)
         write_calibration(group, calib)
         h, w = calib.height, calib.width
         group.create_dataset(
             "data",
-            shape=(0, h, w, 1),
-            maxshape=(None, h, w, 1),
+            shape=(0, h, w, channels),
+            maxshape=(None, h, w, channels),
             dtype=np.uint8,
-            chunks=(1, h, w, 1),
+            chunks=(1, h, w, channels),
             compression="lzf",
         )
         if frames is not None:
             self.append_frames(calib.name, frames)
 
     def append_frames(self, camera: str, frames: np.ndarray) -> None:
-        """Append (K, H, W) uint8 frames to ``/<camera>/data``."""
+        """Append uint8 frames to ``/<camera>/data``: (K, H, W) grayscale, (K, H, W, 3) BGR
+        (or one frame without K)."""
         ds = self.file[camera]["data"]
         frames = np.asarray(frames)
-        if frames.ndim == 2:
+        if frames.ndim == 2 or (frames.ndim == 3 and ds.shape[3] == 3):
             frames = frames[None]
-        if frames.dtype != np.uint8 or frames.shape[1:] != ds.shape[1:3]:
+        if frames.ndim == 3:
+            frames = frames[..., None]
+        if frames.dtype != np.uint8 or frames.shape[1:] != ds.shape[1:]:
             raise SequenceError(
-                f"{camera}: frames {frames.shape} {frames.dtype} do not match {ds.shape[1:3]} uint8"
+                f"{camera}: frames {frames.shape} {frames.dtype} do not match {ds.shape[1:]} uint8"
             )
         start = ds.shape[0]
         ds.resize((start + len(frames), *ds.shape[1:]))
-        ds[start:] = frames[..., None]
+        ds[start:] = frames
 
     def set_frame_times(self, t_us: np.ndarray) -> None:
         self.file.create_dataset("ovc/ts", data=np.asarray(t_us, dtype=np.int64))

@@ -132,6 +132,8 @@ def test_odometry_survives_tracking_loss():
         assert np.all(np.isfinite(pose.T_world_body))
     assert odo.counts.resets >= 1
     assert any(f.kind == "restart" for f in odo.failures)
+    kinds = [f.kind for f in odo.failures]
+    assert odo.failures_by_kind == {k: kinds.count(k) for k in set(kinds)}
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.5
 
 
@@ -588,3 +590,16 @@ def test_a_starving_map_gives_retired_tracks_a_new_landmark():
     assert odo.counts.resets == 0
     assert not odo._retired_tracks & set(ids.tolist())  # they got landmarks again
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.05
+
+
+def test_failures_past_the_listed_ones_are_still_counted():
+    """run.json lists the first MAX_LISTED_FAILURES failures (bounded on long sequences), and
+    counts all of them."""
+    from evvo.backend.odometry import MAX_LISTED_FAILURES
+
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    for i in range(MAX_LISTED_FAILURES + 5):
+        odo._fail(i, "pnp", "too few inliers")
+    odo._fail(MAX_LISTED_FAILURES + 5, "restart", "lost")
+    assert len(odo.failures) == MAX_LISTED_FAILURES
+    assert odo.failures_by_kind == {"pnp": MAX_LISTED_FAILURES + 5, "restart": 1}

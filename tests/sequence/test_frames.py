@@ -1,3 +1,5 @@
+from dataclasses import replace
+
 import h5py
 import numpy as np
 import pytest
@@ -75,3 +77,48 @@ def test_imu_is_optional(make_sequence, edit_h5):
     edit_h5(path, lambda f: f.__delitem__("ovc/imu"))
     with Sequence.open(path) as seq:
         assert seq.imu() is None
+
+
+def test_colour_camera_frames_are_grayscale_and_counted(make_sequence, edit_h5, rig):
+    """Real M3ED files carry ``/ovc/rgb`` (F, H, W, 3) BGR: read as grayscale, and ``info``
+    counts its frames like the others'."""
+    import cv2
+
+    from evvo.sequence.writer import write_calibration
+
+    path = make_sequence()
+    rng = np.random.default_rng(3)
+
+    def add_rgb(f):
+        calib = replace(rig[1], name="ovc/rgb")
+        w, h = calib.resolution
+        group = f.require_group("ovc/rgb")
+        write_calibration(group, calib)
+        n = len(f["ovc/ts"])
+        group.create_dataset("data", data=rng.integers(0, 256, (n, h, w, 3), dtype=np.uint8))
+
+    edit_h5(path, add_rgb)
+    with h5py.File(path, "r") as f:
+        bgr = f["ovc/rgb/data"][2]
+    with Sequence.open(path) as seq:
+        frames = seq.frames("ovc/rgb")
+        assert frames.channels == 3 and (frames.width, frames.height) == rig[1].resolution
+        image = frames[2].image
+        assert image.shape == bgr.shape[:2] and image.dtype == np.uint8
+        np.testing.assert_array_equal(image, cv2.cvtColor(bgr, cv2.COLOR_BGR2GRAY))
+        info = seq.info()
+    assert info["cameras"]["ovc/rgb"]["num_frames"] == len(frames)
+    assert info["cameras"]["ovc/left"]["num_frames"] == len(frames)
+
+
+def test_frames_with_two_channels_are_refused(make_sequence, edit_h5):
+    path = make_sequence()
+
+    def two_channels(f):
+        data = f["ovc/left/data"][()]
+        del f["ovc/left/data"]
+        f.create_dataset("ovc/left/data", data=np.concatenate([data, data], axis=3))
+
+    edit_h5(path, two_channels)
+    with Sequence.open(path) as seq, pytest.raises(SequenceError, match="or \\(F, H, W, 3\\)"):
+        seq.frames()

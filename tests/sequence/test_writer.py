@@ -47,3 +47,28 @@ def test_gt_file_layout(make_sequence):
     with h5py.File(path.parent / "seq_depth_gt.h5", "r") as f:
         depth = f["depth/prophesee/left"]
         assert depth.dtype == np.float32 and depth.shape[0] == len(f["ts"])
+
+
+def test_colour_frame_camera_layout(tmp_path, rig):
+    """``/ovc/rgb`` as in M3ED: (F, H, W, 3) uint8 BGR, one frame or a batch at a time; a frame
+    of the wrong shape is refused."""
+    from dataclasses import replace
+
+    import pytest
+
+    from evvo.errors import SequenceError
+    from evvo.sequence.writer import M3EDWriter
+
+    calib = replace(rig[1], name="ovc/rgb")
+    w, h = calib.resolution
+    frames = np.random.default_rng(0).integers(0, 256, (3, h, w, 3), dtype=np.uint8)
+    path = tmp_path / "rgb_data.h5"
+    with M3EDWriter(path) as writer:
+        writer.add_frame_camera(calib, frames[:2], channels=3)
+        writer.append_frames("ovc/rgb", frames[2])
+        with pytest.raises(SequenceError, match="do not match"):
+            writer.append_frames("ovc/rgb", frames[0, ..., 0])
+    with h5py.File(path, "r") as f:
+        data = f["ovc/rgb/data"]
+        assert data.shape == (3, h, w, 3) and data.chunks == (1, h, w, 3)
+        np.testing.assert_array_equal(data[()], frames)

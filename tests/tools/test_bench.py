@@ -73,7 +73,8 @@ def test_bench_quick_reports_every_figure(tmp_path):
 
 def test_bench_rejects_unknown_section():
     result = CliRunner().invoke(app, ["bench", "--only", "gpu"])
-    assert result.exit_code != 0 and "unknown bench section" in result.output
+    assert result.exit_code == 2 and "unknown bench section" in result.output
+    assert "internal error" not in result.output
 
 
 def test_tracking_benchmark_reports_every_figure(tmp_path, monkeypatch):

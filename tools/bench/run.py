@@ -15,6 +15,8 @@ from pathlib import Path
 
 import torch
 
+from evvo.errors import ConfigError
+
 SECTIONS = ("data", "patches", "latency", "backend", "speed")
 
 
@@ -31,7 +33,9 @@ def run_bench(
 
     unknown = set(sections) - set(SECTIONS)
     if unknown:
-        raise ValueError(f"unknown bench section(s) {sorted(unknown)}; choose from {SECTIONS}")
+        raise ConfigError(
+            f"--only: unknown bench section(s) {sorted(unknown)}; choose from {SECTIONS}"
+        )
     work = Path(workdir) if workdir is not None else default_workdir()
     result: dict = {"machine": machine_info(), "quick": quick}
     texts = []

@@ -136,6 +136,20 @@ def gt_disparity_samples(
     return {t: (np.array(uv, np.float64), np.array(d, np.float64)) for t, (uv, d) in out.items()}
 
 
+def corner_frame_times(seq: Sequence, frame_times_us: np.ndarray) -> list[int]:
+    """The frame stamps at which corners get a GT disparity: those the GT poses cover (the
+    depth maps are looked up through them); a clear error without depth or pose GT."""
+    for name, gt in (("depth", seq.depth_gt), ("pose", seq.pose_gt)):
+        if gt is None:
+            raise GroundTruthError(
+                f"{seq.name}: --points corners needs the {name} GT (<seq>_{name}_gt.h5)"
+            )
+    covered = seq.pose_gt.covers(frame_times_us)
+    if not covered.any():
+        raise GroundTruthError(f"{seq.name}: no frame lies within the GT poses' time span")
+    return [int(t) for t in frame_times_us[covered]]
+
+
 class CornerDisparity:
     """Harris corners of a rectified frame (as the pipeline detects them) with their GT
     disparity from the depth maps; corners without one (no surface, a depth jump at the pixel)
@@ -190,22 +204,30 @@ def evaluate_disparity(
     if points not in ("tracks", "corners"):
         raise ConfigError(f"--points '{points}': choose tracks or corners")
     with Sequence.open(sequence, data_root) as seq:
-        if not seq.paths.tracks_gt.is_file():
-            raise GroundTruthError(f"{seq.paths.tracks_gt}: no GT tracks (simulated only)")
         rect = side_by_side_rectification(seq, config, "evvo eval-disparity")
         frames = seq.frames(config.data.frame_camera)
-        samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
+        if points == "tracks":
+            if not seq.paths.tracks_gt.is_file():
+                raise GroundTruthError(
+                    f"{seq.paths.tracks_gt}: no GT tracks (simulated only; --points corners "
+                    "needs only the depth and pose GT)"
+                )
+            samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
+            times = sorted(samples)
+        else:
+            times = corner_frame_times(seq, frames.ts_us)
         matcher = matcher_class(method)(seq, config, rect)
         corners = CornerDisparity(seq, rect, config) if points == "corners" else None
         context = PointContext(seq, rect, config) if out_dir is not None else None
         predicted, sigmas, reference, edge, rows = [], [], [], [], []
-        for t in sorted(samples):
-            uv, d_gt = samples[t]
+        for t in times:
             if corners is not None or context is not None:
                 image = rect.frame.rectify_image(frames.at(t).image)
             if corners is not None:
                 uv, d_gt = corners(image, t)
                 edge.append(corners.on_depth_edge(uv, t))
+            else:
+                uv, d_gt = samples[t]
             d, sigma = matcher(frames.at(t), uv)
             predicted.append(d)
             sigmas.append(sigma)

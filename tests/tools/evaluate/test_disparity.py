@@ -85,3 +85,14 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     assert 0 < fewer["num_points"] < corners["num_points"]
     with pytest.raises(ConfigError, match="--points"):
         evaluate_disparity(str(path), None, "classical", points="edges")
+    # a real recording has depth and pose GT but no GT tracks: the corners need only the first
+    from evvo.errors import GroundTruthError
+
+    path.with_name("c_tracks_gt.h5").unlink()
+    real = evaluate_disparity(str(path), None, "classical", points="corners")
+    assert real["num_points"] == corners["num_points"] and real["mae_px"] == corners["mae_px"]
+    with pytest.raises(GroundTruthError, match="--points corners needs only"):
+        evaluate_disparity(str(path), None, "classical")
+    path.with_name("c_depth_gt.h5").unlink()
+    with pytest.raises(GroundTruthError, match="needs the depth GT"):
+        evaluate_disparity(str(path), None, "classical", points="corners")
