@@ -247,7 +247,7 @@ class Odometry:
         elif self._step_failures >= MAX_CONSECUTIVE_STEP_FAILURES:
             lost = f"{self._step_failures} PnP failures in a row, between frames too"
         if lost:
-            self._restart(t_us, lost)
+            self._restart(t_us, lost, keep_velocity=False)
             reason, lm, use = "restart", np.full_like(lm, -1), np.zeros(len(lm), bool)
         is_keyframe = bool(reason)
         if is_keyframe:
@@ -624,11 +624,16 @@ class Odometry:
             return -1
         return j
 
-    def _restart(self, t_us: int, why: str) -> None:
+    def _restart(self, t_us: int, why: str, keep_velocity: bool = True) -> None:
+        """A new window. Lost tracking (``keep_velocity=False``) also forgets the motion: the
+        steps of the loss were extrapolations, and the restart's pose (the last of them) starts
+        the history alone, so the steps until a new map stand still instead of running on at
+        the old velocity. A window gtsam could not solve keeps the last pose to extrapolate from
+        (its keyframe's pose was measured)."""
         log.warning("t=%.3f s: restarting the sliding window (%s)", t_us * 1e-6, why)
         self._fail(t_us, "restart", why)
         self.window.reset()
-        self._history.poses = self._history.poses[-1:]  # no velocity: do not extrapolate a loss
+        self._history.poses = self._history.poses[-1:] if keep_velocity else []
         self._track_landmark.clear()
         self._ref = None
         self._pnp_failures = self._step_failures = 0

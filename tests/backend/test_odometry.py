@@ -592,6 +592,28 @@ def test_a_starving_map_gives_retired_tracks_a_new_landmark():
     assert np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]) < 0.05
 
 
+def test_a_restart_after_lost_tracking_forgets_the_velocity():
+    """Nothing tracked: PnP fails five times in a row and the window restarts at the last
+    extrapolated pose; the steps after it, with nothing to localise against, stay there instead
+    of running on at the velocity from before the loss."""
+    rng = np.random.default_rng(4)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    after = []
+    for i, t_us, _, ids, uv, z in _event_camera_steps(points, 40, rng, 0.3):
+        if i >= 20:
+            ids, uv, z = np.zeros(0, np.int64), np.zeros((0, 2)), np.zeros(0)
+
+        def depth_fn(mask, z=z):
+            return z[mask], 0.01 * z[mask]
+
+        pose = odo.process(t_us, "ev", ids, uv, depth_fn)
+        if odo.counts.resets:
+            after.append(pose.T_world_body[:3, 3])
+    assert odo.counts.resets == 1 and len(after) >= 10
+    np.testing.assert_allclose(after, np.broadcast_to(after[0], (len(after), 3)), atol=1e-9)
+
+
 def test_failures_past_the_listed_ones_are_still_counted():
     """run.json lists the first MAX_LISTED_FAILURES failures (bounded on long sequences), and
     counts all of them."""

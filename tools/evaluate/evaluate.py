@@ -247,6 +247,16 @@ def run_and_evaluate(
     return evaluate_run(run_out / "run", run_out, data_root, options)
 
 
+def _sequence_of(key: str, run_dir: Path) -> str | None:
+    """The sequence of a batch target: given (``sequence:<seq>``), else its run.json's."""
+    if key.startswith("sequence:"):
+        return key.removeprefix("sequence:")
+    try:
+        return _read_run_info(run_dir)["sequence"]
+    except EvvoError:
+        return None
+
+
 def _failed_entry(run: str, sequence: str | None, error: str) -> dict:
     return {
         "run": run,
@@ -327,8 +337,9 @@ def evaluate_batch(
             todo.append(key)
     done = run_jobs({key: Job(targets[key][0], targets[key][1]) for key in todo}, executor)
     for key, result in done.items():
-        if isinstance(result, JobFailure):
-            result = _failed_entry(key, None, result.error)
+        if isinstance(result, JobFailure):  # the worker died: no entry of its own
+            run_dir = targets[key][2]
+            result = _failed_entry(str(run_dir), _sequence_of(key, run_dir), result.error)
         results[key] = result
     ordered = [results[key] for key in targets]
     ok = [r for r in ordered if r["status"] == "ok"]

@@ -288,6 +288,7 @@ def test_a_dying_worker_fails_only_its_run(sim_root, tmp_path, monkeypatch):
     summary = ev.evaluate_batch(runs, tmp_path / "out", sim_root, executor=executor)
     statuses = {Path(r["run"]).name: r["status"] for r in summary["results"]}
     assert statuses["b"] == "failed"
+    assert [r["sequence"] for r in summary["results"]] == ["m3ed/s1", "m3ed/s1"]
     assert (tmp_path / "out" / "summary.json").exists()
 
 
