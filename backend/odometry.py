@@ -254,6 +254,10 @@ class Odometry:
             T = self._keyframe(t_us, camera, track_ids, uv_px, lm, use, T, depth_fn)
             if source == "pnp":  # landmarks PnP rejected at a keyframe: their tracks drifted
                 self._retire(lm[seen & ~inliers])
+            # the next keyframe's reference: what this one sees, its retired landmarks not
+            # counted (else the next step's "tracked fraction" compares against them)
+            n_lm = sum(1 for tid in track_ids.tolist() if self._landmark_of(tid) >= 0)
+            self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm, camera)
             source = "keyframe"
         if is_keyframe or pixel_sigma_px is None:
             self._history.add(t_us, T)
@@ -422,8 +426,6 @@ class Odometry:
         }
         self.keyframes.append((k, t_us))
         self.counts.keyframes += 1
-        n_lm = sum(1 for tid in track_ids.tolist() if self._landmark_of(tid) >= 0)
-        self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm, camera)
         return T
 
     def _restarted_window(

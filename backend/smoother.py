@@ -136,6 +136,9 @@ class SlidingWindow:
         self._last_seen_s: dict[int, float] = {}
         self._last_keyframe: tuple[int, float] | None = None
         self.num_updates = 0
+        # landmarks rejected (outliers, behind a camera) since the last take_rejected(); kept
+        # over a reset, so that the outputs never take them for final estimates
+        self._rejected: set[int] = set()
         self.reset()
 
     def reset(self) -> None:
@@ -232,6 +235,9 @@ class SlidingWindow:
                 self._seen_by.setdefault(j, set()).add((keyframe, obs.camera))
         try:
             self._smoother.update(graph, values, stamps)
+            if self.config.smoother == SmootherKind.incremental:
+                for _ in range(self.config.smoother_iterations - 1):
+                    self._smoother.update()
             estimate = self._smoother.calculateEstimate()
         except RuntimeError as err:
             raise BackendError(
@@ -289,7 +295,14 @@ class SlidingWindow:
             log.debug("landmarks behind a camera that saw them, retired: %s %s", behind, slid)
         for j in behind:
             self._to_pin[j] = self.state.landmarks.pop(j)
+        self._rejected.update(behind)
         return np.array(behind, np.int64)
+
+    def take_rejected(self) -> set[int]:
+        """The landmarks left out since the last call (discarded as outliers, retired behind
+        a camera): not final estimates, unlike those the window marginalises."""
+        out, self._rejected = self._rejected, set()
+        return out
 
     def _behind_a_camera(self, j: int, p_world: np.ndarray, views: dict) -> bool:
         """Whether landmark ``j`` at ``p_world`` lies behind a window camera that saw it
@@ -334,6 +347,7 @@ class SlidingWindow:
         (until then they are watched for sliding behind a camera: :meth:`_retire_behind`)."""
         for j in ids.tolist():
             p_world = self.state.landmarks.pop(int(j), None)
+            self._rejected.add(int(j))
             if p_world is not None and int(j) in self._last_seen_s:
                 self._discarded[int(j)] = p_world
 

@@ -68,6 +68,7 @@ disparity:
 backend:
   smoother: incremental
   factorization: qr
+  smoother_iterations: 1
   lag_s: 1.0
   pixel_sigma_px: 1.0
   huber_k: 1.345

@@ -398,6 +398,14 @@ class BackendConfig(_Section):
         "M3ED's resolution gtsam found the windows of 3 of 5 sequences 'indeterminate' with it "
         "and the window restarted; docs/benchmarks.md)",
     )
+    smoother_iterations: int = Field(
+        1,
+        ge=1,
+        le=10,
+        description="incremental smoother: updates per keyframe, the first with the new "
+        "factors, the others empty (each one more relinearisation and Gauss-Newton step; the "
+        "batch smoother iterates to convergence anyway)",
+    )
     lag_s: float = Field(1.0, gt=0, description="fixed-lag window length, s")
     pixel_sigma_px: float = Field(1.0, gt=0, description="projection factor noise, px")
     huber_k: float = Field(1.345, gt=0, description="Huber kernel threshold, in sigmas")
@@ -486,6 +494,17 @@ class BackendConfig(_Section):
     max_jump_deg: float = Field(
         30.0, gt=0, description="a pose rotated this far from the prediction is rejected, deg"
     )
+
+    @model_validator(mode="after")
+    def _check_window(self) -> BackendConfig:
+        if self.lag_s <= self.keyframe_max_interval_s:
+            # the window would marginalise the previous keyframe, with its landmarks, at every
+            # keyframe: PnP would have no map to localise against between them
+            raise ValueError(
+                f"lag_s ({self.lag_s}) must be longer than keyframe_max_interval_s "
+                f"({self.keyframe_max_interval_s})"
+            )
+        return self
 
 
 class OutputConfig(_Section):

@@ -72,8 +72,8 @@ def _lock_holder(path: Path) -> int | str | None:
 
 
 class LandmarkSink:
-    """Collects landmark estimates; those that leave the window go to disk for good
-    (``write=False``: only counted, no file)."""
+    """Collects landmark estimates; those that leave the window go to disk for good, except
+    the ones the backend rejected (``write=False``: only counted, no file)."""
 
     def __init__(self, path: Path, write: bool = True):
         self.path = path
@@ -82,10 +82,14 @@ class LandmarkSink:
         self._live: dict[int, np.ndarray] = {}
         self.count = 0
 
-    def update(self, live: dict[int, np.ndarray]) -> None:
-        """``live``: the window's landmarks now; the ones no longer there are final."""
+    def update(self, live: dict[int, np.ndarray], rejected=frozenset()) -> None:
+        """``live``: the window's landmarks now; the ones no longer there are final, unless
+        ``rejected`` (ids the backend left out as outliers or behind a camera since the last
+        call: they are dropped)."""
         gone = [j for j in self._live if j not in live]
-        self._dump([self._live.pop(j) for j in gone])
+        self._dump([self._live.pop(j) for j in gone if j not in rejected])
+        for j in gone:
+            self._live.pop(j, None)
         self._live.update({j: p.copy() for j, p in live.items()})
 
     def close(self) -> Path | None:

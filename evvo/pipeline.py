@@ -255,7 +255,7 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
                 if pose.is_keyframe:
                     keyframe_times[odometry.keyframes[-1][0]] = step.t_us
                     keyframes.update(keyframe_times, odometry.window.state.poses)
-                    landmarks.update(odometry.landmarks)
+                    landmarks.update(odometry.landmarks, odometry.window.take_rejected())
                     keyframe_times = {k: keyframe_times[k] for k in odometry.window.state.poses}
                 if recorder is not None:
                     recorder.log_step(step, pose, odometry)

@@ -140,3 +140,9 @@ def test_cli_prints_resolved_config_and_rejects_bad_keys():
     bad = runner.invoke(app, ["config", "--set", "features.max_featurs=7"])
     assert bad.exit_code == 2
     assert "features.max_featurs" in bad.stderr and "Traceback" not in bad.output
+
+
+def test_a_window_shorter_than_the_keyframe_gap_is_refused():
+    with pytest.raises(ConfigError, match="lag_s .* must be longer than keyframe_max_interval_s"):
+        load_config(None, ["backend.lag_s=0.4"])
+    assert load_config(None, ["backend.lag_s=0.4", "backend.keyframe_max_interval_s=0.3"])

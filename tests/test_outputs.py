@@ -30,3 +30,17 @@ def test_keyframes_made_while_the_first_map_waited_get_their_localised_pose(tmp_
     assert np.allclose(written.T_world_cam[0], identity)
     assert np.allclose(written.T_world_cam[1], localised, atol=1e-6)  # not the window's
     assert np.allclose(written.T_world_cam[2], optimised, atol=1e-6)  # the window's
+
+
+def test_rejected_landmarks_are_not_written_as_final(tmp_path):
+    """A landmark that leaves the window as an outlier (or behind a camera) is dropped; one
+    the window marginalises, and those live at the end, are written."""
+    from evvo.outputs import LandmarkSink, read_ply_points
+
+    sink = LandmarkSink(tmp_path / "landmarks.ply")
+    sink.update({1: np.array([1.0, 0, 5]), 2: np.array([2.0, 0, 5]), 3: np.array([3.0, 0, 5])})
+    sink.update({3: np.array([3.5, 0, 5])}, rejected={2})  # 1 marginalised, 2 an outlier
+    sink.close()
+    points = read_ply_points(tmp_path / "landmarks.ply")
+    np.testing.assert_allclose(points, [[1.0, 0, 5], [3.5, 0, 5]])
+    assert sink.count == 2

@@ -68,7 +68,7 @@ def test_odometry_recovers_known_poses(smoother, range_model):
     config = BackendConfig(smoother=smoother, lag_s=0.6, range_model=range_model)
     odo = Odometry(cameras, config)
     T0 = _trajectory(1)[0][1]
-    errors, sizes = [], []
+    errors, sizes, rejected = [], [], set()
     drifting = rng.random(len(points)) < 0.08
     direction = rng.normal(size=(len(points), 2))
     for i, (t_us, T_true) in enumerate(_trajectory(120)):
@@ -90,12 +90,18 @@ def test_odometry_recovers_known_poses(smoother, range_model):
         pose = odo.process(t_us, camera, ids, uv, depth_fn)
         errors.append(np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]))
         sizes.append(odo.window.window_size)
+        rejected |= odo.window.take_rejected()  # what the outputs leave out of landmarks.ply
+        if pose.is_keyframe:  # the next keyframe's reference counts no retired landmark
+            live = sum(odo._landmark_of(int(t)) >= 0 for t in ids)
+            assert odo._ref.num_landmarks == live
     errors = np.array(errors)
     path = 0.3 * np.sin(2.4) + 0.05 * 2.4 + 0.4 * 2.4
     assert errors.max() < 0.02 * path, errors.max()
     assert odo.counts.keyframes >= 4 and odo.counts.resets == 0
     assert odo.counts.landmarks_rejected > 0  # drifting tracks were found
     assert not any(drifting[t] for t in odo._track_landmark)  # and none is still used
+    assert len(rejected) == odo.counts.landmarks_rejected + odo.counts.landmarks_behind
+    assert not rejected & set(odo.landmarks) and not odo.window.take_rejected()
     # the window stays bounded: lag 0.6 s at most ~ 0.6 / 0.02 keyframes
     assert max(s[0] for s in sizes) <= 31
 

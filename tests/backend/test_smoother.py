@@ -220,3 +220,37 @@ def test_a_non_finite_estimate_is_an_error_naming_the_variable():
         window._read(values, 0.5)
     values.update(gtsam.symbol("l", 1), np.array([1.0, 0.0, 5.0]))
     window._read(values, 0.5)  # finite: no error
+
+
+def _pose_error_after_one_keyframe(iterations: int) -> float:
+    """Translation error (m) of a second keyframe whose guess is 0.3 m and 6 deg off, after
+    its update with ``backend.smoother_iterations``: 40 landmarks with precise ranges, exact
+    pixels in both keyframes."""
+    from evvo.backend.geometry import project_pinhole, transform_points
+    from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow
+    from evvo.config import BackendConfig
+    from evvo.sequence.calib import invert_se3
+
+    K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
+    config = BackendConfig(smoother_iterations=iterations)
+    window = SlidingWindow({"cam": PinholeCamera(K, np.eye(4))}, config)
+    rng = np.random.default_rng(1)
+    n = 40
+    points = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(4, 8, n)])
+    ids = np.arange(n)
+
+    def observe(T_world_body):
+        uv, _ = project_pinhole(K, transform_points(invert_se3(T_world_body), points))
+        return Observations("cam", ids, uv)
+
+    new = NewLandmarks(ids, points.copy(), np.linalg.norm(points, axis=1), np.full(n, 0.02))
+    window.update(0, 0.0, np.eye(4), [observe(np.eye(4))], new)
+    T1 = se3_exp(np.array([0.0, 0.05, 0.0, 0.2, 0.0, 0.3]))
+    guess = T1 @ se3_exp(np.array([0.1, 0.0, 0.0, 0.3, 0.0, 0.0]))
+    T = window.update(1, 0.1, guess, [observe(T1)], NewLandmarks.empty())
+    return float(np.linalg.norm(T[:3, 3] - T1[:3, 3]))
+
+
+def test_more_smoother_iterations_converge_further_from_a_poor_guess():
+    one, three = _pose_error_after_one_keyframe(1), _pose_error_after_one_keyframe(3)
+    assert three < 0.5 * one and three < 0.01, (one, three)

@@ -70,7 +70,8 @@ def update_latency(
     smoother: SmootherKind, lag_s: float, tracks: int = 64, measured_updates: int = 20
 ) -> dict:
     """Latency of ``SlidingWindow.update`` once the window of ``lag_s`` is full."""
-    config = BackendConfig(smoother=smoother, lag_s=lag_s)
+    # keyframes every KEYFRAME_DT_S, driven here (the lag must exceed the longest gap)
+    config = BackendConfig(smoother=smoother, lag_s=lag_s, keyframe_max_interval_s=KEYFRAME_DT_S)
     window = SlidingWindow({"cam": PinholeCamera(K, np.eye(4))}, config)
     scene = SyntheticTracks(tracks)
     warmup = round(lag_s / KEYFRAME_DT_S) + 2
