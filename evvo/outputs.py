@@ -79,6 +79,8 @@ class LandmarkSink:
         self.path = path
         self._side = path.with_name(path.name + ".partial")
         self._file = self._side.open("wb") if write else None
+        if not write:
+            path.unlink(missing_ok=True)  # an earlier run's file in this folder is not ours
         self._live: dict[int, np.ndarray] = {}
         self.count = 0
 
@@ -126,6 +128,8 @@ class KeyframeSink:
     def __init__(self, path: Path, write: bool = True):
         header = "keyframes: timestamp tx ty tz qx qy qz qw"
         self._writer = TumWriter(path, header) if write else None
+        if not write:
+            path.unlink(missing_ok=True)  # an earlier run's file in this folder is not ours
         self._pending: dict[int, tuple[int, np.ndarray]] = {}
         self._localised: dict[int, np.ndarray] = {}  # t_us -> the pose written instead
 

@@ -277,20 +277,38 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
             raise
         finally:
             bar.close()
-            try:  # what was done is written, whatever stopped the run
-                emit(odometry.release_held())  # a run that never made a map, or stopped
-                for sink in (trajectory, keyframes, landmarks, recorder):
-                    if sink is not None:
-                        sink.close()
-            except Exception as err:
-                info.update(status="failed", error=f"writing outputs: {type(err).__name__}: {err}")
-                raise
-            finally:
-                counts = matcher_counts(matcher)
-                _finish(
-                    info, odometry, counts, timer, wall, t0, t_done, trajectory, landmarks, out_dir
-                )
+            # what was done is written, whatever stopped the run (a run that never made a
+            # map, or stopped, still holds steps)
+            steps_to_close = [lambda: emit(odometry.release_held())]
+            sinks = (trajectory, keyframes, landmarks, recorder)
+            steps_to_close += [s.close for s in sinks if s is not None]
+            close_error = _close_outputs(info, steps_to_close)
+            counts = matcher_counts(matcher)
+            _finish(info, odometry, counts, timer, wall, t0, t_done, trajectory, landmarks, out_dir)
+            if close_error is not None:
+                raise close_error
     return info
+
+
+def _close_outputs(info: dict, steps) -> BaseException | None:
+    """Run every closing step, each even when an earlier one fails. A run that was ``ok``
+    until then takes the first failure as its status (Ctrl-C: interrupted) and gets it back to
+    raise once run.json is written; a run already failed or interrupted keeps its own error,
+    which is the one propagating."""
+    first = None
+    for step in steps:
+        try:
+            step()
+        except BaseException as err:  # Ctrl-C too: the other outputs still close
+            log.error("writing the outputs: %s: %s", type(err).__name__, err)
+            first = first or err
+    if first is None or info["status"] != "ok":
+        return None
+    if isinstance(first, KeyboardInterrupt):
+        info.update(status="interrupted", error="interrupted (Ctrl-C)")
+    else:
+        info.update(status="failed", error=f"writing outputs: {type(first).__name__}: {first}")
+    return first
 
 
 def _finish(

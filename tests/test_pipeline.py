@@ -540,6 +540,8 @@ def test_a_second_run_into_the_same_folder_is_refused(sim_root, tmp_path):
 
 def test_outputs_switched_off_are_not_written(sim_root, tmp_path):
     out = tmp_path / "lean"
+    out.mkdir()
+    (out / "landmarks.ply").write_text("an earlier run's")  # not left to look like this run's
     result = _run(
         sim_root,
         out,
@@ -580,3 +582,41 @@ def test_an_interrupted_run_keeps_what_it_wrote(sim_root, tmp_path, monkeypatch)
     assert info["status"] == "interrupted" and info["num_poses"] == 7
     assert len(read_tum(out / "trajectory.tum")) == 7
     assert (out / "landmarks.ply").is_file() and not list(out.glob("*.partial"))
+
+
+def test_ctrl_c_while_closing_the_outputs_still_closes_the_others(sim_root, tmp_path, monkeypatch):
+    from evvo.outputs import KeyframeSink
+
+    def interrupted(self):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(KeyframeSink, "close", interrupted)
+    out = tmp_path / "late"
+    result = _run(sim_root, out, "--tracks", "gt", "--disparity", "gt")
+    assert result.exit_code != 0
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "interrupted" and info["num_poses"] > 0
+    assert (out / "landmarks.ply").is_file() and not list(out.glob("*.partial"))
+
+
+def test_an_error_while_closing_keeps_the_runs_own_error(sim_root, tmp_path, monkeypatch):
+    """The run failed (a sequence error mid-run); closing fails too: run.json and the exit
+    code are the run's error, not the closing one."""
+    from evvo.backend.odometry import Odometry
+    from evvo.errors import SequenceError
+    from evvo.outputs import KeyframeSink
+
+    def failing(self, *args, **kwargs):
+        raise SequenceError("the real cause")
+
+    def broken_close(self):
+        raise ValueError("secondary")
+
+    monkeypatch.setattr(Odometry, "process", failing)
+    monkeypatch.setattr(KeyframeSink, "close", broken_close)
+    out = tmp_path / "failed"
+    result = _run(sim_root, out, "--tracks", "gt", "--disparity", "gt")
+    assert result.exit_code == 2 and "the real cause" in result.stderr
+    info = json.loads((out / "run.json").read_text())
+    assert info["status"] == "failed" and info["error"] == "the real cause"
+    assert (out / "landmarks.ply").is_file()
