@@ -254,10 +254,6 @@ class Odometry:
             T = self._keyframe(t_us, camera, track_ids, uv_px, lm, use, T, depth_fn)
             if source == "pnp":  # landmarks PnP rejected at a keyframe: their tracks drifted
                 self._retire(lm[seen & ~inliers])
-            # the next keyframe's reference: what this one sees, its retired landmarks not
-            # counted (else the next step's "tracked fraction" compares against them)
-            n_lm = sum(1 for tid in track_ids.tolist() if self._landmark_of(tid) >= 0)
-            self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm, camera)
             source = "keyframe"
         if is_keyframe or pixel_sigma_px is None:
             self._history.add(t_us, T)
@@ -426,6 +422,13 @@ class Odometry:
         }
         self.keyframes.append((k, t_us))
         self.counts.keyframes += 1
+        # the next keyframes' reference counts the landmarks in view before the PnP outliers
+        # of this step retire (process(), after this): a keyframe that loses many of them is
+        # soon followed by another ("tracked fraction"), which restores the map. Counting
+        # after the retirement was tried (2026-12-25) and made `demo` hybrid + learned worse
+        # (held out 7.25 -> 7.68 %, fresh 3.44 -> 3.88 %; docs/benchmarks.md)
+        n_lm = sum(1 for tid in track_ids.tolist() if self._landmark_of(tid) >= 0)
+        self._ref = KeyframeRef(t_us, track_ids.copy(), uv_px.copy(), n_lm, camera)
         return T
 
     def _restarted_window(

@@ -91,9 +91,6 @@ def test_odometry_recovers_known_poses(smoother, range_model):
         errors.append(np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]))
         sizes.append(odo.window.window_size)
         rejected |= odo.window.take_rejected()  # what the outputs leave out of landmarks.ply
-        if pose.is_keyframe:  # the next keyframe's reference counts no retired landmark
-            live = sum(odo._landmark_of(int(t)) >= 0 for t in ids)
-            assert odo._ref.num_landmarks == live
     errors = np.array(errors)
     path = 0.3 * np.sin(2.4) + 0.05 * 2.4 + 0.4 * 2.4
     assert errors.max() < 0.02 * path, errors.max()
