@@ -100,15 +100,17 @@ class OdometryCounts:
 @dataclass(frozen=True)
 class _KeptMap:
     """Landmarks carried over a window restart: step indices (K,), world points (K, 3), range
-    sigma / range (K,)."""
+    sigma / range (K,), their ids in the old window (K,)."""
 
     idx: np.ndarray
     p_world: np.ndarray
     range_rel_sigma: np.ndarray
+    old_ids: np.ndarray
 
     @staticmethod
     def empty() -> _KeptMap:
-        return _KeptMap(np.zeros(0, np.int64), np.zeros((0, 3)), np.zeros(0))
+        none = np.zeros(0, np.int64)
+        return _KeptMap(none, np.zeros((0, 3)), np.zeros(0), none)
 
 
 @dataclass
@@ -468,6 +470,7 @@ class Odometry:
         obs = Observations(camera, new.ids, uv_px[new_idx])
         T = self.window.update(k, t_s, T_guess, [obs], new)
         self.counts.landmarks_kept += len(kept.idx)
+        self.window.supersede(kept.old_ids)  # they live on under new ids: not final estimates
         return T, obs, new, new_idx
 
     def _map_to_keep(self, error: str, track_ids, lm, use, new, new_idx) -> tuple[_KeptMap, int]:
@@ -489,7 +492,7 @@ class Odometry:
         p_world = np.array([self.landmarks[lm[i]] for i in idx.tolist()]).reshape(-1, 3)
         rel = np.array([self._range_rel_sigma.get(int(lm[i]), np.nan) for i in idx.tolist()])
         ok = np.isfinite(rel)
-        return _KeptMap(idx[ok], p_world[ok], rel[ok]), bad_idx
+        return _KeptMap(idx[ok], p_world[ok], rel[ok], lm[idx][ok]), bad_idx
 
     def _with_kept(self, new: NewLandmarks, new_idx: np.ndarray, kept: _KeptMap, T_world_body):
         """``new`` plus the kept landmarks as new ones at their estimated positions, each with a

@@ -298,9 +298,14 @@ class SlidingWindow:
         self._rejected.update(behind)
         return np.array(behind, np.int64)
 
+    def supersede(self, ids: np.ndarray) -> None:
+        """Landmarks of an earlier window carried into this one under new ids (a restart that
+        keeps the map): their old estimates are not final either."""
+        self._rejected.update(int(j) for j in ids)
+
     def take_rejected(self) -> set[int]:
         """The landmarks left out since the last call (discarded as outliers, retired behind
-        a camera): not final estimates, unlike those the window marginalises."""
+        a camera, superseded): not final estimates, unlike those the window marginalises."""
         out, self._rejected = self._rejected, set()
         return out
 

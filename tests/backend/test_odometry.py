@@ -316,13 +316,23 @@ def test_window_that_gtsam_cannot_solve_restarts_with_the_map_it_had():
 
         odo.window.update = flaky
         map_to_keep, kept_tracks = odo._map_to_keep, []
+        old_ids, not_final = set(), set()
 
         def spy(
-            error, track_ids, lm, use, new, new_idx, map_to_keep=map_to_keep, store=kept_tracks
+            error,
+            track_ids,
+            lm,
+            use,
+            new,
+            new_idx,
+            map_to_keep=map_to_keep,
+            store=kept_tracks,
+            old_ids=old_ids,
         ):
             kept, bad_idx = map_to_keep(error, track_ids, lm, use, new, new_idx)
             seen = set(track_ids[use & (lm >= 0)].tolist())
             store.append((seen, set(track_ids[kept.idx].tolist()), int(track_ids[bad_idx])))
+            old_ids.update(kept.old_ids.tolist())
             return kept, bad_idx
 
         odo._map_to_keep = spy
@@ -335,9 +345,12 @@ def test_window_that_gtsam_cannot_solve_restarts_with_the_map_it_had():
 
             pose = odo.process(t_us, "ev", ids, uv, depth_fn)
             errors.append(np.linalg.norm(pose.T_world_body[:3, 3] - T_rel[:3, 3]))
-        results[fail] = (odo, max(errors))
-    odo, worst = results[True]
+            not_final |= odo.window.take_rejected()
+        results[fail] = (odo, max(errors), old_ids, not_final)
+    odo, worst, old_ids, not_final = results[True]
     assert odo.counts.resets == 1 and odo.counts.landmarks_kept > 20
+    # the kept landmarks' old ids are not final: landmarks.ply gets each point once
+    assert len(old_ids) == odo.counts.landmarks_kept and old_ids <= not_final
     assert odo.counts.pnp_failed == 0
     ((seen, kept, bad_track),) = kept_tracks  # the one failure, with landmark 5's track
     assert bad_track in seen and kept == seen - {bad_track}  # all but the named one
