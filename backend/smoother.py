@@ -136,8 +136,8 @@ class SlidingWindow:
         self._last_seen_s: dict[int, float] = {}
         self._last_keyframe: tuple[int, float] | None = None
         self.num_updates = 0
-        # landmarks rejected (outliers, behind a camera) since the last take_rejected(); kept
-        # over a reset, so that the outputs never take them for final estimates
+        # landmarks whose estimate is not final (outliers, behind a camera, superseded) since
+        # the last take_rejected(); kept over a reset, so the outputs never write them
         self._rejected: set[int] = set()
         self.reset()
 

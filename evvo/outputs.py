@@ -86,12 +86,10 @@ class LandmarkSink:
 
     def update(self, live: dict[int, np.ndarray], rejected=frozenset()) -> None:
         """``live``: the window's landmarks now; the ones no longer there are final, unless
-        ``rejected`` (ids the backend left out as outliers or behind a camera since the last
-        call: they are dropped)."""
-        gone = [j for j in self._live if j not in live]
-        self._dump([self._live.pop(j) for j in gone if j not in rejected])
-        for j in gone:
-            self._live.pop(j, None)
+        ``rejected`` (ids whose estimate the backend says is not final since the last call:
+        :meth:`SlidingWindow.take_rejected`; they are dropped)."""
+        gone = {j: self._live.pop(j) for j in [j for j in self._live if j not in live]}
+        self._dump([p for j, p in gone.items() if j not in rejected])
         self._live.update({j: p.copy() for j, p in live.items()})
 
     def close(self) -> Path | None:

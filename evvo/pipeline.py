@@ -39,6 +39,7 @@ TRAJECTORY = "trajectory.tum"
 KEYFRAMES = "keyframes.tum"
 LANDMARKS = "landmarks.ply"
 RUN_INFO = "run.json"
+INTERRUPTED = "interrupted (Ctrl-C)"  # run.json's error of an interrupted run
 
 
 class StageTimer:
@@ -270,7 +271,7 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
             info.update(status="failed", error=str(err).splitlines()[0])
             raise
         except KeyboardInterrupt:
-            info.update(status="interrupted", error="interrupted (Ctrl-C)")
+            info.update(status="interrupted", error=INTERRUPTED)
             raise
         except Exception as err:
             info.update(status="failed", error=f"internal error: {type(err).__name__}: {err}")
@@ -305,7 +306,7 @@ def _close_outputs(info: dict, steps) -> BaseException | None:
     if first is None or info["status"] != "ok":
         return None
     if isinstance(first, KeyboardInterrupt):
-        info.update(status="interrupted", error="interrupted (Ctrl-C)")
+        info.update(status="interrupted", error=INTERRUPTED)
     else:
         info.update(status="failed", error=f"writing outputs: {type(first).__name__}: {first}")
     return first

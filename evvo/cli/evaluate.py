@@ -279,7 +279,6 @@ def _eval_pipeline_tracks(
     slip_px: float,
     json_out: bool,
 ) -> None:
-
     from evvo.tools.evaluate.pipeline_tracks import KLT_CLASSES, evaluate_pipeline_tracks
 
     show_bar = cfg.output.progress and show_progress(json_out)

@@ -221,14 +221,15 @@ def evaluate_disparity(
         context = PointContext(seq, rect, config) if out_dir is not None else None
         predicted, sigmas, reference, edge, rows = [], [], [], [], []
         for t in times:
+            frame = frames.at(t)  # read once: the corners, the context and the matcher share it
             if corners is not None or context is not None:
-                image = rect.frame.rectify_image(frames.at(t).image)
+                image = rect.frame.rectify_image(frame.image)
             if corners is not None:
                 uv, d_gt = corners(image, t)
                 edge.append(corners.on_depth_edge(uv, t))
             else:
                 uv, d_gt = samples[t]
-            d, sigma = matcher(frames.at(t), uv)
+            d, sigma = matcher(frame, uv)
             predicted.append(d)
             sigmas.append(sigma)
             reference.append(d_gt)
