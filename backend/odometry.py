@@ -58,6 +58,8 @@ log = logging.getLogger(__name__)
 
 MAX_CONSECUTIVE_PNP_FAILURES = 5  # at frames (or every step without event-only steps)
 MAX_LISTED_FAILURES = 1000  # run.json lists the first ones; its counts keep the total
+# counted while a keyframe's new landmarks are made: a window restart makes them again
+_NEW_LANDMARK_COUNTS = ("depth_rejected", "motion_rejected", "landmarks_triangulated")
 # PnP failures in a row, between frames included, that restart the window all the same (the
 # frames may have stopped while the events go on: the prediction must not extrapolate a loss)
 MAX_CONSECUTIVE_STEP_FAILURES = 20
@@ -370,6 +372,7 @@ class Odometry:
         t_s = t_us * 1e-6
         # the map starves when too few landmarks in view pass PnP (the others retire below)
         starving = int((use & (lm >= 0)).sum()) < self.config.min_landmarks
+        counted = {name: getattr(self.counts, name) for name in _NEW_LANDMARK_COUNTS}
         new, new_idx = self._new_landmarks(
             camera, track_ids, uv_px, lm, T_guess, depth_fn, starving
         )
@@ -403,7 +406,7 @@ class Odometry:
             kept_before = self.counts.landmarks_kept
             self._restart(t_us, str(err))
             T, obs, new, new_idx = self._restarted_window(
-                k, t_us, camera, track_ids, uv_px, T_guess, depth_fn, kept, bad_idx
+                k, t_us, camera, track_ids, uv_px, T_guess, depth_fn, kept, bad_idx, counted
             )
             n_kept = self.counts.landmarks_kept - kept_before
         else:
@@ -434,15 +437,18 @@ class Odometry:
         return T
 
     def _restarted_window(
-        self, k, t_us, camera, track_ids, uv_px, T_guess, depth_fn, kept: _KeptMap, bad_idx
+        self, k, t_us, camera, track_ids, uv_px, T_guess, depth_fn, kept: _KeptMap, bad_idx, counted
     ):
         """Keyframe ``k`` as the first of a new window (the old one is reset): with the kept
         landmarks and new ones from the other tracks with a depth; if gtsam fails again,
         without the kept ones; at last the pose alone (a prior: it cannot fail). The track of
-        the landmark gtsam named (``bad_idx``, -1: none) gets no landmark here."""
+        the landmark gtsam named (``bad_idx``, -1: none) gets no landmark here. ``counted``:
+        the new-landmark counters before this keyframe, so that only the attempt that stands
+        counts the depths it rejected."""
         t_s = t_us * 1e-6
         attempts = [kept] + ([_KeptMap.empty()] if len(kept.idx) else [])
         for attempt in attempts:
+            self.counts = replace(self.counts, **counted)
             try:
                 return self._fresh_window(
                     k, t_s, camera, track_ids, uv_px, T_guess, depth_fn, attempt, bad_idx
@@ -451,6 +457,7 @@ class Odometry:
                 log.warning("t=%.3f s: the new window failed too (%s)", t_s, again)
                 self._fail(t_us, "restart", str(again))
                 self.window.reset()
+        self.counts = replace(self.counts, **counted)
         T = self.window.update(k, t_s, T_guess, [], NewLandmarks.empty())
         none = np.zeros(0, np.int64)
         return T, Observations(camera, none, np.zeros((0, 2))), NewLandmarks.empty(), none

@@ -357,6 +357,41 @@ def test_window_that_gtsam_cannot_solve_restarts_with_the_map_it_had():
     assert worst < 0.05 and worst < 3 * results[False][1] + 0.01, (worst, results[False][1])
 
 
+def test_a_restarted_keyframe_counts_its_rejected_depths_once():
+    """A keyframe whose window gtsam cannot solve makes its new landmarks again in each
+    replacement window; ``depth_rejected`` counts the tracks without a depth of the attempt
+    that stands (here the pose alone: none), not those of every attempt."""
+    from evvo.errors import BackendError
+
+    rng = np.random.default_rng(12)
+    points = _world_points(rng, 300)
+    odo = Odometry({"ev": PinholeCamera(K, np.eye(4))}, BackendConfig())
+    update, new_landmarks, rejected_at = odo.window.update, odo._new_landmarks, {}
+
+    def failing(k, t_s, T, observations, new, *args, **kwargs):
+        if k == 3 and observations:
+            raise BackendError("Indeterminate linear system ... near variable (Symbol: l5)")
+        return update(k, t_s, T, observations, new, *args, **kwargs)
+
+    def counting(*args, **kwargs):
+        before = odo.counts.depth_rejected
+        out = new_landmarks(*args, **kwargs)
+        k = len(odo.keyframes)
+        rejected_at[k] = rejected_at.get(k, 0) + odo.counts.depth_rejected - before
+        return out
+
+    odo.window.update, odo._new_landmarks = failing, counting
+    for _, t_us, _T, ids, uv, z in _event_camera_steps(points, 60, rng, 0.3):
+
+        def depth_fn(mask, ids=ids, z=z):
+            d = np.where(ids % 4 == 0, np.nan, z)[mask]  # a quarter without a disparity
+            return d, 0.01 * d
+
+        odo.process(t_us, "ev", ids, uv, depth_fn)
+    assert odo.counts.resets == 1 and rejected_at[3] > 0  # three attempts, each counted some
+    assert odo.counts.depth_rejected == sum(n for k, n in rejected_at.items() if k != 3) > 0
+
+
 def test_tracks_without_a_depth_are_triangulated_from_their_motion():
     """Half the tracks never get a depth (no disparity). With ``triangulate_max_rel_sigma``
     those seen at two keyframes become landmarks from their own motion, close to the truth."""
