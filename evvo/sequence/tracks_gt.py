@@ -3,6 +3,11 @@
 Layout (docs/tracks-gt-format.md): per-track arrays under ``/tracks`` and one row per track and
 sample time under ``/samples``, ordered by time. :meth:`TracksGroundTruth.track` gives one
 track's samples in time order.
+
+The rectified positions and disparities stored in the file are those of the simulator's
+default rectification (``alpha`` 0); a reader that works in another rectified plane (e.g.
+``data.rectify_alpha`` 1) passes its :class:`StereoRectification` and gets them derived from
+the raw positions through it (:func:`rectify_samples`, as the simulator made them).
 """
 
 from __future__ import annotations
@@ -14,8 +19,26 @@ import numpy as np
 
 from evvo.errors import SequenceError
 from evvo.sequence import h5
+from evvo.sequence.rectify import StereoRectification
 
 CAMERAS = ("prophesee/left", "ovc/left")
+
+
+def rectify_samples(
+    rect: StereoRectification, uv_event: np.ndarray, uv_frame: np.ndarray
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Raw positions (M, 2) of the event and frame camera -> their rectified positions (M, 2)
+    float32 (NaN where the raw one is NaN: behind the camera) and the disparities (M,) float32
+    (``rect``'s sign convention; NaN where either position is)."""
+    out = []
+    for uv, cam in ((uv_event, rect.event), (uv_frame, rect.frame)):
+        uv = np.asarray(uv, np.float64).reshape(-1, 2)
+        ok = np.all(np.isfinite(uv), axis=1)
+        uv_rect = np.full(uv.shape, np.nan, np.float32)
+        if ok.any():
+            uv_rect[ok] = cam.rectify_points(uv[ok])
+        out.append(uv_rect)
+    return out[0], out[1], rect.disparity(out[0], out[1]).astype(np.float32)
 
 
 @dataclass(frozen=True)
@@ -43,9 +66,13 @@ class TrackSamples:
 
 
 class TracksGroundTruth:
-    """All GT tracks of a sequence, read into memory (a few MB for simulated sequences)."""
+    """All GT tracks of a sequence, read into memory (a few MB for simulated sequences).
 
-    def __init__(self, path: Path | str):
+    ``rect``: the rectified pair the caller works in; the rectified positions and disparities
+    are then derived through it from the raw positions instead of read from the file (which
+    holds those of the default rectification)."""
+
+    def __init__(self, path: Path | str, rect: StereoRectification | None = None):
         self.path = Path(path)
         with h5.open_h5(self.path) as f:
             tracks = h5.require_group(f, "tracks")
@@ -75,6 +102,13 @@ class TracksGroundTruth:
             self._disparity = (
                 h5.read(samples["disparity_px"]) if "disparity_px" in samples else None
             )
+        if rect is not None:
+            event, frame = CAMERAS
+            uv_rect_event, uv_rect_frame, self._disparity = rectify_samples(
+                rect, self._cols[f"{event}/uv"], self._cols[f"{frame}/uv"]
+            )
+            self._cols[f"{event}/uv_rect"] = uv_rect_event
+            self._cols[f"{frame}/uv_rect"] = uv_rect_frame
         if m and (rows.min() < 0 or rows.max() >= n):
             raise SequenceError(f"{self.path.name}:/samples/track: ids outside 0..{n - 1}")
         self._rows = rows

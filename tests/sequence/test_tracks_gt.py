@@ -41,3 +41,33 @@ def test_bad_track_files(tracks_file, tmp_path):
         del f["tracks/p_world"]
     with pytest.raises(SequenceError, match="missing dataset 'p_world'"):
         TracksGroundTruth(broken)
+
+
+def test_rectified_columns_follow_the_readers_rectification(tracks_file):
+    """The file holds rectified positions and disparities of the default rectification; a
+    reader in another rectified plane (``alpha`` 1: another focal length and centre) gets them
+    through its own, consistent with the GT depth; with the default one they are the file's."""
+    from evvo.sequence.m3ed import Sequence
+
+    ev, fr = "prophesee/left", "ovc/left"
+    with Sequence.open(tracks_file.parent / "t_data.h5") as seq:
+        default, whole = seq.rectification(), seq.rectification(alpha=1.0)
+    assert abs(whole.focal_px - default.focal_px) > 1.0  # the planes differ
+    stored = TracksGroundTruth(tracks_file)
+    same, other = TracksGroundTruth(tracks_file, default), TracksGroundTruth(tracks_file, whole)
+    checked = 0
+    for k in range(len(stored)):
+        a, b, c = stored.track(k), same.track(k), other.track(k)
+        vis = a.visible[ev] & a.visible[fr]
+        checked += int(vis.sum())
+        np.testing.assert_allclose(b.uv_rect[ev][vis], a.uv_rect[ev][vis], atol=1e-3)
+        np.testing.assert_allclose(b.disparity_px[vis], a.disparity_px[vis], atol=1e-3)
+        np.testing.assert_allclose(
+            c.uv_rect[ev][vis], whole.event.rectify_points(a.uv[ev][vis]), atol=1e-3
+        )
+        # d = f * b / Z_rect, Z_rect from the event camera's GT depth along its ray
+        rays = np.c_[whole.event.calib.unproject(a.uv[ev][vis]), np.ones(int(vis.sum()))]
+        z_rect = (rays * a.depth_m[ev][vis, None]) @ whole.event.R_rect_cam.T
+        expected = whole.depth_to_disparity(z_rect[:, 2])
+        np.testing.assert_allclose(c.disparity_px[vis], expected, rtol=1e-3, atol=1e-3)
+    assert checked > 100

@@ -212,7 +212,9 @@ def evaluate_disparity(
                     f"{seq.paths.tracks_gt}: no GT tracks (simulated only; --points corners "
                     "needs only the depth and pose GT)"
                 )
-            samples = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frames.ts_us)
+            samples = gt_disparity_samples(
+                TracksGroundTruth(seq.paths.tracks_gt, rect), frames.ts_us
+            )
             times = sorted(samples)
         else:
             times = corner_frame_times(seq, frames.ts_us)

@@ -13,6 +13,7 @@ import numpy as np
 
 from evvo.sequence.calib import invert_se3
 from evvo.sequence.rectify import StereoRectification
+from evvo.sequence.tracks_gt import rectify_samples
 from evvo.tools.simulate.render import Renderer
 
 TRACKS_VERSION = "evvo-tracks-1.0"
@@ -141,15 +142,11 @@ class TracksWriter:
     def add(self, rows: dict[str, np.ndarray]) -> None:
         if self.rect is not None:
             rows = dict(rows)
-            for cam, rc in (("prophesee/left", self.rect.event), ("ovc/left", self.rect.frame)):
-                uv = rows[f"{cam}/uv"]
-                ok = np.all(np.isfinite(uv), axis=1)
-                rect = np.full(uv.shape, np.nan, np.float32)
-                rect[ok] = rc.rectify_points(uv[ok])
-                rows[f"{cam}/uv_rect"] = rect
-            rows["disparity_px"] = self.rect.disparity(
-                rows["prophesee/left/uv_rect"], rows["ovc/left/uv_rect"]
-            ).astype(np.float32)
+            (
+                rows["prophesee/left/uv_rect"],
+                rows["ovc/left/uv_rect"],
+                rows["disparity_px"],
+            ) = rectify_samples(self.rect, rows["prophesee/left/uv"], rows["ovc/left/uv"])
         for name, values in rows.items():
             self._rows[name].append(values)
         self._buffered += len(rows["track"])

@@ -191,7 +191,9 @@ def build_samples(
         rect = seq.rectification()
         frame_stream = seq.frames("ovc/left")
         events = seq.events("prophesee/left")
-        by_time = gt_disparity_samples(TracksGroundTruth(seq.paths.tracks_gt), frame_stream.ts_us)
+        by_time = gt_disparity_samples(
+            TracksGroundTruth(seq.paths.tracks_gt, rect), frame_stream.ts_us
+        )
         detect = EvvoConfig(
             features=FeatureConfig(
                 max_features=TRAINING_CORNERS, quality_level=cfg.data.corner_quality_level

@@ -53,7 +53,7 @@ class TrackSequence:
             frames = seq.frames(FRAME_CAMERA)
             self.calib = seq.calibration(EVENT_CAMERA)
             self.pose_gt = seq.pose_gt
-            tracks = TracksGroundTruth(seq.paths.tracks_gt)
+            tracks = TracksGroundTruth(seq.paths.tracks_gt, self.rect)
             if not aligned and not tracks.has_disparity:
                 raise TrackingError(f"{data_path}: side-by-side GT tracks without disparity")
             self.starts = self._starts(frames, tracks, step_us, max_steps)
