@@ -231,7 +231,9 @@ def evaluate_tracks(
             raise GroundTruthError(
                 f"{seq.paths.tracks_gt}: no GT tracks (only simulated sequences have them)"
             )
-        gt_tracks = TracksGroundTruth(seq.paths.tracks_gt)
+        # the network tracks in the default rectified plane (side by side), as judged below
+        rect = None if seq.is_aligned_rig() else seq.rectification()
+        gt_tracks = TracksGroundTruth(seq.paths.tracks_gt, rect)
         if mode == "klt":
             plane = "ovc/left"
             gt, predicted = klt_tracks(seq, gt_tracks, plane, config)
