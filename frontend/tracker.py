@@ -29,6 +29,11 @@ shorter steps. By default it is on for wide event images only: at M3ED's 1280 px
 move 3-6 px per 10 ms step, beyond the 128 px training images' (docs/benchmarks.md, "The
 network's first step after a frame").
 
+No events: a track whose patch holds no event in a network step does not move and keeps its
+recurrent state (the network would otherwise answer an empty patch with a made-up motion: a
+static scene drifted by several pixels in 250 ms); a window in which no patch holds an event,
+once it may wait no longer, is no step at all.
+
 Templates are taken, and KLT runs, at the frame-plane positions ``uv + offset``.
 
 A frame's correction (KLT, a refreshed disparity) moves a track's position, not where the
@@ -208,6 +213,8 @@ class HybridTracker:
             if self._median_patch_events(cells) < c.min_patch_events:
                 self._pending.hold(x, y, t_us_events, p, t0_us, t1_us)
                 return False
+        if not len(cells[0]):  # no event in any patch: nothing to track on
+            return False
         self._advance_split(x, y, t_us_events, p, t0_us, t1_us, cells)
         return True
 
@@ -219,6 +226,8 @@ class HybridTracker:
             return None
         x, y, ts, p = held
         cells = patch_cells(x, y, self.tracks.patch_centres, PATCH, PATCH)
+        if not len(cells[0]):
+            return None
         self._advance_split(x, y, ts, p, t0_us, t1_us, cells)
         return t1_us
 
@@ -263,21 +272,29 @@ class HybridTracker:
 
     @torch.no_grad()
     def _advance(self, t_us_events, p, t0_us: int, t1_us: int, cells) -> None:
-        """One network step on the events of [t0_us, t1_us), given their patch cells."""
+        """One network step on the events of [t0_us, t1_us), given their patch cells; tracks
+        whose patch holds no event stay where they are, with their recurrent state."""
         t = self.tracks
+        empty = np.bincount(cells[0], minlength=len(t)) == 0
+        if empty.all():  # a sub-step without events (a split window)
+            self._record(t1_us)
+            return
         patches = sbt_max_from_cells(
             cells, t_us_events, p, t0_us, t1_us, len(t), (PATCH, PATCH), self.config.num_bins
         )
         events = torch.from_numpy(patches).to(self.device)
         with inference_precision(self.config.precision, self.device):
             delta, state = self.net(t.template, events, t.state)
-        t.state = state.float()  # carried between steps in float32 whatever tracker.precision
+        state = state.float()  # carried between steps in float32 whatever tracker.precision
+        t.state = _keep_rows(state, t.state, empty) if empty.any() else state
         delta = delta.float().cpu().numpy().astype(np.float64)
+        delta[empty] = 0.0
         new = t.uv + delta
         moved = np.linalg.norm(delta, axis=1)
         ok = (moved <= self.config.max_step_px) & self._inside(new)
-        if ok.any():
-            self._speed_px_per_us = float(np.median(moved[ok])) / max(t1_us - t0_us, 1)
+        if (ok & ~empty).any():
+            speed = float(np.median(moved[ok & ~empty])) / max(t1_us - t0_us, 1)
+            self._speed_px_per_us = speed
         t.uv = new
         self._keep(ok)  # a rejected step (too large, off the image) is not recorded
         self._record(t1_us)
@@ -394,6 +411,23 @@ class _PendingEvents:
         out = (self.events, self.t0_us, self.t1_us)
         self.events, self.t0_us, self.t1_us = None, None, None
         return out
+
+
+def _keep_rows(new: TrackerState, old: TrackerState | None, rows: np.ndarray) -> TrackerState:
+    """``new`` with the tracks at ``rows`` ((N,) bool) back at their ``old`` state (a track's
+    first step has none: then it keeps the new one)."""
+    if old is None or old.lstm is None or new.lstm is None:
+        return new
+    keep = torch.from_numpy(rows).to(new.lstm[0].device)
+
+    def pick(a: torch.Tensor, b: torch.Tensor) -> torch.Tensor:
+        return torch.where(keep.view(-1, *([1] * (a.dim() - 1))), b.to(a.dtype), a)
+
+    lstm = (pick(new.lstm[0], old.lstm[0]), pick(new.lstm[1], old.lstm[1]))
+    attention = new.attention
+    if attention is not None and old.attention is not None:
+        attention = pick(attention, old.attention)
+    return TrackerState(lstm, attention)
 
 
 def _grow_state(state: TrackerState | None, n: int) -> TrackerState | None:

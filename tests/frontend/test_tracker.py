@@ -222,6 +222,36 @@ def test_every_window_steps_without_the_event_threshold():
     assert [t for t, _ in tracker.history[0]] == [0, 10_000, 20_000, 30_000]
 
 
+def test_tracks_without_events_do_not_move():
+    """A patch with no event gives the network nothing to track: that track stays where it is
+    (the others move), and a window with no event in any patch is no step, also once it may
+    wait no longer (``max_window_us``) and at a flush."""
+    torch.manual_seed(0)
+    config = TrackerConfig(mode=TrackMode.events, max_step_px=1e9, min_patch_events=0)
+    tracker = HybridTracker(TrackerNet.from_preset("cpu"), config, (128, 48))
+    frame = (np.random.default_rng(0).random((48, 128)) * 255).astype(np.uint8)
+    start = np.array([[32.0, 24.0], [100.0, 24.0]])  # events only around the first
+    tracker.add(np.array([0, 1]), start, frame, 0)
+    rng = np.random.default_rng(1)
+    for k in range(4):
+        assert tracker.step(*_sparse_window(rng, 10_000 * k, n=200))
+    moved = np.linalg.norm(tracker.tracks.uv - start, axis=1)
+    assert moved[0] > 1e-3 and moved[1] == 0.0, moved
+    assert len(tracker.history[1]) == 5  # recorded at every step, in place
+
+    waiting = HybridTracker(
+        TrackerNet.from_preset("cpu"),
+        TrackerConfig(mode=TrackMode.events, min_patch_events=50, max_window_us=20_000),
+        (128, 48),
+    )
+    waiting.add(np.array([0]), start[1:], frame, 0)
+    far = _sparse_window(rng, 0, n=200)  # around (32, 24): outside the track's patch
+    assert not waiting.step(*far)  # held
+    assert not waiting.step(*_sparse_window(rng, 10_000, n=200))  # 20 ms, still no event: none
+    assert not waiting.step(*_sparse_window(rng, 20_000, n=200)) and waiting.flush() is None
+    assert np.array_equal(waiting.tracks.uv, start[1:]) and len(waiting.history[0]) == 1
+
+
 def test_split_and_patch_chain_are_on_by_default_for_wide_event_images_only():
     from evvo.frontend.tracker import (
         WIDE_PATCH_SHIFT_PX,
