@@ -83,8 +83,11 @@ def disparity_inputs(
     offsets = np.arange(patch) - (patch - 1) / 2
     gx = (uv[:, 0, None, None] + offsets[None, None, :]) / w - 0.5
     gy = (uv[:, 1, None, None] + offsets[None, :, None]) / h - 0.5
+    # coordinate channels across, then along the disparity axis (as in training, on a v-axis
+    # rig: u, v), so that they keep their meaning after _canonical turns a u-axis pair
+    across, along = (gx, gy) if axis == DisparityAxis.v else (gy, gx)
     template = np.stack(
-        [patches.astype(np.float32) / 255.0, *np.broadcast_arrays(gx, gy)], axis=1
+        [patches.astype(np.float32) / 255.0, *np.broadcast_arrays(across, along)], axis=1
     ).astype(np.float32)
     centre, shape = strip_geometry(uv, axis, sign, d_min, margin, patch)
     x = events_xy_rect[:, 0] if len(events_xy_rect) else np.zeros(0)
@@ -247,8 +250,11 @@ class LearnedMatcher:
         if self.refine_net is not None:
             k = 1
             centre = self.refine_net.trained_refine_centre_px
-            d_min = np.maximum(0.0, d - centre)  # the coarse answer at the trained centre
+            coarse = np.isfinite(d)
+            # the coarse answer at the trained centre (no answer: no events, stays NaN)
+            d_min = np.where(coarse, np.maximum(0.0, d - centre), 0.0)
             d, scale_px = self._predict(self.refine_net, frame, uv_frame_rect, k, d_min)
+            d = np.where(coarse, d, np.nan)
         if self.near_check is not None:
             d = self._checked_near(frame, uv_frame_rect, d)
         if scale_px is None:
@@ -302,7 +308,8 @@ class LearnedMatcher:
     ) -> tuple[np.ndarray, np.ndarray | None]:
         """One forward of ``net`` on the pair downsampled ``k`` x, strips starting at ``d_min``
         (scalar or (N,), px of that image): (disparity (N,), error scale b (N,) or None), in
-        full-resolution px."""
+        full-resolution px; NaN where the strip holds no event (nothing to match: the network
+        would answer anyway, as the classical matcher does not)."""
         image, events = self._level(frame, k)
         uv = downsampled(uv_frame_rect, k)
         xy, t, p, t0 = self._window(frame.t_us, uv, d_min, net.patch, *events)
@@ -326,7 +333,13 @@ class LearnedMatcher:
                 torch.from_numpy(strip).to(self.device),
             )
         d = k * (d_min + out.float().cpu().numpy().astype(np.float64))
-        return d, None if scale is None else k * scale.float().cpu().numpy().astype(np.float64)
+        no_events = ~strip.reshape(len(strip), -1).any(axis=1)
+        d[no_events] = np.nan
+        if scale is None:
+            return d, None
+        scale_px = k * scale.float().cpu().numpy().astype(np.float64)
+        scale_px[no_events] = np.nan
+        return d, scale_px
 
     def _mirrors(self, t_us: int) -> bool:
         """Whether the frame at ``t_us`` sees the mirrored window after it (no full trained

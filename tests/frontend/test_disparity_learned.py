@@ -97,8 +97,8 @@ def test_event_window_grows_until_the_strips_hold_enough_events(held_out):
 def test_matchers_handle_border_features_and_empty_event_windows(held_out, method):
     """Features on and beyond the image border and a window without events: the matchers
     answer every feature (a disparity or NaN, a sigma), never raise, and say nothing they do
-    not measure (no events: no learned match inside the range is trusted over the rest, and
-    the classical matcher finds no texture to match)."""
+    not measure (no events: NaN from both; the learned network would answer an empty strip
+    with a made-up disparity, which a static scene then repeats at every frame)."""
     import numpy as np
 
     from evvo.config import DisparityMethod, EvvoConfig
@@ -125,9 +125,8 @@ def test_matchers_handle_border_features_and_empty_event_windows(held_out, metho
         matcher.events.read = empty
         matcher._cache = None
         d_empty, _ = matcher(seq.frames(config.data.frame_camera)[6], uv)
-        assert d_empty.shape == (4,) and np.all(np.isnan(d_empty) | np.isfinite(d_empty))
-        if method == "classical":
-            assert np.all(np.isnan(d_empty))  # nothing to match against
+        assert d_empty.shape == (4,)
+        assert np.all(np.isnan(d_empty))  # no events: nothing to match against, no answer
 
 
 def test_downsample_factor_brings_the_focal_length_near_training():

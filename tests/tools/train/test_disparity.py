@@ -102,9 +102,10 @@ def test_peak_prior_follows_the_correlation_and_is_kept_in_the_checkpoint(tmp_pa
 )
 def test_strip_is_canonical(axis, sign, patch):
     """One event at disparity d lands in the strip row d - d_min + P / 2 (+-0.5) on every rig,
-    for the template side P of both presets."""
+    for the template side P of both presets; the template's coordinate channels are the
+    across-axis coordinate (varying along the columns), then the along-axis one (rows)."""
     frame = np.zeros((120, 160), np.uint8)
-    f = np.array([[80.0, 60.0]])
+    f = np.array([[70.0, 50.0]])
     d, d_min = 9.0, 2.0
     e = f.copy()
     e[0, int(axis)] += sign * d
@@ -118,7 +119,11 @@ def test_strip_is_canonical(axis, sign, patch):
     assert (
         len(rows) == 1 and abs(rows[0] - (d - d_min + patch / 2)) <= 0.5 and cols[0] in (c, c + 1)
     )
-    assert abs(template[0, 1, c, c] - (80.0 / 160 - 0.5)) < 1e-6  # x coordinate channel
+    across = 70.0 / 160 - 0.5 if axis == DisparityAxis.v else 50.0 / 120 - 0.5
+    assert abs(template[0, 1, c, c] - across) < 1e-6
+    ch1, ch2 = template[0, 1], template[0, 2]
+    assert np.ptp(ch1[:, 0]) == 0 and np.ptp(ch1[0]) > 0  # across: constant down the rows
+    assert np.ptp(ch2[0]) == 0 and np.ptp(ch2[:, 0]) > 0  # along the disparity axis
 
 
 def test_training_lowers_the_loss_and_the_checkpoint_loads(tmp_path):
