@@ -12,7 +12,7 @@ import enum
 import re
 from collections.abc import Iterable
 from pathlib import Path
-from typing import Any
+from typing import Any, Literal
 
 import yaml
 from pydantic import BaseModel, ConfigDict, Field, ValidationError, model_validator
@@ -159,7 +159,9 @@ class TrackerConfig(_Section):
     checkpoint: Path | None = Field(
         None, strict=False, description="weights file (None: the committed cpu one)"
     )
-    patch_size_px: int = Field(31, gt=4, le=127, description="template and event patch side, px")
+    patch_size_px: Literal[31] = Field(
+        31, description="template and event patch side, px (the tracker network is built for 31)"
+    )
     num_bins: int = Field(5, gt=0, le=32, description="SBT-Max temporal bins (x2 polarities)")
     klt_levels: int = Field(3, ge=0, le=8, description="KLT pyramid levels above the base")
     klt_window_px: int = Field(21, gt=2, le=101, description="KLT search window side, px")

@@ -105,6 +105,7 @@ def test_cross_field_check():
         ("tracker: [1, 2", "invalid YAML at line"),
         ("- a\n- b\n", "must hold a mapping"),
         ("tracker:\n  patch_size_px: 2\n", "tracker.patch_size_px"),
+        ("tracker:\n  patch_size_px: 15\n", "tracker.patch_size_px.*31"),
     ],
 )
 def test_bad_files(tmp_path, text, message):
