@@ -9,6 +9,7 @@ import time
 from pathlib import Path
 
 from evvo.errors import ConfigError
+from evvo.sequence.naming import paths_for
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
 from evvo.tools.simulate.config import SimulationConfig
 from evvo.tools.simulate.run import SIMULATOR_VERSION
@@ -17,10 +18,12 @@ from evvo.tools.simulate.run import SIMULATOR_VERSION
 def batch_configs(count: int, first_seed: int, prefix: str, build: dict) -> list[SimulationConfig]:
     """``count`` configs named ``<prefix>_s<seed>``, seeds ``first_seed`` onwards; ``build``
     holds the other arguments of :func:`~evvo.tools.simulate.config.build_config`."""
-    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.config import build_config, name_problem
 
     if count < 1:
         raise ConfigError(f"--count {count}: must be at least 1")
+    if name_problem(prefix):
+        raise ConfigError(f"--name {prefix!r}: {name_problem(prefix)}")
     return [
         build_config(name=f"{prefix}_s{seed}", seed=seed, **build)
         for seed in range(first_seed, first_seed + count)
@@ -37,6 +40,12 @@ def simulate_one(config_json: str, out_root: str) -> dict:
 
 
 def _finished(cfg: SimulationConfig, out_root: Path) -> dict | None:
+    """The saved result of a finished sequence of ``cfg`` (its ``<name>_simulation.json``,
+    which :func:`~evvo.tools.simulate.run.simulate` writes last, beside every file it wrote),
+    or ``None``: simulate it."""
+    paths = paths_for(out_root / cfg.name / f"{cfg.name}_data.h5")
+    if not all(p.is_file() for p in (paths.data, paths.pose_gt, paths.depth_gt, paths.tracks_gt)):
+        return None  # a file deleted since, or a folder another run left half-written
     path = out_root / cfg.name / f"{cfg.name}_simulation.json"
     try:
         saved = json.loads(path.read_text())

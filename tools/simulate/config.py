@@ -8,7 +8,7 @@ from __future__ import annotations
 
 import enum
 
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import BaseModel, ConfigDict, Field, field_validator, model_validator
 
 
 class _Model(BaseModel):
@@ -73,7 +73,7 @@ class FrameSensorSpec(_Model):
 
 
 class SimulationConfig(_Model):
-    name: str = "demo"
+    name: str = Field("demo", description="the sequence's name: its folder and file prefix")
     seed: int = 0
     duration_s: float = Field(3.0, gt=0)
     rig: RigSpec
@@ -105,6 +105,14 @@ class SimulationConfig(_Model):
         }
         return self.model_dump_json(exclude=unchanged or None)
 
+    @field_validator("name")
+    @classmethod
+    def _plain_name(cls, value: str) -> str:
+        problem = name_problem(value)
+        if problem:
+            raise ValueError(problem)
+        return value
+
     @model_validator(mode="after")
     def _check_grids(self) -> SimulationConfig:
         """Every rate must give an integer period in us; the track grid must hold every frame
@@ -124,6 +132,14 @@ class SimulationConfig(_Model):
             if periods[key] % track:
                 raise ValueError(f"track_rate_hz must be a multiple of {key}")
         return self
+
+
+def name_problem(name: str) -> str | None:
+    """Why ``name`` cannot name a sequence (one folder inside the output root, that
+    ``m3ed/<name>`` finds), or ``None``."""
+    if name in ("", ".", "..") or any(c in name for c in "/\\\0"):
+        return "must be a plain name (not empty, '.' or '..', no '/' or '\\')"
+    return None
 
 
 # settings added after sequences were cached, with the default that reproduces the earlier ones
@@ -188,8 +204,15 @@ def build_config(
 
     if preset_name not in PRESETS:
         raise ConfigError(f"--preset '{preset_name}': choose from {', '.join(PRESETS)}")
+    if name is not None and name_problem(name):
+        raise ConfigError(f"--name {name!r}: {name_problem(name)}")
     data = preset(preset_name).model_dump()
-    data.update(name=name or preset_name, seed=seed, clean=clean, near_objects=near_objects)
+    data.update(
+        name=preset_name if name is None else name,
+        seed=seed,
+        clean=clean,
+        near_objects=near_objects,
+    )
     if duration_s is not None:
         data["duration_s"] = duration_s
     if speed is not None:

@@ -48,3 +48,30 @@ def test_simulate_batch_on_ray(tmp_path):
 def test_simulate_batch_bad_count(tmp_path):
     result = runner.invoke(app, [*ARGS[:-4], "--count", "0", "--out", str(tmp_path)])
     assert result.exit_code == 2 and "--count 0" in result.stderr
+
+
+def test_a_folder_the_batch_did_not_finish_is_simulated_again(tmp_path, monkeypatch):
+    """The batch reuses a sequence only when its simulation record and all its files are
+    there: a simulation that stopped half-way (here after the data file, before the GT tracks)
+    leaves no record, even over an older finished one; a file deleted since is noticed."""
+    from evvo.tools.simulate import run
+    from evvo.tools.simulate.batch import _finished
+    from evvo.tools.simulate.config import build_config
+
+    first = build_config("tiny", name="s", seed=7, duration_s=0.1)
+    run.simulate(first, tmp_path)
+    assert _finished(first, tmp_path)["reused"] is True
+
+    def fail(*args):
+        raise RuntimeError("interrupted")
+
+    monkeypatch.setattr(run._Simulation, "write_tracks", fail)
+    with pytest.raises(RuntimeError, match="interrupted"):  # another seed over the same folder
+        run.simulate(build_config("tiny", name="s", seed=8, duration_s=0.1), tmp_path)
+    assert not (tmp_path / "s" / "s_simulation.json").exists()
+    assert _finished(first, tmp_path) is None  # its data file is seed 8's now
+    monkeypatch.undo()
+    run.simulate(first, tmp_path)
+    assert _finished(first, tmp_path)["reused"] is True
+    (tmp_path / "s" / "s_tracks_gt.h5").unlink()
+    assert _finished(first, tmp_path) is None

@@ -302,3 +302,30 @@ def test_right_cameras(tmp_path):
         np.testing.assert_allclose(T[:3, 3], [0.12, 0, 0], atol=1e-12)
     with h5py.File(tmp_path / "lr/lr_data.h5") as f:
         assert "ovc/ts_map_prophesee_right_t" in f
+
+
+def test_cli_simulate_takes_a_plain_name_and_an_output_folder_it_can_create(tmp_path):
+    runner = CliRunner()
+    base = ["simulate", "--preset", "tiny", "--duration", "0.05"]
+    out = tmp_path / "root"
+    for name in ("..", "a/b", "", ".", "/abs"):
+        result = runner.invoke(app, [*base, "--out", str(out), "--name", name])
+        assert result.exit_code == 2, (name, result.output)
+        assert "--name" in result.stderr and "plain name" in result.stderr
+        assert "internal error" not in result.stderr
+    assert not out.exists() and not list(tmp_path.iterdir())  # nothing written anywhere
+    from evvo.errors import ConfigError
+    from evvo.tools.simulate.config import SimulationConfig
+
+    with pytest.raises(ValueError, match="plain name"):  # the model too, not only the CLI
+        SimulationConfig.model_validate({**build_config("tiny").model_dump(), "name": "x/.."})
+    with pytest.raises(ConfigError, match="--name 'a/b'"):
+        from evvo.tools.simulate.batch import batch_configs
+
+        batch_configs(1, 0, "a/b", {"preset_name": "tiny"})
+    (tmp_path / "file").write_text("in the way")
+    for where in (tmp_path / "file", tmp_path / "file" / "deeper", Path("/proc/evvo_x")):
+        result = runner.invoke(app, [*base, "--out", str(where)])
+        assert result.exit_code == 2, (where, result.output)
+        assert "cannot create the output folder" in result.stderr
+        assert len(result.stderr.strip().splitlines()) == 1

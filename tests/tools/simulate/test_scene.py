@@ -46,6 +46,8 @@ def test_a_sequence_simulated_before_near_objects_is_reused_by_the_batch(tmp_pat
     (tmp_path / "old").mkdir()
     record = {"config": saved, "simulator_version": SIMULATOR_VERSION, "num_events": 7}
     (tmp_path / "old" / "old_simulation.json").write_text(json.dumps(record))
+    for part in ("data", "pose_gt", "depth_gt", "tracks_gt"):  # the files it describes
+        (tmp_path / "old" / f"old_{part}.h5").touch()
     assert _finished(cfg, tmp_path)["reused"] is True
     assert _finished(build_config("tiny", name="old", seed=1, near_objects=1), tmp_path) is None
 
