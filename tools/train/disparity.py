@@ -44,8 +44,10 @@ from evvo.tools.evaluate.disparity import (
 from evvo.tools.train.checkpoints import (
     MetricsLog,
     finish_training,
+    load_weights,
     load_yaml_model,
     read_checkpoint,
+    read_resume_checkpoint,
     resume_from,
     save_checkpoint,
 )
@@ -65,7 +67,7 @@ class DisparityDataConfig(TrainDataConfig):
     """The tracker's data section, with side-by-side ``demo`` sequences by default."""
 
     preset: str = "demo"
-    seeds: list[int] = Field(default_factory=lambda: list(range(150, 160)))
+    seeds: list[int] = Field(default_factory=lambda: list(range(150, 160)), min_length=1)
     rigs: None = Field(None, description="not used: disparity needs the side-by-side rig")
     tracks_per_frame: int = Field(12, gt=1)
     corners_per_frame: int = Field(
@@ -395,16 +397,8 @@ def train_disparity(
     distributed run; every rank trains on its shard and the gradients are averaged)."""
     ctx = ctx or DistContext()
     device = training_device(cfg.device, ctx)  # before any work: a clear error
-    if resume is not None:  # the same state-dict keys: a variant mismatch would load silently
-        was = read_checkpoint(resume, FORMAT, "disparity")["config"]
-        kinds = {"peak_prior": (bool, False), "uncertainty": (bool, False), "downsample": (int, 1)}
-        kinds["refine_centre_px"] = (lambda v: v if v is None else float(v), None)
-        for key, (kind, default) in kinds.items():
-            trained, wanted = kind(was.get(key, default)), kind(getattr(cfg, key))
-            if trained != wanted:
-                raise ConfigError(
-                    f"{resume} was trained with {key}={trained}, the config says {wanted}"
-                )
+    # the same config (a variant of the same state-dict keys would load silently), before the data
+    ckpt = None if resume is None else read_resume_checkpoint(resume, cfg, FORMAT, "disparity")
     init = _init_weights(cfg) if cfg.init_checkpoint is not None else None  # before the data
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
@@ -418,20 +412,23 @@ def train_disparity(
         missing, _ = net.load_state_dict(init.state_dict(), strict=False)
         if any(not k.startswith("log_scale.") for k in missing):
             raise ConfigError(f"init_checkpoint {cfg.init_checkpoint}: missing weights {missing}")
+    if ckpt is not None:
+        load_weights(net, ckpt["model"], str(resume))
     if cfg.train_only_uncertainty:
         for name, param in net.named_parameters():
             param.requires_grad_(name.startswith("log_scale."))
     net = net.to(device)
     opt = torch.optim.Adam([p for p in net.parameters() if p.requires_grad], lr=cfg.lr)
-    first = 0
-    if resume is not None:
-        first = resume_from(resume, net, opt, rng, FORMAT, "disparity")
+    first, elapsed = 0, 0.0
+    if ckpt is not None:
+        first, elapsed = resume_from(ckpt, resume, opt, rng)
         if ctx.rank:  # the checkpoint holds rank 0's stream: the others draw afresh
             rng = np.random.default_rng([cfg.seed, ctx.rank, first])
     model = ctx.wrap(_Loss(net, cfg.d_min, cfg.train_only_uncertainty))
-    started = time.perf_counter()
+    started = time.perf_counter() - elapsed  # a resumed run's times go on from its checkpoint's
     header = ["iteration", "loss", "l1_px", "wall_s"]
-    with MetricsLog(out_dir / "metrics.csv", header, resume is not None, ctx.is_main) as metrics:
+    resume_at = first if ckpt is not None else None
+    with MetricsLog(out_dir / "metrics.csv", header, resume_at, ctx.is_main) as metrics:
         for it in range(first, cfg.iterations):
             if cfg.train_only_uncertainty:  # frozen batch-norm statistics but the head's
                 net.eval()
@@ -450,7 +447,8 @@ def train_disparity(
                 metrics.row([it, f"{loss_value:.4f}", f"{l1_value:.4f}", wall])
                 log.info("it %d loss %.3f, L1 %.3f px", it, loss_value, l1_value)
             if ctx.is_main and ((it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1):
-                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, FORMAT)
+                wall = time.perf_counter() - started
+                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, FORMAT, wall)
     num_samples = sum(ctx.gather(len(train.target)))
     return finish_training(
         ctx,
@@ -501,7 +499,7 @@ def load_disparity(path: Path) -> DisparityNet:
         bool(config.get("peak_prior", False)),
         bool(config.get("uncertainty", False)),
     )
-    net.load_state_dict(ckpt["model"])
+    load_weights(net, ckpt["model"], str(path))
     net.trained_window_us = int(config.get("window_us", 20_000))
     net.trained_d_min = float(config.get("d_min", 0.0))
     net.trained_downsample = int(config.get("downsample", 1))

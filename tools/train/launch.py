@@ -12,7 +12,7 @@ from pydantic import BaseModel
 
 from evvo.errors import ConfigError
 from evvo.tools.distributed.ddp import env_world_size, joined, launch
-from evvo.tools.train.checkpoints import read_checkpoint
+from evvo.tools.train.checkpoints import read_resume_checkpoint
 
 
 def trainer(module: str):
@@ -48,7 +48,7 @@ def run_training(
         if in_torchrun:
             raise ConfigError("--ddp N starts its own processes: do not combine it with torchrun")
         if resume is not None:  # a bad file: the single-process error and exit code, now
-            read_checkpoint(resume, trainer_format(module), module)
+            read_resume_checkpoint(resume, cfg, trainer_format(module), module)
         if cfg.device == "cuda" and ddp > torch.cuda.device_count():
             raise ConfigError(
                 f"--ddp {ddp} with device cuda needs {ddp} GPUs; torch sees "

@@ -18,20 +18,31 @@ from typing import Literal
 
 import numpy as np
 import torch
-from pydantic import BaseModel, ConfigDict, Field, model_validator
+from pydantic import (
+    BaseModel,
+    ConfigDict,
+    Field,
+    NonNegativeInt,
+    PositiveFloat,
+    PositiveInt,
+    field_validator,
+    model_validator,
+)
 
 from evvo.errors import TrackingError
 from evvo.frontend.events import sbt_max_patches
 from evvo.frontend.nets.tracker_net import PATCH, TrackerNet, TrackerPreset
 from evvo.sequence.calib import invert_se3
 from evvo.tools.distributed.ddp import DistContext, training_device
-from evvo.tools.simulate.config import RigKind, build_config
+from evvo.tools.simulate.config import PRESETS, RigKind, build_config
 from evvo.tools.simulate.run import cached_sequence
 from evvo.tools.train.checkpoints import (
     MetricsLog,
     finish_training,
+    load_weights,
     load_yaml_model,
     read_checkpoint,
+    read_resume_checkpoint,
     resume_from,
     schedule_at,
 )
@@ -45,10 +56,10 @@ FORMAT = "evvo-tracker-1"
 
 class TrainDataConfig(BaseModel):
     model_config = ConfigDict(extra="forbid")
-    preset: str = "tiny"
+    preset: str = Field("tiny", description=f"simulation preset: {', '.join(PRESETS)}")
     duration_s: float = Field(2.0, gt=0)
-    seeds: list[int] = Field(default_factory=lambda: list(range(100, 112)))
-    speeds: list[float] = Field(default_factory=lambda: [1.0, 2.0, 4.0])
+    seeds: list[int] = Field(default_factory=lambda: list(range(100, 112)), min_length=1)
+    speeds: list[PositiveFloat] = Field(default_factory=lambda: [1.0, 2.0, 4.0], min_length=1)
     rigs: list[RigKind] | None = Field(
         None,
         description="rig geometry of each seed, taken in turn like the speeds "
@@ -61,6 +72,13 @@ class TrainDataConfig(BaseModel):
         description="small objects centred 1-2.2 m ahead in every scene (large disparities)",
     )
     cache_dir: Path | None = None
+
+    @field_validator("preset")
+    @classmethod
+    def _known_preset(cls, value: str) -> str:
+        if value not in PRESETS:
+            raise ValueError(f"unknown simulation preset: choose from {', '.join(PRESETS)}")
+        return value
 
     def simulated(
         self,
@@ -102,8 +120,9 @@ class TrainTrackerConfig(BaseModel):
     step_us: int = Field(10_000, gt=0, description="event window per step, us")
     iterations: int = Field(3000, gt=0)
     batch_tracks: int = Field(32, gt=0, description="tracks per iteration (one start frame)")
-    unroll_schedule: list[tuple[int, int]] = Field(
+    unroll_schedule: list[tuple[NonNegativeInt, PositiveInt]] = Field(
         default_factory=lambda: [(0, 4), (1500, 8), (2500, 12)],
+        min_length=1,
         description="(from iteration, unroll steps)",
     )
     lr: float = Field(1e-3, gt=0)
@@ -349,6 +368,7 @@ def train_tracker(
     distributed run; every rank trains on its shard and the gradients are averaged)."""
     ctx = ctx or DistContext()
     device = training_device(cfg.device, ctx)  # before any work: a clear error
+    ckpt = None if resume is None else read_resume_checkpoint(resume, cfg, FORMAT, "tracker")
     torch.set_num_threads(cfg.threads)
     torch.manual_seed(cfg.seed)
     rng = np.random.default_rng([cfg.seed, ctx.rank] if ctx.active else cfg.seed)
@@ -356,20 +376,23 @@ def train_tracker(
     out_dir.mkdir(parents=True, exist_ok=True)
     net = TrackerNet.from_preset(cfg.preset)
     if cfg.init_checkpoint is not None:  # before the data: a bad file fails at once
-        net.load_state_dict(load_tracker(cfg.init_checkpoint).state_dict())
+        init = load_tracker(cfg.init_checkpoint).state_dict()
+        load_weights(net, init, f"init_checkpoint {cfg.init_checkpoint}")
+    if ckpt is not None:  # the same: weights of another network fail here
+        load_weights(net, ckpt["model"], str(resume))
     train_set, held_out = _datasets(cfg, ctx, progress)
     net = net.to(device)
     opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
-    first = 0
-    if resume is not None:
-        first = resume_from(resume, net, opt, rng, FORMAT, "tracker")
+    first, elapsed = 0, 0.0
+    if ckpt is not None:
+        first, elapsed = resume_from(ckpt, resume, opt, rng)
         if ctx.rank:  # the checkpoint holds rank 0's stream: the others draw afresh
             rng = np.random.default_rng([cfg.seed, ctx.rank, first])
     model = ctx.wrap(_UnrollLoss(net, cfg))
-    started = time.perf_counter()
+    started = time.perf_counter() - elapsed  # a resumed run's times go on from its checkpoint's
     header = ["iteration", "unroll", "loss", "endpoint_px", "tracked", "wall_s"]
-    resumed = resume is not None
-    with MetricsLog(out_dir / "metrics.csv", header, resumed, ctx.is_main) as metrics:
+    resume_at = first if ckpt is not None else None
+    with MetricsLog(out_dir / "metrics.csv", header, resume_at, ctx.is_main) as metrics:
         for it in range(first, cfg.iterations):
             net.train()
             steps = cfg.unroll_at(it)
@@ -407,7 +430,8 @@ def train_tracker(
                     "it %d unroll %d loss %.3f endpoint %.2f px", it, steps, loss_value, endpoint
                 )
             if ctx.is_main and ((it + 1) % cfg.checkpoint_every == 0 or it == cfg.iterations - 1):
-                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng)
+                wall = time.perf_counter() - started
+                save_checkpoint(out_dir / "last.pt", net, opt, cfg, it + 1, {}, rng, wall)
     num_tracks = sum(ctx.gather(sum(s.num_tracks for s in train_set)))
     return finish_training(
         ctx,
@@ -462,14 +486,15 @@ def save_checkpoint(
     iteration: int,
     metrics: dict,
     rng: np.random.Generator | None = None,
+    wall_s: float | None = None,
 ):
-    _save(path, net, opt, cfg, iteration, metrics, rng, FORMAT)
+    _save(path, net, opt, cfg, iteration, metrics, rng, FORMAT, wall_s)
 
 
 def load_tracker(path: Path) -> TrackerNet:
     """A trained network from a checkpoint written by :func:`train_tracker`."""
     ckpt = read_checkpoint(path, FORMAT, "tracker")
     net = TrackerNet.from_preset(ckpt["preset"])
-    net.load_state_dict(ckpt["model"])
+    load_weights(net, ckpt["model"], str(path))
     net.trained_step_us = int(ckpt.get("config", {}).get("step_us", 10_000))
     return net.eval()

@@ -81,8 +81,10 @@ def test_peak_prior_follows_the_correlation_and_is_kept_in_the_checkpoint(tmp_pa
     from evvo.errors import ConfigError
     from evvo.tools.train.disparity import train_disparity
 
+    last = tmp_path / "last.pt"  # with the optimiser state: a checkpoint to resume from
+    save_checkpoint(last, peak, torch.optim.Adam(peak.parameters()), cfg, 0, {}, None, FORMAT)
     with pytest.raises(ConfigError, match="peak_prior=True"):  # before any data is built
-        train_disparity(TrainDisparityConfig(peak_prior=False), tmp_path / "run", resume=path)
+        train_disparity(TrainDisparityConfig(peak_prior=False), tmp_path / "run", resume=last)
     for wrong in ({"peak_prior": False}, {"num_bins": 4}, {"window_us": 40_000}):
         init = TrainDisparityConfig(**{"peak_prior": True, "init_checkpoint": path, **wrong})
         with pytest.raises(ConfigError, match="init_checkpoint"):
@@ -614,9 +616,9 @@ def test_a_refining_checkpoint_keeps_its_centre_and_resumes_only_as_one(tmp_path
 
     cfg = TrainDisparityConfig(peak_prior=True, refine_centre_px=15.0)
     path = tmp_path / "refine.pt"
-    save_checkpoint(
-        path, DisparityNet.from_preset("cpu", peak_prior=True), None, cfg, 0, {}, None, FORMAT
-    )
+    net = DisparityNet.from_preset("cpu", peak_prior=True)
+    opt = torch.optim.Adam(net.parameters())  # a checkpoint to resume from, not final weights
+    save_checkpoint(path, net, opt, cfg, 0, {}, None, FORMAT)
     assert load_disparity(path).trained_refine_centre_px == 15.0
     with pytest.raises(ConfigError, match="refine_centre_px=15.0"):  # before any data is built
         train_disparity(TrainDisparityConfig(peak_prior=True), tmp_path / "run", resume=path)
@@ -641,3 +643,58 @@ def test_near_objects_fine_tuning_config_is_valid():
         if path.name != "train_disparity_m3ed_near_cpu.yaml":
             others |= set(load_train_config(path).data.seeds)
     assert not set(cfg.data.seeds) & (others | set(SEEDS) | DOCS_SEEDS)
+
+
+def test_resuming_midway_matches_an_uninterrupted_run(tmp_path):
+    """Two iterations, then two more from their last.pt: the weights of four in one go, bit for
+    bit, each iteration once in metrics.csv; a checkpoint trained with other settings or past
+    the config's iterations, or final weights, is refused before any data is built."""
+    from evvo.errors import ConfigError
+    from evvo.tools.train.disparity import TrainDisparityConfig, train_disparity
+
+    data = {"preset": "tiny", "duration_s": 0.5, "seeds": [3, 4], "speeds": [2.0]}
+    cfg = TrainDisparityConfig.model_validate(
+        {
+            "data": {**data, "cache_dir": str(tmp_path / "cache")},
+            "iterations": 4,
+            "batch_frames": 2,
+            "log_every": 1,
+            "checkpoint_every": 2,
+            "threads": 1,
+        }
+    )
+    full = tmp_path / "full"
+    train_disparity(cfg, full)
+    weights = torch.load(full / "disparity.pt", weights_only=False)["model"]
+    train_disparity(cfg.model_copy(update={"iterations": 2}), tmp_path / "part")
+    part = tmp_path / "part" / "last.pt"
+    part_wall = torch.load(part, weights_only=False)["wall_s"]
+    summary = train_disparity(cfg, full, resume=part)  # over the full run's metrics rows 2, 3
+    again = torch.load(full / "disparity.pt", weights_only=False)["model"]
+    assert weights.keys() == again.keys()
+    assert all(torch.equal(weights[k], again[k]) for k in weights)
+    rows = (full / "metrics.csv").read_text().strip().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2", "3"]
+    assert summary["wall_s"] > part_wall > 0
+    with pytest.raises(ConfigError, match=r"lr=0\.001 \(the config says 0\.01\)"):
+        train_disparity(cfg.model_copy(update={"lr": 0.01}), tmp_path / "x", resume=part)
+    with pytest.raises(ConfigError, match="iteration 2, past the config's iterations: 1"):
+        train_disparity(cfg.model_copy(update={"iterations": 1}), tmp_path / "x", resume=part)
+    with pytest.raises(ConfigError, match="final weights"):
+        train_disparity(cfg, tmp_path / "x", resume=full / "disparity.pt")
+    assert not (tmp_path / "x").exists()
+
+
+def test_training_data_needs_a_seed(tmp_path):
+    from evvo.errors import ConfigError
+    from evvo.tools.train.disparity import load_train_config
+
+    path = tmp_path / "bad.yaml"
+    for text, key in (
+        ("data: {seeds: []}\n", "data.seeds"),
+        ("data: {speeds: []}\n", "data.speeds"),
+        ("data: {preset: foo}\n", "data.preset"),
+    ):
+        path.write_text(text)
+        with pytest.raises(ConfigError, match=f"config key '{key}'"):
+            load_train_config(path)

@@ -7,7 +7,7 @@ from typer.testing import CliRunner
 
 from evvo.cli import app
 from evvo.errors import ConfigError
-from evvo.frontend.nets.tracker_net import TrackerNet
+from evvo.frontend.nets.tracker_net import TrackerNet, TrackerPreset
 from evvo.tools.train.tracker import (
     TrainDataConfig,
     TrainTrackerConfig,
@@ -83,6 +83,15 @@ def test_train_command_writes_checkpoints_metrics_and_resumes(tiny_config, tmp_p
         ],
     )
     assert again.exit_code == 0, again.output
+    # the final weights hold no optimiser state; another preset is another config: one line
+    resume = ["train", "tracker", "--out", str(tmp_path / "more"), "--resume"]
+    final = runner.invoke(app, [*resume, str(out / "tracker.pt"), "--config", str(path)])
+    assert final.exit_code == 2 and "init_checkpoint" in final.stderr, final.output
+    paper = tmp_path / "paper.yaml"
+    paper.write_text(json.dumps({**json.loads(path.read_text()), "preset": "paper"}))
+    other = runner.invoke(app, [*resume, str(out / "last.pt"), "--config", str(paper)])
+    assert other.exit_code == 2 and "preset=cpu (the config says paper)" in other.stderr
+    assert len(other.stderr.strip().splitlines()) == 1
     # --validate: the same held-out figure for the same weights, without training
     checked = runner.invoke(
         app,
@@ -138,6 +147,12 @@ def test_bad_training_configs(tmp_path):
         ("data: {rigs: [beside]}\n", "rigs"),
         ("supervision: pose\ndata: {rigs: [aligned, m3ed]}\n", "aligned"),
         ("supervision: pose\nframe_every_steps: 4\n", "frame_every_steps"),
+        ("data: {speeds: []}\n", "data.speeds"),
+        ("data: {speeds: [0.0]}\n", "data.speeds.0"),
+        ("data: {seeds: []}\n", "data.seeds"),
+        ("unroll_schedule: []\n", "unroll_schedule"),
+        ("unroll_schedule: [[0, 0]]\n", "unroll_schedule.0.1"),
+        ("data: {preset: foo}\n", r"'data.preset': .*choose from tiny, demo, m3ed"),
     ):
         path.write_text(text)
         with pytest.raises(ConfigError, match=message):
@@ -283,3 +298,91 @@ def test_side_by_side_samples_lie_in_the_rectified_planes(tmp_path):
     xy = rect.event.rectify_events(events.x, events.y)
     lo, hi = np.searchsorted(seq.t_us, [start.t_us, start.t_us + 10_000])
     assert np.allclose(np.column_stack([seq.x[lo:hi], seq.y[lo:hi]]), xy, atol=1e-4)
+
+
+def _resume_config(tiny_config, **fields):
+    """Four iterations of one unroll length, a checkpoint every two, one thread."""
+    base = {"iterations": 4, "unroll_schedule": [(0, 2)], "checkpoint_every": 2, "threads": 1}
+    return tiny_config.model_copy(update={**base, **fields})
+
+
+def test_resuming_midway_matches_an_uninterrupted_run(tiny_config, tmp_path):
+    """Two iterations, then two more from their last.pt: the weights of four iterations in one
+    go, bit for bit; metrics.csv holds each iteration once (the rows a run wrote after the
+    checkpoint it resumes from are dropped) and the wall time covers the whole run."""
+    import shutil
+
+    from evvo.tools.train.tracker import train_tracker
+
+    cfg = _resume_config(tiny_config)
+    full = train_tracker(cfg, tmp_path / "full")
+    weights = torch.load(tmp_path / "full" / "tracker.pt", weights_only=False)["model"]
+    train_tracker(cfg.model_copy(update={"iterations": 2}), tmp_path / "part")
+    part = tmp_path / "part2.pt"
+    shutil.copy(tmp_path / "part" / "last.pt", part)
+    part_wall = torch.load(part, weights_only=False)["wall_s"]
+    assert part_wall > 0
+    # into the full run's folder: its metrics rows of iterations 2 and 3 are written again
+    resumed = train_tracker(cfg, tmp_path / "full", resume=part)
+    again = torch.load(tmp_path / "full" / "tracker.pt", weights_only=False)["model"]
+    assert weights.keys() == again.keys()
+    assert all(torch.equal(weights[k], again[k]) for k in weights)
+    assert resumed["validation"] == full["validation"]
+    rows = (tmp_path / "full" / "metrics.csv").read_text().strip().splitlines()
+    assert [r.split(",")[0] for r in rows[1:]] == ["0", "1", "2", "3"]
+    assert resumed["wall_s"] > part_wall
+    walls = [float(r.split(",")[-1]) for r in rows[1:]]
+    assert walls[2] >= round(part_wall, 1) - 0.05  # the resumed rows go on from its time
+    last = torch.load(tmp_path / "full" / "last.pt", weights_only=False)
+    assert last["iteration"] == 4 and last["wall_s"] > part_wall
+
+
+def test_resume_refuses_another_config_final_weights_and_a_later_iteration(tiny_config, tmp_path):
+    """A resume restores the optimiser (its learning rate too) and the new checkpoints record
+    the config: only bookkeeping keys may change, before any data is built."""
+    from evvo.tools.train.checkpoints import read_resume_checkpoint
+    from evvo.tools.train.tracker import FORMAT, save_checkpoint, train_tracker
+
+    cfg = _resume_config(tiny_config)
+    net = TrackerNet.from_preset("cpu")
+    opt = torch.optim.Adam(net.parameters(), lr=cfg.lr)
+    path = tmp_path / "last.pt"
+    save_checkpoint(path, net, opt, cfg, 2, {}, np.random.default_rng(0), 1.0)
+    bookkeeping = cfg.model_copy(
+        update={
+            "iterations": 9,
+            "checkpoint_every": 1,
+            "log_every": 5,
+            "threads": 2,
+            "data": cfg.data.model_copy(update={"cache_dir": tmp_path / "elsewhere"}),
+        }
+    )
+    assert read_resume_checkpoint(path, bookkeeping, FORMAT, "tracker")["iteration"] == 2
+    out = tmp_path / "run"
+    lr = cfg.model_copy(update={"lr": 0.5})
+    with pytest.raises(ConfigError, match=r"lr=0\.001 \(the config says 0\.5\)"):
+        train_tracker(lr, out, resume=path)
+    other = cfg.model_copy(
+        update={"lr": 0.5, "data": cfg.data.model_copy(update={"seeds": [2, 1]})}
+    )
+    with pytest.raises(ConfigError, match=r"data\.seeds=\[2, 0\] .*, lr=0\.001") as err:
+        train_tracker(other, out, resume=path)
+    assert "init_checkpoint" in str(err.value) and "\n" not in str(err.value)
+    with pytest.raises(ConfigError, match="iteration 2, past the config's iterations: 1"):
+        train_tracker(cfg.model_copy(update={"iterations": 1}), out, resume=path)
+    final = tmp_path / "tracker.pt"
+    save_checkpoint(final, net, None, cfg, 4, {})
+    with pytest.raises(ConfigError, match=f"final weights.*init_checkpoint: {final}"):
+        train_tracker(cfg, out, resume=final)
+    # weights of another network under a checkpoint that claims this config
+    paper = tmp_path / "paper.pt"
+    save_checkpoint(paper, TrackerNet.from_preset("paper"), opt, cfg, 2, {})
+    with pytest.raises(ConfigError, match=f"{paper}: its weights do not fit"):
+        train_tracker(cfg, out, resume=paper)
+    # a fine-tuning run from the weights of another preset
+    trained = tmp_path / "paper_final.pt"
+    paper_cfg = cfg.model_copy(update={"preset": TrackerPreset.paper})
+    save_checkpoint(trained, TrackerNet.from_preset("paper"), None, paper_cfg, 4, {})
+    init = cfg.model_copy(update={"init_checkpoint": trained})
+    with pytest.raises(ConfigError, match=f"init_checkpoint {trained}: its weights do not fit"):
+        train_tracker(init, out)
