@@ -3,7 +3,8 @@
 - ATE (evo_ape): per matched pose ``E = inv(T_ref) @ T_est_aligned``; translation error
   ``|E_t|`` m, rotation error the angle of ``E_R`` in degrees.
 - RPE (evo_rpe): pairs (i, j) picked on the estimate (evo's default) by frames, metres of path
-  (evo's consecutive, non-overlapping pairs) or seconds (not in evo: the same rule on time);
+  (evo's consecutive, non-overlapping pairs) or seconds (not in evo, whose ``--delta_unit``
+  has no seconds: the first pose at least delta after the anchor's stamp);
   ``E = inv(inv(Q_i) Q_j) @ inv(P_i) P_j`` with Q the reference, P the aligned estimate.
 - Path length: the reference's whole path between the first and last matched stamps, at all
   its own stamps (not only the matched ones, whose chords cut corners).
@@ -22,6 +23,10 @@ from evvo.sequence.calib import invert_se3
 from evvo.tools.evaluate.align import AlignMode, align
 from evvo.tools.evaluate.associate import associate
 from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError
+
+# an RPE span in seconds this much short of the delta still counts: float stamps (TUM files
+# carry microseconds; at Unix-epoch magnitudes a float64 resolves about 0.24 us)
+SPAN_TOLERANCE_S = 1e-6
 
 
 class DeltaUnit(str, enum.Enum):
@@ -64,17 +69,20 @@ def ate_errors(ref: Trajectory, est: Trajectory) -> tuple[np.ndarray, np.ndarray
 
 
 def rpe_pairs(traj: Trajectory, delta: float, unit: DeltaUnit) -> np.ndarray:
-    """(P, 2) index pairs (i, j) on ``traj``, consecutive and non-overlapping, as evo's default."""
+    """(P, 2) index pairs (i, j) on ``traj``, consecutive and non-overlapping, as evo's default.
+
+    Frames and metres as evo (``filter_pairs_by_index``, ``filter_pairs_by_path``: the path
+    summed from the anchor); seconds (evo has none) measured from the anchor's stamp: j is the
+    first pose with ``t[j] - t[i] >= delta`` (less :data:`SPAN_TOLERANCE_S`: stamps 0.01 s
+    apart in float are 0.09999999999999 s apart after ten steps), the next anchor is j.
+    """
     n = len(traj)
     if unit == DeltaUnit.frames:
         if delta != int(delta) or delta < 1:
             raise TrajectoryError(f"RPE delta in frames must be an integer >= 1, got {delta}")
         ids = np.arange(0, n, int(delta))
-    else:
-        if unit == DeltaUnit.m:
-            steps = np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)
-        else:
-            steps = np.diff(traj.t_s)
+    elif unit == DeltaUnit.m:
+        steps = np.linalg.norm(np.diff(traj.positions, axis=0), axis=1)
         ids = [0]
         acc = 0.0
         for i, step_len in enumerate(steps, start=1):
@@ -82,6 +90,16 @@ def rpe_pairs(traj: Trajectory, delta: float, unit: DeltaUnit) -> np.ndarray:
             if acc >= delta:
                 ids.append(i)
                 acc = 0.0
+        ids = np.array(ids)
+    else:
+        t = traj.t_s
+        ids = [0]
+        while True:
+            j = int(np.searchsorted(t, t[ids[-1]] + delta - SPAN_TOLERANCE_S, side="left"))
+            j = max(j, ids[-1] + 1)
+            if j >= n:
+                break
+            ids.append(j)
         ids = np.array(ids)
     return np.column_stack([ids[:-1], ids[1:]]) if len(ids) > 1 else np.zeros((0, 2), int)
 

@@ -176,3 +176,41 @@ def test_path_is_the_references_whole_path_over_the_matched_span():
     zigzag = 8 * np.hypot(0.1, 0.1)  # the 8 segments from 0.0 to 0.8 s
     assert result.path_length_m == pytest.approx(zigzag)
     assert result.path_length_m > 1.3 * est.path_length_m  # the chords: 0.8 m
+
+
+def test_rpe_in_seconds_measures_each_span_from_its_anchor():
+    """60 s at 100 Hz, delta 0.1 s: every pair spans 10 poses. Summed float steps (the old
+    rule) fall short of 0.1 after ten steps now and then and took an eleventh (0.11 s).
+
+    evo has no seconds unit to compare with (``evo_rpe --delta_unit`` takes f, d, r, m;
+    ``id_pairs_from_delta`` refuses ``Unit.seconds``); on a uniform-rate trajectory, delta 0.1 s
+    must be evo's delta of 10 frames: the same pairs (``filter_pairs_by_index``) and the same
+    RPE (``evo.core.metrics.RPE``, translation and rotation) of a noisy estimate."""
+    from evo.core import filters
+
+    from evvo.tools.evaluate.metrics import rpe_pairs
+
+    rng = np.random.default_rng(3)
+    n = 6000
+    ref = _random_walk(rng, n=n)
+    ref = Trajectory(np.arange(n) * 0.01, ref.T_world_cam)
+    T = ref.T_world_cam.copy()
+    T[:, :3, 3] += rng.normal(0, 0.01, (n, 3))
+    T[:, :3, :3] = T[:, :3, :3] @ Rotation.from_rotvec(rng.normal(0, 0.01, (n, 3))).as_matrix()
+    est = Trajectory(ref.t_s, T)
+    pairs = rpe_pairs(est, 0.1, DeltaUnit.s)
+    spans = np.diff(est.t_s[pairs], axis=1)[:, 0]
+    assert np.all(spans >= 0.1 - 1e-9) and np.all(spans < 0.105), np.unique(spans.round(4))
+    evo_pairs = filters.filter_pairs_by_index(list(est.T_world_cam), 10)
+    assert pairs.tolist() == [list(p) for p in evo_pairs]
+    ours = evaluate(ref, est, AlignMode.none, 0.001, 0.1, DeltaUnit.s)
+    for relation, mine in (
+        (evo_metrics.PoseRelation.translation_part, ours.rpe_trans.rmse),
+        (evo_metrics.PoseRelation.rotation_angle_deg, ours.rpe_rot.rmse),
+    ):
+        rpe = evo_metrics.RPE(relation, delta=10, delta_unit=evo_metrics.Unit.frames)
+        rpe.process_data((_to_evo(ref), _to_evo(est)))
+        assert mine == pytest.approx(rpe.get_statistic(evo_metrics.StatisticsType.rmse), rel=1e-9)
+    # stamps at a Unix-epoch offset (float64 resolves ~0.24 us there): still 10 poses a pair
+    epoch = Trajectory(est.t_s + 1.5e9, est.T_world_cam)
+    assert rpe_pairs(epoch, 0.1, DeltaUnit.s).tolist() == pairs.tolist()
