@@ -228,8 +228,11 @@ def eval_tracks(
         Path | None,
         typer.Option(
             "--out",
-            help="write tracks.txt (id t x y) and metrics.json (--pipeline: metrics.json, "
-            "track_errors.csv and track_errors.png)",
+            help="write tracks.txt (id t x y; x y in the JSON's camera plane: the frame "
+            "camera's raw pixels for klt and on an aligned rig, the rectified event image for "
+            "events / hybrid side by side) and metrics.json (--pipeline: metrics.json, "
+            "track_errors.csv and track_errors.png); checked before the work, written after "
+            "the result is printed",
         ),
     ] = None,
     json_out: JsonOpt = False,
@@ -259,16 +262,19 @@ def eval_tracks(
     from evvo.tools.evaluate.tracking import evaluate_tracks
 
     cfg = load_config(config_file, overrides or [])
-    result = evaluate_tracks(sequence, data_root, tracks, cfg.tracker, cfg.data.window_us, out)
-    if json_out:
-        print_json(result)
-        return
-    typer.echo(
-        f"{result['num_tracks']} GT tracks, {tracks} on {result['camera']}: expected feature age "
-        f"{result['expected_feature_age']:.3f}, feature age {result['feature_age']:.3f}, "
-        f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px); zero "
-        f"motion: expected feature age {result['zero_motion_expected_feature_age']:.3f}"
-    )
+
+    def show(result: dict) -> None:  # before --out is written: a failing write loses nothing
+        if json_out:
+            print_json(result)
+            return
+        typer.echo(
+            f"{result['num_tracks']} GT tracks, {tracks} on {result['camera']}: expected feature "
+            f"age {result['expected_feature_age']:.3f}, feature age {result['feature_age']:.3f}, "
+            f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px); zero "
+            f"motion: expected feature age {result['zero_motion_expected_feature_age']:.3f}"
+        )
+
+    evaluate_tracks(sequence, data_root, tracks, cfg.tracker, cfg.data.window_us, out, show)
 
 
 def _eval_pipeline_tracks(
@@ -279,13 +285,22 @@ def _eval_pipeline_tracks(
     slip_px: float,
     json_out: bool,
 ) -> None:
-    from evvo.tools.evaluate.pipeline_tracks import KLT_CLASSES, evaluate_pipeline_tracks
+    from evvo.tools.evaluate.pipeline_tracks import evaluate_pipeline_tracks
 
     show_bar = cfg.output.progress and show_progress(json_out)
-    result = evaluate_pipeline_tracks(sequence, cfg, data_root, out, slip_px, show_bar)
-    if json_out:
-        print_json(result)
-        return
+
+    def show(result: dict) -> None:  # before --out is written: a failing write loses nothing
+        if json_out:
+            print_json(result)
+        else:
+            _print_pipeline_tracks(result, slip_px)
+
+    evaluate_pipeline_tracks(sequence, cfg, data_root, out, slip_px, show_bar, show)
+
+
+def _print_pipeline_tracks(result: dict, slip_px: float) -> None:
+    from evvo.tools.evaluate.pipeline_tracks import KLT_CLASSES
+
     tracks = result["tracks"]
     typer.echo(
         f"{result['num_tracks']} tracks of `evvo run --tracks {tracks}` on {result['sequence']} "
@@ -352,10 +367,17 @@ def eval_disparity(
     if disparity not in ("learned", "classical"):
         raise ConfigError(f"--disparity '{disparity}': choose learned or classical")
     cfg = load_config(config_file, overrides or [])
-    result = evaluate_disparity(sequence, data_root, disparity, cfg, out, points)
-    if json_out:
-        print_json(result)
-        return
+
+    def show(result: dict) -> None:  # before --out is written: a failing write loses nothing
+        if json_out:
+            print_json(result)
+        else:
+            _print_disparity(result, disparity)
+
+    evaluate_disparity(sequence, data_root, disparity, cfg, out, points, show)
+
+
+def _print_disparity(result: dict, disparity: str) -> None:
     if not result["num_points"]:
         typer.echo(f"{disparity}: no point got a disparity")
         return

@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import json
 import warnings
+from collections.abc import Callable
 from pathlib import Path
 
 import cv2
@@ -20,6 +21,7 @@ from evvo.config import DisparityMethod, EvvoConfig
 from evvo.errors import ConfigError, GroundTruthError
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.evaluate.outdir import prepare_out_dir, writing_to
 
 PE4_PX = 4.0  # 4PE: the share of points off by more than this
 
@@ -176,6 +178,8 @@ class CornerDisparity:
     def on_depth_edge(self, uv_rect: np.ndarray, t_us: int, spread_px: float = 0.5):
         """(N,) bool: the GT disparity varies by ``spread_px`` or more within +-4 px of each
         rectified frame position (N, 2): a depth edge."""
+        if not len(uv_rect):  # a frame without corners
+            return np.zeros(0, bool)
         offsets = self.EDGE_OFFSETS_PX.reshape(-1, 2)
         around = (uv_rect[:, None, :] + offsets[None]).reshape(-1, 2)
         d = self.gt.at("frame", around, t_us).reshape(len(uv_rect), -1)
@@ -191,10 +195,16 @@ def evaluate_disparity(
     config: EvvoConfig | None = None,
     out_dir: Path | None = None,
     points: str = "tracks",
+    on_result: Callable[[dict], None] | None = None,
 ) -> dict:
     """Metrics of ``method`` at the GT tracks' points (``points="tracks"``) or at the Harris
     corners the pipeline detects in every rectified frame (``"corners"``, GT from the depth
-    maps; with ``by_depth_edge``: the corners on depth edges and the flat ones apart)."""
+    maps; with ``by_depth_edge``: the corners on depth edges and the flat ones apart).
+
+    ``out_dir`` is created and checked before the work (a one-line
+    :class:`~evvo.tools.evaluate.outdir.OutputError`); ``on_result`` gets the result before
+    metrics.json and points.csv are written there (the CLI shows it, so a failing write loses
+    no figure)."""
     from evvo.frontend.depth import matcher_class, side_by_side_rectification
 
     config = config or EvvoConfig()
@@ -203,6 +213,7 @@ def evaluate_disparity(
         raise ConfigError("--disparity gt is the reference; choose learned or classical")
     if points not in ("tracks", "corners"):
         raise ConfigError(f"--points '{points}': choose tracks or corners")
+    out_dir = prepare_out_dir(out_dir)
     with Sequence.open(sequence, data_root) as seq:
         rect = side_by_side_rectification(seq, config, "evvo eval-disparity")
         frames = seq.frames(config.data.frame_camera)
@@ -242,6 +253,11 @@ def evaluate_disparity(
     if not predicted:
         raise GroundTruthError(f"{sequence}: no GT track visible in both cameras at a frame")
     predicted, reference = np.concatenate(predicted), np.concatenate(reference)
+    if not len(reference):  # --points corners: no corner with a GT disparity in any frame
+        raise GroundTruthError(
+            f"{sequence}: no Harris corner with a GT disparity in any of {len(times)} frames "
+            "(no corner detected, or none on a surface of the depth maps)"
+        )
     sigma = np.concatenate(sigmas)
     valid = np.isfinite(predicted) & np.isfinite(sigma)
     per_feature = valid.any() and np.ptp(sigma[valid]) > 0  # the uncertainty head's sigma
@@ -275,10 +291,12 @@ def evaluate_disparity(
             "share": float(kept[np.isfinite(predicted)].mean()) if valid.any() else 0.0,
             **disparity_metrics(predicted[kept], reference[kept]),
         }
+    if on_result is not None:
+        on_result(result)
     if out_dir is not None:
-        Path(out_dir).mkdir(parents=True, exist_ok=True)
-        (Path(out_dir) / "metrics.json").write_text(json.dumps(result, indent=2))
-        write_points_csv(Path(out_dir) / "points.csv", rows)
+        with writing_to(out_dir, "the metrics and points"):
+            (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
+            write_points_csv(out_dir / "points.csv", rows)
     return result
 
 

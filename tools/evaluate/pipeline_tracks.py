@@ -29,6 +29,7 @@ from __future__ import annotations
 
 import csv
 import json
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -42,6 +43,7 @@ from evvo.pipeline import time_span_us
 from evvo.progress import ProgressBar
 from evvo.sequence.calib import undistort_points
 from evvo.sequence.m3ed import Sequence
+from evvo.tools.evaluate.outdir import prepare_out_dir, writing_to
 from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.run import recorded_motion
 
@@ -218,13 +220,18 @@ def evaluate_pipeline_tracks(
     out_dir: Path | None = None,
     slip_px: float = 3.0,
     progress: bool = False,
+    on_result: Callable[[dict], None] | None = None,
 ) -> dict:
     """Errors of the pipeline's tracks against the exact projections of their points.
 
     Returns the summary (overall and per camera; times in s from the sequence's start); with
-    ``out_dir`` also writes it as ``metrics.json``, the observations to ``track_errors.csv``
-    and a plot of the errors over time, ``track_errors.png``.
+    ``out_dir`` (created and checked before the work: a one-line
+    :class:`~evvo.tools.evaluate.outdir.OutputError`) also writes it as ``metrics.json``, the
+    observations to ``track_errors.csv`` and a plot of the errors over time,
+    ``track_errors.png``. ``on_result`` gets the summary before those files are written (the
+    CLI shows it there, so a failing write loses no figure).
     """
+    out_dir = prepare_out_dir(out_dir)
     with Sequence.open(sequence, data_root) as seq:
         pose_gt = seq.pose_gt
         if pose_gt is None:
@@ -303,11 +310,12 @@ def evaluate_pipeline_tracks(
     by_klt = errors.klt_summary()
     if by_klt is not None:
         result["at_frames_by_klt"] = by_klt
+    if on_result is not None:
+        on_result(result)
     if out_dir is not None:
-        out_dir = Path(out_dir)
-        out_dir.mkdir(parents=True, exist_ok=True)
-        errors.write_csv(out_dir / ERRORS_CSV, start_us)
-        title = f"{seq.name}: {config.tracker.mode.value} tracks"
-        plot_track_errors(errors, out_dir / PLOT_NAME, title, start_us)
-        (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
+        with writing_to(out_dir, "the track errors"):
+            errors.write_csv(out_dir / ERRORS_CSV, start_us)
+            title = f"{seq.name}: {config.tracker.mode.value} tracks"
+            plot_track_errors(errors, out_dir / PLOT_NAME, title, start_us)
+            (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result

@@ -15,6 +15,7 @@ The reported numbers are the means over the thresholds.
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -26,6 +27,7 @@ from evvo.frontend import klt
 from evvo.frontend.tracker import inside_image
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
+from evvo.tools.evaluate.outdir import prepare_out_dir, writing_to
 
 THRESHOLDS_PX = np.arange(1, 32, dtype=np.float64)
 
@@ -217,15 +219,20 @@ def evaluate_tracks(
     config: TrackerConfig | None = None,
     window_us: int = 10_000,
     out_dir=None,
+    on_result: Callable[[dict], None] | None = None,
 ) -> dict:
     """``evvo eval-tracks``: the paper's tracking metrics of one tracker mode on a sequence.
 
-    With ``out_dir``: ``tracks.txt`` (``id t x y`` per line, t in s, sub-pixel x y) and
-    ``metrics.json``.
+    With ``out_dir`` (created and checked before the work: a one-line
+    :class:`~evvo.tools.evaluate.outdir.OutputError`): ``tracks.txt`` (``id t x y`` per line, t
+    in s, sub-pixel x y in the plane the tracks are judged in, ``camera``) and
+    ``metrics.json``. ``on_result`` gets the result before those files are written (the CLI
+    shows it there, so a failing write loses no figure).
     """
     from evvo.config import TrackMode
 
     config = (config or TrackerConfig()).model_copy(update={"mode": TrackMode(mode)})
+    out_dir = prepare_out_dir(out_dir)
     with Sequence.open(sequence, data_root) as seq:
         if not seq.paths.tracks_gt.is_file():
             raise GroundTruthError(
@@ -253,14 +260,26 @@ def evaluate_tracks(
         zero_motion_expected_feature_age=zero["expected_feature_age"],
         zero_motion_feature_age=zero["feature_age"],
     )
+    if on_result is not None:
+        on_result(result)
     if out_dir is not None:
-        write_tracks_txt(Path(out_dir) / "tracks.txt", predicted)
-        (Path(out_dir) / "metrics.json").write_text(json.dumps(result, indent=2))
+        with writing_to(out_dir, "the tracks and metrics"):
+            write_tracks_txt(out_dir / "tracks.txt", predicted, plane)
+            (out_dir / "metrics.json").write_text(json.dumps(result, indent=2))
     return result
 
 
-def write_tracks_txt(path: Path, predicted: list[PredictedTrack]) -> Path:
-    """One line per track sample: ``id t x y`` (t in seconds), ordered by time then id."""
+# what the x y of tracks.txt are, by the plane the tracks are judged in (``plane_of``)
+PLANE_PIXELS = {
+    "ovc/left": "px on the frame camera's raw grid",
+    "prophesee/left (rectified)": "px in the event camera's rectified image, prophesee/left "
+    "rectified with ovc/left",
+}
+
+
+def write_tracks_txt(path: Path, predicted: list[PredictedTrack], plane: str = "ovc/left") -> Path:
+    """One line per track sample: ``id t x y`` (t in seconds, x y in ``plane``: see
+    :data:`PLANE_PIXELS`), ordered by time then id."""
     rows = [
         (t, k, u, v)
         for k, track in enumerate(predicted)
@@ -269,7 +288,7 @@ def write_tracks_txt(path: Path, predicted: list[PredictedTrack]) -> Path:
     rows.sort()
     path.parent.mkdir(parents=True, exist_ok=True)
     with path.open("w") as f:
-        f.write("# id t x y (t in s, x y in px on the frame camera's raw grid)\n")
+        f.write(f"# id t x y (t in s, x y in {PLANE_PIXELS.get(plane, f'px of {plane}')})\n")
         for t, k, u, v in rows:
             f.write(f"{k} {t / 1e6:.6f} {u:.4f} {v:.4f}\n")
     return path

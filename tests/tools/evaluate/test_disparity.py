@@ -96,3 +96,83 @@ def test_evaluation_at_the_pipelines_corners(tmp_path):
     path.with_name("c_depth_gt.h5").unlink()
     with pytest.raises(GroundTruthError, match="needs the depth GT"):
         evaluate_disparity(str(path), None, "classical", points="corners")
+
+
+def _tiny_side_by_side(root):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    return simulate(build_config("tiny", name="t", seed=3, duration_s=0.3), root).data_path
+
+
+def test_corners_on_frames_without_any(tmp_path, monkeypatch):
+    """--points corners: a frame without corners (a blank frame) is skipped (it crashed in the
+    depth-edge check); none in any frame is a one-line error (np.min of nothing before)."""
+    import pytest
+    from typer.testing import CliRunner
+
+    import evvo.frontend.features as features
+    from evvo.cli import app
+    from evvo.errors import GroundTruthError
+    from evvo.tools.evaluate.disparity import evaluate_disparity
+
+    path = _tiny_side_by_side(tmp_path)
+    every = evaluate_disparity(str(path), None, "classical", points="corners")
+    real_detect = features.detect
+    seen = []
+
+    def none_in_every_other(image, *args, **kwargs):
+        seen.append(1)
+        if len(seen) % 2:
+            return np.zeros((0, 2), np.float32)
+        return real_detect(image, *args, **kwargs)
+
+    monkeypatch.setattr(features, "detect", none_in_every_other)
+    fewer = evaluate_disparity(str(path), None, "classical", points="corners")
+    assert 0 < fewer["num_points"] < every["num_points"]
+    monkeypatch.setattr(features, "detect", lambda *a, **k: np.zeros((0, 2), np.float32))
+    with pytest.raises(GroundTruthError, match="no Harris corner with a GT disparity"):
+        evaluate_disparity(str(path), None, "classical", points="corners")
+    result = CliRunner().invoke(app, ["eval-disparity", "-s", str(path), "--points", "corners"])
+    assert result.exit_code == 2 and "no Harris corner" in result.stderr
+    assert "internal error" not in result.output
+
+
+def test_eval_disparity_out_is_checked_before_and_written_after_the_result(tmp_path, monkeypatch):
+    """An --out that cannot be a folder fails before the matching (exit 2, one line); a write
+    that fails at the end comes after the printed result, as a one-line error (exit 2)."""
+    import errno
+    import json
+
+    from typer.testing import CliRunner
+
+    import evvo.tools.evaluate.disparity as disparity
+    from evvo.cli import app
+
+    path = _tiny_side_by_side(tmp_path)
+    runner = CliRunner()
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    opened = []
+    real_open = disparity.Sequence.open
+
+    def counted(*args, **kwargs):
+        opened.append(1)
+        return real_open(*args, **kwargs)
+
+    monkeypatch.setattr(disparity.Sequence, "open", counted)
+    base = ["eval-disparity", "-s", str(path), "--json"]
+    for out in (blocker, blocker / "sub"):
+        result = runner.invoke(app, [*base, "--out", str(out)])
+        assert result.exit_code == 2, result.output
+        assert str(out) in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not opened  # refused before the sequence was read
+
+    def disk_full(file, rows):
+        raise OSError(errno.ENOSPC, "No space left on device", str(file))
+
+    monkeypatch.setattr(disparity, "write_points_csv", disk_full)
+    result = runner.invoke(app, [*base, "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2, result.output
+    assert "points.csv: cannot write" in result.stderr and "No space left" in result.stderr
+    assert json.loads(result.stdout)["num_points"] > 0  # the figures came first

@@ -174,3 +174,40 @@ def test_cli_prints_per_camera_lines_and_refuses_pipeline_options_alone(sim_root
         assert result.exit_code != 0 and "go with --pipeline" in result.output
     result = runner.invoke(app, [*args, "--tracks", "gt"])
     assert result.exit_code != 0 and "choose hybrid, klt, events" in result.output
+
+
+def test_pipeline_out_is_checked_before_and_written_after_the_result(
+    sim_root, tmp_path, monkeypatch
+):
+    """--pipeline with an --out that cannot be a folder fails before the tracking (exit 2, one
+    line); a write that fails at the end comes after the printed result (exit 2, one line)."""
+    import errno
+
+    import evvo.tools.evaluate.pipeline_tracks as pt
+
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    steps = []
+    real_steps = pt.track_steps
+
+    def counted(*args, **kwargs):
+        steps.append(1)
+        return real_steps(*args, **kwargs)
+
+    monkeypatch.setattr(pt, "track_steps", counted)
+    args = ["eval-tracks", "-s", "m3ed/side", "--data-root", str(sim_root), "--pipeline"]
+    args += ["--tracks", "gt", "--t1", "0.2", "--json"]
+    for out in (blocker, blocker / "sub"):
+        result = runner.invoke(app, [*args, "--out", str(out)])
+        assert result.exit_code == 2, result.output
+        assert str(out) in result.stderr and len(result.stderr.strip().splitlines()) == 1
+    assert not steps  # refused before the tracking
+
+    def disk_full(errors, path, *rest):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(pt, "plot_track_errors", disk_full)
+    result = runner.invoke(app, [*args, "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2, result.output
+    assert "track_errors.png: cannot write" in result.stderr and "internal" not in result.output
+    assert json.loads(result.stdout)["num_tracks"] > 10  # the figures came first

@@ -119,3 +119,69 @@ def test_side_by_side_gt_is_judged_only_where_the_event_camera_sees_it(tmp_path)
         assert visible.all()
         assert np.all((uv[span] >= 1) & (uv[span] <= np.array([w - 2, h - 2])))
     assert shortened > 0  # the rig leaves some tracks outside the event image
+
+
+@pytest.fixture(scope="module")
+def side_by_side(tmp_path_factory):
+    from evvo.tools.simulate.config import build_config
+    from evvo.tools.simulate.run import simulate
+
+    root = tmp_path_factory.mktemp("sbs")
+    return simulate(build_config("tiny", name="sb", seed=3, duration_s=0.3), root).data_path
+
+
+def test_tracks_txt_names_the_plane_of_its_coordinates(side_by_side, tmp_path):
+    """events / hybrid on a side-by-side rig track in the rectified event image: tracks.txt
+    says so (it said "the frame camera's raw grid" for every mode); klt stays raw frame px."""
+    runner = CliRunner()
+    headers = {}
+    for mode in ("events", "klt"):
+        out = tmp_path / mode
+        args = ["eval-tracks", "-s", str(side_by_side), "--tracks", mode, "--out", str(out)]
+        result = runner.invoke(app, [*args, "--json"])
+        assert result.exit_code == 0, result.output
+        headers[mode] = (out / "tracks.txt").read_text().splitlines()[0]
+        camera = {"events": "prophesee/left (rectified)", "klt": "ovc/left"}[mode]
+        assert json.loads(result.stdout)["camera"] == camera
+    assert headers["events"].startswith("# id t x y (t in s, x y in px in the event camera's")
+    assert "rectified image, prophesee/left rectified with ovc/left" in headers["events"]
+    assert "raw grid" not in headers["events"]
+    assert headers["klt"] == "# id t x y (t in s, x y in px on the frame camera's raw grid)"
+
+
+def test_eval_tracks_out_is_checked_before_and_written_after_the_result(
+    side_by_side, tmp_path, monkeypatch
+):
+    """An --out that cannot be a folder fails at once (exit 2, one line, no tracking); a write
+    that fails at the end comes after the printed result, as a one-line error (exit 2)."""
+    import errno
+
+    import evvo.tools.evaluate.tracking as tracking
+
+    runner = CliRunner()
+    blocker = tmp_path / "file"
+    blocker.write_text("x")
+    real_klt = tracking.klt_tracks
+    calls = []
+
+    def counted(*args, **kwargs):
+        calls.append(1)
+        return real_klt(*args, **kwargs)
+
+    monkeypatch.setattr(tracking, "klt_tracks", counted)
+    base = ["eval-tracks", "-s", str(side_by_side), "--tracks", "klt", "--json"]
+    for out in (blocker, blocker / "sub"):
+        result = runner.invoke(app, [*base, "--out", str(out)])
+        assert result.exit_code == 2, result.output
+        assert str(out) in result.stderr and len(result.stderr.strip().splitlines()) == 1
+        assert "internal error" not in result.output
+    assert not calls  # refused before the work
+
+    def disk_full(path, *args):
+        raise OSError(errno.ENOSPC, "No space left on device", str(path))
+
+    monkeypatch.setattr(tracking, "write_tracks_txt", disk_full)
+    result = runner.invoke(app, [*base, "--out", str(tmp_path / "o")])
+    assert result.exit_code == 2 and calls
+    assert "tracks.txt: cannot write" in result.stderr and "No space left" in result.stderr
+    assert json.loads(result.stdout)["num_tracks"] > 0  # the figures came first
