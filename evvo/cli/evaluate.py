@@ -32,13 +32,31 @@ AlignOpt = Annotated[
     str, typer.Option("--align", help="se3 | sim3 | none | origin (first pose onto first GT pose)")
 ]
 MaxDiffOpt = Annotated[
-    float, typer.Option("--max-diff", help="largest stamp difference for association, s")
+    float,
+    typer.Option(
+        "--max-diff",
+        help="largest stamp difference for association, s (--gt: evo's nearest stamp; "
+        "--sequence: the estimate at a GT stamp from its poses on it or, interpolated, from "
+        "neighbours both within this)",
+    ),
+]
+MaxGapOpt = Annotated[
+    float,
+    typer.Option(
+        "--max-gap",
+        help="--sequence: also interpolate the estimate at a GT stamp between its two "
+        "neighbours when they are at most this far apart, s (default 0.08: two frame periods, "
+        "for a 25 Hz run against M3ED's 10 Hz GT off the frame grid; not between two poses "
+        "that are both on GT stamps; 0: off)",
+    ),
 ]
 RpeDeltaOpt = Annotated[float, typer.Option("--rpe-delta", help="RPE pair distance")]
 RpeUnitOpt = Annotated[str, typer.Option("--rpe-unit", help="RPE delta unit: frames | m | s")]
 
 
-def _eval_options(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) -> dict:
+def _eval_options(
+    align: str, max_diff: float, rpe_delta: float, rpe_unit: str, max_gap: float
+) -> dict:
     from evvo.errors import ConfigError
     from evvo.tools.evaluate.align import AlignMode
     from evvo.tools.evaluate.metrics import DeltaUnit
@@ -53,9 +71,17 @@ def _eval_options(align: str, max_diff: float, rpe_delta: float, rpe_unit: str) 
         raise ConfigError(f"--rpe-unit '{rpe_unit}': choose frames, m or s") from None
     if not (math.isfinite(max_diff) and max_diff >= 0):
         raise ConfigError(f"--max-diff {max_diff}: must be a finite number >= 0 (seconds)")
+    if not (math.isfinite(max_gap) and max_gap >= 0):
+        raise ConfigError(f"--max-gap {max_gap}: must be a finite number >= 0 (seconds)")
     if not (math.isfinite(rpe_delta) and rpe_delta > 0):
         raise ConfigError(f"--rpe-delta {rpe_delta}: must be a finite number > 0")
-    return {"align_mode": mode, "max_diff_s": max_diff, "rpe_delta": rpe_delta, "rpe_unit": unit}
+    return {
+        "align_mode": mode,
+        "max_diff_s": max_diff,
+        "max_gap_s": max_gap,
+        "rpe_delta": rpe_delta,
+        "rpe_unit": unit,
+    }
 
 
 @app.command(name="eval")
@@ -69,6 +95,7 @@ def eval_(
     data_root: DataRootOpt = None,
     align: AlignOpt = "se3",
     max_diff: MaxDiffOpt = 0.01,
+    max_gap: MaxGapOpt = 0.08,  # tools.evaluate.evaluate.DEFAULT_MAX_GAP_S
     rpe_delta: RpeDeltaOpt = 1.0,
     rpe_unit: RpeUnitOpt = "s",
     out: Annotated[
@@ -89,7 +116,7 @@ def eval_(
     from evvo.tools.evaluate.evaluate import evaluate_files, write_outputs
     from evvo.tools.evaluate.report import format_table
 
-    options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
+    options = _eval_options(align, max_diff, rpe_delta, rpe_unit, max_gap)
     evaluation = evaluate_files(est, gt, sequence, data_root, **options, common_path=common)
     extra = {"common": str(common)} if common is not None else None
     if out is not None:
@@ -145,6 +172,7 @@ def eval_batch(
     resume: Annotated[bool, typer.Option("--resume", help="skip runs evaluated before")] = False,
     align: AlignOpt = "se3",
     max_diff: MaxDiffOpt = 0.01,
+    max_gap: MaxGapOpt = 0.08,  # tools.evaluate.evaluate.DEFAULT_MAX_GAP_S
     rpe_delta: RpeDeltaOpt = 1.0,
     rpe_unit: RpeUnitOpt = "s",
     json_out: JsonOpt = False,
@@ -172,7 +200,7 @@ def eval_batch(
         raise ConfigError("give at least one --run DIR or --sequence SEQ")
     if backend == "ray":
         import_ray()  # a clear error now if Ray is missing
-    options = _eval_options(align, max_diff, rpe_delta, rpe_unit)
+    options = _eval_options(align, max_diff, rpe_delta, rpe_unit, max_gap)
     cfg.output.progress = False
     summary = evaluate_batch(
         runs or [],

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from evvo.errors import EvvoError
+from evvo.sequence.calib import invert_se3
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
 from evvo.tools.evaluate.align import AlignMode
@@ -24,17 +25,37 @@ RUN_TRAJECTORY = "trajectory.tum"
 RUN_INFO = "run.json"
 # part of a saved result's resume key: 2 = path_length_m over the reference's whole path
 # between the first and last pair (before: through the paired stamps only)
-RESULT_VERSION = 2
+# 3 = the estimate also interpolated across gaps up to --max-gap (more GT stamps)
+RESULT_VERSION = 3
+# stamps this close are the same (TUM files and GT stamps carry microseconds)
+EXACT_S = 1e-9
+# slack on --max-gap for float stamps (40 ms steps add up to 0.08000000000000002)
+GAP_TOLERANCE_S = 1e-6
+# the largest gap between two estimate poses that one is interpolated across at a GT stamp:
+# two frame periods at 25 Hz (a `klt` run has a pose at every frame, 40 ms apart)
+DEFAULT_MAX_GAP_S = 0.08
 
 
-def reference_from_sequence(sequence: str, data_root: Path | None, est: Trajectory) -> Trajectory:
-    """GT poses of ``sequence`` at its own stamps inside the estimate's time range."""
+def reference_from_sequence(
+    sequence: str, data_root: Path | None, est: Trajectory, in_estimate_frame: bool = False
+) -> Trajectory:
+    """GT poses of ``sequence`` at its own stamps inside the estimate's time range.
+
+    The GT's world frame is the camera at the first GT stamp; ``trajectory.tum``'s is the camera
+    at the first processed time, its first stamp (cli-contract.md). With
+    ``in_estimate_frame`` the GT is re-based into the estimate's frame: multiplied by the
+    inverse of the GT pose at the estimate's first stamp (interpolated; ``--align none``
+    compares the frames as they are).
+    """
     with Sequence.open(sequence, data_root) as seq:
         gt = seq.pose_gt
         if gt is None:
             raise TrajectoryError(f"sequence '{sequence}': no pose ground truth (a test sequence?)")
     t_gt = gt.t_us / 1e6
-    ref = Trajectory(t_gt, gt.T_world_cam, name=f"{sequence} GT").within(est.t_s[0], est.t_s[-1])
+    T_world_cam = gt.T_world_cam
+    if in_estimate_frame:
+        T_world_cam = invert_se3(_gt_pose_at(gt, est.t_s[0], sequence)) @ T_world_cam
+    ref = Trajectory(t_gt, T_world_cam, name=f"{sequence} GT").within(est.t_s[0], est.t_s[-1])
     if not len(ref):
         raise TrajectoryError(
             f"{est.name}: no stamp inside the GT range [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s of "
@@ -43,23 +64,65 @@ def reference_from_sequence(sequence: str, data_root: Path | None, est: Trajecto
     return ref
 
 
-def estimate_at(est: Trajectory, t_s: np.ndarray, max_diff_s: float) -> Trajectory:
-    """The estimate at stamps ``t_s`` (SE3 interpolation between its two neighbours, both
-    within ``max_diff_s``; stamps without such neighbours are left out)."""
+def _gt_pose_at(gt, t_s: float, sequence: str) -> np.ndarray:
+    """The GT pose (4, 4) at ``t_s``: the GT's own where a GT stamp is there, else interpolated
+    (linear position, slerp); a one-line error outside the GT's time range."""
+    t_gt = gt.t_us / 1e6
+    at = np.flatnonzero(np.abs(t_gt - t_s) <= EXACT_S)
+    if len(at):
+        return gt.T_world_cam[at[0]]
+    if len(gt) < 2 or not (t_gt[0] <= t_s <= t_gt[-1]):
+        raise TrajectoryError(
+            f"--align none: the estimate's first stamp {t_s:.6f} s (the origin of its frame) is "
+            f"outside the GT range [{t_gt[0]:.3f}, {t_gt[-1]:.3f}] s of '{sequence}'; align it "
+            "(se3, sim3 or origin) instead"
+        )
+    return gt.interpolate(np.array([t_s * 1e6]))[0]
+
+
+def estimate_at(
+    est: Trajectory, t_s: np.ndarray, max_diff_s: float, max_gap_s: float = 0.0
+) -> Trajectory:
+    """The estimate at the reference stamps ``t_s`` (sorted) that it covers, SE3-interpolated
+    (linear position, slerp) between its two neighbours; stamps it does not cover are left out.
+
+    A stamp is covered when an estimate pose is on it, when both neighbours are within
+    ``max_diff_s`` of it, or when the neighbours are at most ``max_gap_s`` apart (a 25 Hz
+    estimate, 40 ms between poses, at an M3ED GT stamp off the frame grid). The gap rule skips
+    the stamps between two estimate poses that are both on reference stamps: there the
+    reference is at least as dense as the estimate (a 100 Hz GT, a 25 Hz run), which is
+    compared at its own stamps, as before the gap rule.
+    """
     from evvo.sequence.groundtruth import PoseGroundTruth
 
+    t_s = np.asarray(t_s, np.float64)
     i = np.clip(np.searchsorted(est.t_s, t_s, side="right") - 1, 0, len(est) - 1)
     j = np.minimum(i + 1, len(est) - 1)
-    exact = np.abs(est.t_s[i] - t_s) <= 1e-9
+    exact = np.abs(est.t_s[i] - t_s) <= EXACT_S
     bracketed = (est.t_s[i] <= t_s) & (est.t_s[j] >= t_s)
     close = (t_s - est.t_s[i] <= max_diff_s) & (est.t_s[j] - t_s <= max_diff_s)
     keep = exact | (bracketed & close)
+    if max_gap_s > 0 and len(est) >= 2:
+        on_ref = _on_stamps(est.t_s, t_s)
+        gap = est.t_s[j] - est.t_s[i]
+        spanned = (j > i) & (gap <= max_gap_s + GAP_TOLERANCE_S) & ~(on_ref[i] & on_ref[j])
+        keep |= bracketed & spanned
     if len(est) < 2:  # a single pose: the stamps it is at
         return Trajectory(t_s[keep], est.T_world_cam[np.zeros(int(keep.sum()), int)], est.name)
     t_us = np.round(est.t_s * 1e6).astype(np.int64)
     unique = np.concatenate([[True], np.diff(t_us) > 0])
     poses = PoseGroundTruth(t_us=t_us[unique], T_world_cam=est.T_world_cam[unique])
     return Trajectory(t_s[keep], poses.interpolate(t_s[keep] * 1e6), name=est.name)
+
+
+def _on_stamps(t_s: np.ndarray, stamps: np.ndarray) -> np.ndarray:
+    """(N,) bool: which of ``t_s`` is (within :data:`EXACT_S`) one of the sorted ``stamps``."""
+    if not len(stamps):
+        return np.zeros(len(t_s), bool)
+    k = np.searchsorted(stamps, t_s)
+    below = np.abs(t_s - stamps[np.maximum(k - 1, 0)]) <= EXACT_S
+    above = np.abs(stamps[np.minimum(k, len(stamps) - 1)] - t_s) <= EXACT_S
+    return below | above
 
 
 def evaluate_files(
@@ -72,11 +135,16 @@ def evaluate_files(
     rpe_delta: float = 1.0,
     rpe_unit: DeltaUnit = DeltaUnit.s,
     common_path: Path | None = None,
+    max_gap_s: float = DEFAULT_MAX_GAP_S,
 ) -> Evaluation:
     """Evaluate a TUM estimate against a TUM reference or a sequence's GT; with
     ``common_path``, only at the reference stamps where that other estimate is evaluated too
     (two runs at the same times, e.g. 100 Hz `hybrid` poses against 25 Hz `klt` ones); the
-    path length stays the reference's over the span of the pairs, at all its stamps."""
+    path length stays the reference's over the span of the pairs, at all its stamps.
+
+    With ``sequence``, at the GT's stamps, the estimate interpolated there (:func:`estimate_at`
+    with ``max_diff_s`` and ``max_gap_s``); with ``align_mode`` none, the GT re-based into the
+    estimate's frame (:func:`reference_from_sequence`)."""
     if (gt_path is None) == (sequence is None):
         raise TrajectoryError("give exactly one of --gt FILE.tum and --sequence SEQ")
     est = read_tum(est_path, name=str(est_path))
@@ -87,27 +155,41 @@ def evaluate_files(
             return evaluate(ref, est, align_mode, max_diff_s, rpe_delta, rpe_unit)
         ref_c, est_c = _common_pairs(ref, est, other, max_diff_s)
         return evaluate(ref_c, est_c, align_mode, max_diff_s, rpe_delta, rpe_unit, path_ref=ref)
-    # at the GT's own stamps: interpolating a 10 Hz GT to a 100 Hz estimate would add
-    # the GT's interpolation error; the estimate is interpolated over max_diff at most
-    ref = reference_from_sequence(sequence, data_root, est)
-    est_at = _estimate_at_gt(est, ref, sequence, max_diff_s)
+    # at the GT's own stamps: interpolating a 10 Hz GT to a 100 Hz estimate would add the GT's
+    # interpolation error; the estimate is interpolated between neighbours within max_diff,
+    # or across a gap of at most max_gap (M3ED's GT is not on the frame grid)
+    # only the unaligned comparison depends on the frame: se3 / sim3 / origin align the first
+    # pose or the whole path, and the RPE and drift are relative
+    ref = reference_from_sequence(
+        sequence, data_root, est, in_estimate_frame=align_mode == AlignMode.none
+    )
+    est_at = _estimate_at_gt(est, ref, sequence, max_diff_s, max_gap_s)
     if other is not None:
-        stamps = _estimate_at_gt(other, ref, sequence, max_diff_s).t_s
+        stamps = _estimate_at_gt(other, ref, sequence, max_diff_s, max_gap_s).t_s
         est_at = est_at.subset(np.flatnonzero(np.isin(est_at.t_s, stamps)))
         if not len(est_at):
             raise TrajectoryError(
                 f"no GT stamp of '{sequence}' where both {est_path} and {common_path} have an "
-                f"estimate (neighbours within {max_diff_s} s)"
+                f"estimate ({_coverage_rule(max_diff_s, max_gap_s)})"
             )
     return evaluate(ref, est_at, align_mode, max_diff_s, rpe_delta, rpe_unit)
 
 
-def _estimate_at_gt(est: Trajectory, ref: Trajectory, sequence: str, max_diff_s: float):
+def _coverage_rule(max_diff_s: float, max_gap_s: float) -> str:
+    rule = f"neighbours within {max_diff_s} s"
+    return rule + (f" or at most {max_gap_s} s apart" if max_gap_s > 0 else "")
+
+
+def _estimate_at_gt(
+    est: Trajectory, ref: Trajectory, sequence: str, max_diff_s: float, max_gap_s: float
+) -> Trajectory:
     """:func:`estimate_at` the GT stamps; a one-line error if it has none of them."""
-    at = estimate_at(est, ref.t_s, max_diff_s)
+    at = estimate_at(est, ref.t_s, max_diff_s, max_gap_s)
     if not len(at):
+        gap = f", nor two poses at most {max_gap_s} s apart around one" if max_gap_s > 0 else ""
         raise TrajectoryError(
             f"{est.name}: no estimate within {max_diff_s} s of any GT stamp of '{sequence}'"
+            f"{gap} (see --max-diff, --max-gap)"
         )
     return at
 

@@ -380,3 +380,171 @@ def test_eval_batch_runs_the_pipeline(sim_root, tmp_path):
     assert json.loads(again.stdout)["results"][:2] == summary["results"][:2]
     entries = sorted((tmp_path / "b").glob("s1-*/run/run.json"))
     assert len(entries) == 1  # resumed: no second run folder for the same config
+
+
+def _helix(t_s):
+    """(N, 4, 4) poses of a helix (0.2 m radius, 2 rad/s, 0.3 m/s along z), turning at a
+    constant rate: not on a line (se3 needs that), 0.2 mm off its 40 ms chords at most."""
+    from scipy.spatial.transform import Rotation
+
+    t_s = np.asarray(t_s, np.float64)
+    T = np.tile(np.eye(4), (len(t_s), 1, 1))
+    T[:, :3, :3] = Rotation.from_rotvec(np.outer(t_s, [0.1, -0.2, 0.3])).as_matrix()
+    T[:, :3, 3] = np.column_stack([0.2 * np.cos(2 * t_s), 0.2 * np.sin(2 * t_s), 0.3 * t_s])
+    return T
+
+
+def _off_grid_sequence(make_sequence):
+    """2 s of ``make_sequence`` (frames at 1234 us + 40 ms k, 25 Hz) with a 10 Hz GT of the
+    helix at 500 us + 100 ms k, off the frame grid as M3ED's; world: the camera at its first
+    stamp."""
+    from evvo.sequence.calib import invert_se3
+    from evvo.sequence.writer import write_pose_gt
+
+    data = make_sequence(duration_us=2_000_000)
+    t_us = np.arange(0, 2_000_000, 100_000, dtype=np.int64) + 500
+    T = _helix(t_us / 1e6)
+    write_pose_gt(data.parent / f"{data.parent.name}_pose_gt.h5", t_us, invert_se3(T[0]) @ T)
+    return data
+
+
+def _frame_rate_estimate(seq_path, path, first_frame=0, first_s=None, t_us=None):
+    """A 25 Hz estimate of the helix at the sequence's frame stamps (from ``first_frame``; or
+    at ``t_us``), in the frame of the camera at its first stamp, as `evvo run` writes it
+    (cli-contract.md); ``first_s``: one more pose before, at that stamp."""
+    from evvo.sequence.calib import invert_se3
+
+    if t_us is None:
+        with Sequence.open(str(seq_path)) as seq:
+            t_us = seq.frames("ovc/left").ts_us[first_frame:]
+    if first_s is not None:
+        t_us = np.concatenate([[round(first_s * 1e6)], t_us])
+    T = _helix(t_us / 1e6)
+    return write_tum(path, Trajectory(t_us / 1e6, invert_se3(T[0]) @ T))
+
+
+def test_a_25hz_estimate_against_10hz_gt_off_the_frame_grid(make_sequence, tmp_path):
+    """M3ED's GT (10 Hz, lidar) is not on the 25 Hz frame grid: a `klt` run has no pose within
+    --max-diff of any GT stamp. It is interpolated across its 40 ms gaps (--max-gap, 0.08 s)."""
+    data = _off_grid_sequence(make_sequence)
+    est = _frame_rate_estimate(data, tmp_path / "est.tum")
+
+    def ev(*args):
+        return runner.invoke(app, ["eval", "--est", str(est), "-s", str(data), "--json", *args])
+
+    result = ev()
+    assert result.exit_code == 0, result.output
+    report = json.loads(result.stdout)
+    assert report["num_pairs"] == 19  # GT 0.1005 .. 1.9005 s (0.0005 s is before the first pose)
+    # the interpolation's error only: rotations slerp-exact, positions 0.2 mm off at most
+    # (se3 fits the positions: their error tilts the rotation by a hundredth of a degree)
+    assert report["ate_trans_rmse_m"] < 2e-4 and report["ate_rot_rmse_deg"] < 0.05
+    assert report["rpe_trans_rmse_m"] < 3e-4
+    off = ev("--max-gap", "0")  # the rule before --max-gap
+    assert off.exit_code == 2 and "no estimate within 0.01 s of any GT stamp" in off.stderr
+    short = ev("--max-gap", "0.03")  # 40 ms between the poses: too far apart
+    assert short.exit_code == 2 and "nor two poses at most 0.03 s apart" in short.stderr
+    bad = ev("--max-gap", "-1")
+    assert bad.exit_code == 2 and "--max-gap -1" in bad.stderr
+    # one frame missing: an 80 ms gap is still bridged, a 120 ms one is not
+    rows = np.loadtxt(est)
+    holes = tmp_path / "holes.tum"
+    np.savetxt(holes, np.delete(rows, [10, 30, 31], axis=0), fmt="%.9f")
+    with_holes = runner.invoke(app, ["eval", "--est", str(holes), "-s", str(data), "--json"])
+    assert with_holes.exit_code == 0, with_holes.output
+    # GT 1.2005 s lies between the poses at 1.161234 and 1.281234 s (120 ms apart)
+    assert json.loads(with_holes.stdout)["num_pairs"] == 18
+    # eval-batch has the same default: the run is evaluated
+    run = tmp_path / "run"
+    run.mkdir()
+    (run / "trajectory.tum").write_bytes(est.read_bytes())
+    (run / "run.json").write_text(json.dumps({"sequence": str(data), "status": "ok"}))
+    summary = evaluate_batch([run], tmp_path / "batch", workers=1)
+    assert summary["results"][0]["status"] == "ok", summary["results"][0]["error"]
+    assert summary["results"][0]["ate_trans_rmse_m"] == report["ate_trans_rmse_m"]
+
+
+def test_the_gap_rule_leaves_gt_on_the_estimates_stamps_as_before():
+    """Where every GT stamp is an estimate stamp (a 100 Hz run, 10 or 100 Hz GT), or every
+    estimate stamp a GT stamp (100 Hz GT, a 25 Hz run: compared at the run's own stamps), the
+    estimate at the GT stamps is what it was without --max-gap, to the bit."""
+    from evvo.tools.evaluate.evaluate import estimate_at
+
+    rng = np.random.default_rng(5)
+
+    def walk(t_s):
+        T = np.tile(np.eye(4), (len(t_s), 1, 1))
+        T[:, :3, 3] = np.cumsum(rng.normal(0, 0.01, (len(t_s), 3)), axis=0)
+        return Trajectory(t_s, T)
+
+    t100 = np.round(np.arange(0, 2.0, 0.01), 6)
+    cases = [
+        (walk(t100), t100[::10]),  # 100 Hz estimate, 10 Hz GT on its stamps
+        (walk(t100), t100),  # the same stamps
+        (walk(t100[::4]), t100),  # 25 Hz estimate, 100 Hz GT
+        (walk(np.delete(t100[::4], [7, 20])), t100),  # ... with two frames missing
+    ]
+    for est, gt_t in cases:
+        old = estimate_at(est, gt_t, 0.01, max_gap_s=0.0)
+        new = estimate_at(est, gt_t, 0.01, max_gap_s=0.08)
+        assert np.array_equal(old.t_s, new.t_s)
+        assert np.array_equal(old.T_world_cam, new.T_world_cam)
+    # 10 Hz GT half off a 25 Hz estimate's grid (the simulator's default rates): the stamps on
+    # it are as before, the ones between two frames are added
+    est = walk(t100[::4])
+    old = estimate_at(est, t100[::10], 0.01, max_gap_s=0.0)
+    new = estimate_at(est, t100[::10], 0.01, max_gap_s=0.08)
+    assert len(old) == 10 and len(new) == 20
+    on = np.isin(new.t_s, old.t_s)
+    assert np.array_equal(new.T_world_cam[on], old.T_world_cam)
+
+
+def test_align_none_compares_in_the_estimates_frame(make_sequence, tmp_path):
+    """trajectory.tum's frame is the camera at the first processed time, the GT's the camera at
+    the first GT stamp: with --t0 > 0 they differ, and --align none re-bases the GT at the
+    estimate's first stamp (interpolated). The aligned modes do not depend on it."""
+    data = _off_grid_sequence(make_sequence)
+    # 100 Hz from 0.5205 s, on the GT stamps (500 us + 100 ms k), the first one between two
+    late_us = np.arange(520_500, 2_000_000, 10_000)
+    late = _frame_rate_estimate(data, tmp_path / "late.tum", t_us=late_us)
+
+    def ev(est, align):
+        result = runner.invoke(
+            app, ["eval", "--est", str(est), "-s", str(data), "--align", align, "--json"]
+        )
+        assert result.exit_code == 0, result.output
+        return json.loads(result.stdout)
+
+    none = ev(late, "none")
+    # before: the GT in its own frame, the camera there 0.52 s into the helix (0.3 m, 12 deg
+    # from the GT's origin); now the GT interpolated at that stamp (1 mm off its 100 ms chord
+    # at most) is the origin
+    assert none["num_pairs"] == 14
+    assert none["ate_trans_rmse_m"] < 2e-3 and none["ate_rot_rmse_deg"] < 1e-3
+    for align in ("origin", "se3"):
+        assert ev(late, align)["ate_trans_rmse_m"] < 2e-3
+    # noise: the aligned modes' figures are those of the GT in its own frame
+    from evvo.tools.evaluate.evaluate import estimate_at, reference_from_sequence
+    from evvo.tools.evaluate.metrics import evaluate
+    from evvo.tools.evaluate.trajectory import read_tum
+
+    rows = np.loadtxt(late)
+    rows[:, 1:4] += np.random.default_rng(1).normal(0, 0.01, (len(rows), 3))
+    noisy = tmp_path / "noisy.tum"
+    np.savetxt(noisy, rows, fmt="%.9f")
+    est = read_tum(noisy)
+    own = reference_from_sequence(str(data), None, est)
+    based = reference_from_sequence(str(data), None, est, in_estimate_frame=True)
+    assert not np.allclose(own.T_world_cam, based.T_world_cam, atol=0.1)
+    est_at = estimate_at(est, own.t_s, 0.01, 0.08)
+    for align in (AlignMode.origin, AlignMode.se3, AlignMode.sim3):
+        a = evaluate(own, est_at, align).to_dict()
+        b = evaluate(based, est_at, align).to_dict()
+        for key in ("ate_trans_rmse_m", "ate_rot_rmse_deg", "rpe_trans_rmse_m", "drift_pct"):
+            assert a[key] == pytest.approx(b[key], rel=1e-9, abs=1e-12), (align, key)
+        assert ev(noisy, align.value)["ate_trans_rmse_m"] == a["ate_trans_rmse_m"]
+    # an estimate whose first stamp is before the GT's first: no GT pose to re-base at
+    early = _frame_rate_estimate(data, tmp_path / "early.tum", first_s=0.0)
+    bad = runner.invoke(app, ["eval", "--est", str(early), "-s", str(data), "--align", "none"])
+    assert bad.exit_code == 2 and "outside the GT range" in bad.stderr
+    assert ev(early, "se3")["num_pairs"] == 20  # GT 0.0005 s too, between 0 and 1.234 ms
