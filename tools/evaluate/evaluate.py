@@ -26,7 +26,8 @@ RUN_INFO = "run.json"
 # part of a saved result's resume key: 2 = path_length_m over the reference's whole path
 # between the first and last pair (before: through the paired stamps only)
 # 3 = the estimate also interpolated across gaps up to --max-gap (more GT stamps)
-RESULT_VERSION = 3
+# 4 = a run whose run.json says failed or interrupted is no success
+RESULT_VERSION = 4
 # stamps this close are the same (TUM files and GT stamps carry microseconds)
 EXACT_S = 1e-9
 # slack on --max-gap for float stamps (40 ms steps add up to 0.08000000000000002)
@@ -223,16 +224,21 @@ def evaluate_run(run_dir: Path, out_dir: Path, data_root: Path | None, options: 
     """Evaluate one run folder (``trajectory.tum`` + ``run.json`` naming its sequence).
 
     Never raises for bad input: a failure is returned as ``status: failed`` with a one-line
-    error. A success is also saved as ``out_dir/entry.json`` (with what it depends on), so that
-    ``--resume`` can skip it.
+    error. A run whose run.json has a ``status`` other than ``ok`` (``failed``, ``interrupted``,
+    or still ``running``: a run that was killed) is failed too, with run.json's error; what its
+    partial trajectory scores is still reported (``ate_trans_rmse_m``, ``path_length_m``) but
+    counts in no success. A success is also saved as ``out_dir/entry.json`` (with what it
+    depends on), so that ``--resume`` can skip it.
     """
     run_dir = Path(run_dir).resolve()
     entry = _failed_entry(str(run_dir), None, "")
     entry["error"] = None
+    run_error = None
     try:
         info = _read_run_info(run_dir)
         entry["sequence"] = info["sequence"]
         entry["realtime_factor"] = info.get("realtime_factor")
+        run_error = _run_failure(info)
         root = (run_dir / info["data_root"]).resolve() if info.get("data_root") else data_root
         sequence = info["sequence"]
         if not sequence.startswith("m3ed/") and not Path(sequence).is_absolute():
@@ -242,19 +248,41 @@ def evaluate_run(run_dir: Path, out_dir: Path, data_root: Path | None, options: 
         )
         report = write_outputs(evaluation, out_dir, title=str(info["sequence"]))
         entry.update(
-            status="ok",
+            status="ok" if run_error is None else "failed",
+            error=run_error,
             ate_trans_rmse_m=report["ate_trans_rmse_m"],
             path_length_m=report["path_length_m"],
             report=str(out_dir / "report.json"),
         )
-        (out_dir / "entry.json").write_text(
-            json.dumps({"entry": entry, "key": _resume_key(run_dir, options)})
-        )
+        if run_error is None:
+            (out_dir / "entry.json").write_text(
+                json.dumps({"entry": entry, "key": _resume_key(run_dir, options)})
+            )
     except EvvoError as err:
-        entry["error"] = str(err).splitlines()[0]
+        entry["error"] = _with_run_error(run_error, str(err))
     except Exception as err:
-        entry["error"] = f"internal error: {type(err).__name__}: {err}".splitlines()[0]
+        entry["error"] = _with_run_error(run_error, f"internal error: {type(err).__name__}: {err}")
     return entry
+
+
+def _run_failure(info: dict) -> str | None:
+    """The one-line error of a run whose run.json says it did not finish (``status`` other
+    than ``ok``), else None; a run.json without ``status`` (written by hand) is taken as ok."""
+    status = info.get("status", "ok")
+    if status == "ok":
+        return None
+    error = info.get("error")
+    if status == "running":
+        error = "run.json still says running (the run was killed, or is not done yet)"
+    detail = str(error).splitlines()[0] if error else "no error given in run.json"
+    return f"run {status}: {detail}"
+
+
+def _with_run_error(run_error: str | None, error: str) -> str:
+    """The run's own error first (why it is failed), then why its partial trajectory could not
+    be evaluated; one line."""
+    error = error.splitlines()[0] if error else "failed"
+    return error if run_error is None else f"{run_error}; not evaluated: {error}"
 
 
 def _resume_key(run_dir: Path, options: dict) -> dict:
@@ -301,6 +329,8 @@ def _read_run_info(run_dir: Path) -> dict:
         raise TrajectoryError(f"{path}: 'realtime_factor' must be a number")
     if info.get("data_root") is not None and not isinstance(info["data_root"], str):
         raise TrajectoryError(f"{path}: 'data_root' must be a string")
+    if "status" in info and not isinstance(info["status"], str):
+        raise TrajectoryError(f"{path}: 'status' must be a string")
     return info
 
 

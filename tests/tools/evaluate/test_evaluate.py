@@ -376,10 +376,19 @@ def test_eval_batch_runs_the_pipeline(sim_root, tmp_path):
     assert "broken_data.h5" in summary["results"][2]["error"]
     for r in summary["results"][:2]:
         assert r["ate_trans_rmse_m"] < 0.02 and r["realtime_factor"] > 0
+    # what each finished run wrote, and when: a run folder per sequence (its name is a hash of
+    # the sequence and the config, so a second run would write into the same folder)
+    written = {
+        path: path.stat().st_mtime_ns
+        for name in ("s1", "s2")
+        for path in (tmp_path / "b").glob(f"{name}-*/run/*")
+        if path.name in ("run.json", "trajectory.tum")
+    }
+    assert len(written) == 4
     again = runner.invoke(app, [*args, "--json", "--resume"])
     assert json.loads(again.stdout)["results"][:2] == summary["results"][:2]
-    entries = sorted((tmp_path / "b").glob("s1-*/run/run.json"))
-    assert len(entries) == 1  # resumed: no second run folder for the same config
+    # resumed: the finished runs were not run again (their files untouched)
+    assert {path: path.stat().st_mtime_ns for path in written} == written
 
 
 def _helix(t_s):
@@ -548,3 +557,41 @@ def test_align_none_compares_in_the_estimates_frame(make_sequence, tmp_path):
     bad = runner.invoke(app, ["eval", "--est", str(early), "-s", str(data), "--align", "none"])
     assert bad.exit_code == 2 and "outside the GT range" in bad.stderr
     assert ev(early, "se3")["num_pairs"] == 20  # GT 0.0005 s too, between 0 and 1.234 ms
+
+
+def test_eval_batch_a_failed_or_interrupted_run_is_no_success(sim_root, tmp_path):
+    """run.json's status: a run that failed or was interrupted is reported failed with its
+    error; its partial trajectory's ATE is shown but not averaged into the summary."""
+    est = _noisy_estimate(sim_root, "s1", 0.01, tmp_path / "e.tum")
+    good = _run_folder(tmp_path, "good", "m3ed/s1", est)
+    runs = [good]
+    for status, error in (("interrupted", "interrupted (Ctrl-C)"), ("failed", "gtsam: boom")):
+        run = _run_folder(tmp_path, status, "m3ed/s1", _noisy_estimate(sim_root, "s1", 0.05, est))
+        (run / "run.json").write_text(
+            json.dumps({"sequence": "m3ed/s1", "status": status, "error": error})
+        )
+        runs.append(run)
+    killed = _run_folder(tmp_path, "killed", "m3ed/s1", est)
+    (killed / "run.json").write_text(json.dumps({"sequence": "m3ed/s1", "status": "running"}))
+    gone = _run_folder(tmp_path, "gone", "m3ed/s1")  # failed before it wrote a pose
+    (gone / "run.json").write_text(
+        json.dumps({"sequence": "m3ed/s1", "status": "failed", "error": "no frames"})
+    )
+    runs += [killed, gone]
+    out = tmp_path / "batch"
+    summary = evaluate_batch(runs, out, sim_root, workers=1)
+    results = summary["results"]
+    assert [r["status"] for r in results] == ["ok", "failed", "failed", "failed", "failed"]
+    assert results[1]["error"] == "run interrupted: interrupted (Ctrl-C)"
+    assert results[2]["error"] == "run failed: gtsam: boom"
+    assert "run running" in results[3]["error"] and "killed" in results[3]["error"]
+    assert results[4]["error"].startswith("run failed: no frames; not evaluated: ")
+    assert results[4]["ate_trans_rmse_m"] is None
+    assert all(r["ate_trans_rmse_m"] > 0 for r in results[:4])  # the partial ATE is kept
+    s = summary["summary"]
+    assert s["num_ok"] == 1 and s["num_failed"] == 4
+    assert s["mean_ate_trans_rmse_m"] == results[0]["ate_trans_rmse_m"]
+    # resume evaluates them again (only successes are saved)
+    again = evaluate_batch(runs, out, sim_root, workers=1, resume=True)
+    assert [r["status"] for r in again["results"]] == [r["status"] for r in results]
+    assert not list(out.glob("interrupted-*/entry.json"))
