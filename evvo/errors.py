@@ -32,6 +32,11 @@ class GroundTruthError(SequenceError):
     """Ground truth is missing or cannot serve the request (e.g. a time outside its range)."""
 
 
+class OutputError(EvvoError):
+    """An output folder or file cannot be written (a file in the way, no permission, a full
+    disk); names the path."""
+
+
 class TrackingError(EvvoError):
     """The frontend could not track (runtime failure)."""
 

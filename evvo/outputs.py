@@ -6,7 +6,9 @@
   and turned into a binary PLY at the end.
 
 :func:`output_lock` keeps a second run from writing into the same folder at the same time (the
-two would interleave their streamed files).
+two would interleave their streamed files). :func:`prepare_out_dir` creates and checks an
+output folder before long work, :func:`writing_to` turns a failed write into a one-line
+:class:`~evvo.errors.OutputError` (the evaluation and simulation commands use both).
 """
 
 from __future__ import annotations
@@ -18,7 +20,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evvo.errors import ConfigError
+from evvo.errors import ConfigError, OutputError
 from evvo.tools.evaluate.trajectory import TumWriter
 
 LOCK = ".evvo-run.lock"
@@ -167,3 +169,36 @@ def read_ply_points(path: Path) -> np.ndarray:
     header = data[:end].decode("ascii").splitlines()
     count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
     return np.frombuffer(data[end:], dtype="<f4").reshape(count, 3)
+
+
+def prepare_out_dir(out_dir: Path | str | None) -> Path | None:
+    """``out_dir`` created (with its parents) and checked writable; None stays None.
+
+    Raises:
+        OutputError: it cannot be created (a file in the way, no permission) or written.
+    """
+    if out_dir is None:
+        return None
+    path = Path(out_dir)
+    if path.exists() and not path.is_dir():
+        raise OutputError(f"{path}: exists and is not a folder (the output folder)")
+    try:
+        path.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        raise OutputError(
+            f"{path}: cannot create the output folder ({err.strerror or err})"
+        ) from None
+    if not os.access(path, os.W_OK | os.X_OK):
+        raise OutputError(f"{path}: cannot write into the output folder (permission denied)")
+    return path
+
+
+@contextmanager
+def writing_to(out_dir: Path, what: str = "the outputs") -> Iterator[None]:
+    """Turns an OSError while writing ``what`` into ``out_dir`` into a one-line
+    :class:`OutputError` naming the file."""
+    try:
+        yield
+    except OSError as err:
+        where = err.filename or out_dir
+        raise OutputError(f"{where}: cannot write {what} ({err.strerror or err})") from None

@@ -19,9 +19,9 @@ import numpy as np
 
 from evvo.config import DisparityMethod, EvvoConfig
 from evvo.errors import ConfigError, GroundTruthError
+from evvo.outputs import prepare_out_dir, writing_to
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
-from evvo.tools.evaluate.outdir import prepare_out_dir, writing_to
 
 PE4_PX = 4.0  # 4PE: the share of points off by more than this
 
@@ -202,7 +202,7 @@ def evaluate_disparity(
     maps; with ``by_depth_edge``: the corners on depth edges and the flat ones apart).
 
     ``out_dir`` is created and checked before the work (a one-line
-    :class:`~evvo.tools.evaluate.outdir.OutputError`); ``on_result`` gets the result before
+    :class:`~evvo.errors.OutputError`); ``on_result`` gets the result before
     metrics.json and points.csv are written there (the CLI shows it, so a failing write loses
     no figure)."""
     from evvo.frontend.depth import matcher_class, side_by_side_rectification

@@ -10,6 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from evvo.errors import EvvoError
+from evvo.outputs import prepare_out_dir
 from evvo.sequence.calib import invert_se3
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
@@ -406,12 +407,7 @@ def evaluate_batch(
     out_dir = Path(out_dir).resolve()
     data_root = Path(data_root).resolve() if data_root is not None else None
     config = _absolute_checkpoints(config or {})
-    try:
-        out_dir.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise TrajectoryError(
-            f"{out_dir}: cannot create the output folder ({err.strerror})"
-        ) from None
+    prepare_out_dir(out_dir)
     options = options or {}
     # key -> (job, job arguments, run folder, output folder)
     targets: dict[str, tuple] = {}

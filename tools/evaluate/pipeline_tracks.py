@@ -39,11 +39,11 @@ from evvo.config import EvvoConfig, TrackMode
 from evvo.errors import GroundTruthError
 from evvo.frontend.depth import MAP_CAMERA, GTDepth
 from evvo.frontend.track_sources import track_steps
+from evvo.outputs import prepare_out_dir, writing_to
 from evvo.pipeline import time_span_us
 from evvo.progress import ProgressBar
 from evvo.sequence.calib import undistort_points
 from evvo.sequence.m3ed import Sequence
-from evvo.tools.evaluate.outdir import prepare_out_dir, writing_to
 from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.run import recorded_motion
 
@@ -226,7 +226,7 @@ def evaluate_pipeline_tracks(
 
     Returns the summary (overall and per camera; times in s from the sequence's start); with
     ``out_dir`` (created and checked before the work: a one-line
-    :class:`~evvo.tools.evaluate.outdir.OutputError`) also writes it as ``metrics.json``, the
+    :class:`~evvo.errors.OutputError`) also writes it as ``metrics.json``, the
     observations to ``track_errors.csv`` and a plot of the errors over time,
     ``track_errors.png``. ``on_result`` gets the summary before those files are written (the
     CLI shows it there, so a failing write loses no figure).

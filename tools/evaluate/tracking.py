@@ -25,9 +25,9 @@ from evvo.config import TrackerConfig
 from evvo.errors import GroundTruthError, TrackingError
 from evvo.frontend import klt
 from evvo.frontend.tracker import inside_image
+from evvo.outputs import prepare_out_dir, writing_to
 from evvo.sequence.m3ed import Sequence
 from evvo.sequence.tracks_gt import TracksGroundTruth
-from evvo.tools.evaluate.outdir import prepare_out_dir, writing_to
 
 THRESHOLDS_PX = np.arange(1, 32, dtype=np.float64)
 
@@ -224,7 +224,7 @@ def evaluate_tracks(
     """``evvo eval-tracks``: the paper's tracking metrics of one tracker mode on a sequence.
 
     With ``out_dir`` (created and checked before the work: a one-line
-    :class:`~evvo.tools.evaluate.outdir.OutputError`): ``tracks.txt`` (``id t x y`` per line, t
+    :class:`~evvo.errors.OutputError`): ``tracks.txt`` (``id t x y`` per line, t
     in s, sub-pixel x y in the plane the tracks are judged in, ``camera``) and
     ``metrics.json``. ``on_result`` gets the result before those files are written (the CLI
     shows it there, so a failing write loses no figure).

@@ -17,7 +17,8 @@ from pathlib import Path
 import h5py
 import numpy as np
 
-from evvo.errors import ConfigError, EvvoError, SequenceError
+from evvo.errors import EvvoError, SequenceError
+from evvo.outputs import prepare_out_dir
 from evvo.progress import ProgressBar
 from evvo.sequence.events import EventStream
 from evvo.sequence.naming import paths_for
@@ -271,12 +272,7 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
     start = time.perf_counter()
     folder = Path(out_root) / cfg.name
     data_path = folder / f"{cfg.name}_data.h5"
-    try:
-        folder.mkdir(parents=True, exist_ok=True)
-    except OSError as err:
-        raise ConfigError(
-            f"{folder}: cannot create the output folder ({err.strerror or err})"
-        ) from None
+    prepare_out_dir(folder)
     # written last, it marks a finished sequence (simulate-batch reuses those): gone while the
     # files it describes are replaced
     (folder / f"{cfg.name}_simulation.json").unlink(missing_ok=True)
