@@ -5,6 +5,10 @@ one image axis, so a feature's event-image position and frame-image position dif
 disparity along that axis. On M3ED's rig the frame camera sits above the event camera, so the axis
 is vertical (``v``); the axis is read from the geometry, never assumed.
 
+The rotations come from ``cv2.stereoRectify``; the shared intrinsics from each camera's own
+image (their valid regions in the rectified frame), since OpenCV takes one image size for both
+and M3ED's frame camera (1280x800) differs from its event camera (1280x720).
+
 Disparity sign convention: ``d > 0`` for points in front of the cameras,
 ``d = f * baseline_m / Z`` and ``frame_coord = event_coord - disparity_sign * d`` along the axis.
 """
@@ -139,17 +143,79 @@ class StereoRectification:
         return self.disparity_sign * (e - f)
 
 
+def _region_in_rectified(
+    cam: CameraCalibration, R_rect_cam: np.ndarray, samples: int = 64
+) -> tuple[np.ndarray, np.ndarray]:
+    """The camera's image seen in its rectified frame, in normalised coordinates (x/z, y/z):
+    the largest axis-aligned rectangle inside it (``inner``) and the smallest around it
+    (``outer``), each ``(x0, y0, x1, y1)``, from points along its border."""
+    w, h = cam.resolution
+    xs, ys = np.linspace(-0.5, w - 0.5, samples), np.linspace(-0.5, h - 0.5, samples)
+    edges = [  # left, right, top, bottom
+        np.c_[np.full(samples, -0.5), ys],
+        np.c_[np.full(samples, w - 0.5), ys],
+        np.c_[xs, np.full(samples, -0.5)],
+        np.c_[xs, np.full(samples, h - 0.5)],
+    ]
+    left, right, top, bottom = (
+        cv2.undistortPoints(e.reshape(-1, 1, 2), cam.K, cam.distortion, R=R_rect_cam).reshape(-1, 2)
+        for e in edges
+    )
+    inner = np.array([left[:, 0].max(), top[:, 1].max(), right[:, 0].min(), bottom[:, 1].min()])
+    every = np.concatenate([left, right, top, bottom])
+    outer = np.array([*every.min(axis=0), *every.max(axis=0)])
+    return inner, outer
+
+
+def _each_camera_K(
+    event: CameraCalibration,
+    frame: CameraCalibration,
+    R1: np.ndarray,
+    R2: np.ndarray,
+    alpha: float,
+    size: tuple[int, int],
+) -> np.ndarray:
+    """The rectified intrinsics (3, 3) from each camera's own image: at ``alpha`` 0 the
+    rectified image is the largest that both cameras see everywhere (the intersection of their
+    inner rectangles), at 1 the smallest that holds all of both images (their outer ones),
+    centred on that region; in between, focal length and centre are interpolated."""
+    (in_e, out_e), (in_f, out_f) = _region_in_rectified(event, R1), _region_in_rectified(frame, R2)
+    both = np.r_[np.maximum(in_e[:2], in_f[:2]), np.minimum(in_e[2:], in_f[2:])]
+    around = np.r_[np.minimum(out_e[:2], out_f[:2]), np.maximum(out_e[2:], out_f[2:])]
+    if np.any(both[2:] <= both[:2]):
+        raise CalibrationError(f"{event.name} / {frame.name}: the two views do not overlap")
+    w, h = size
+
+    def fitted(region: np.ndarray, choose) -> tuple[float, np.ndarray]:
+        f = float(choose(w / (region[2] - region[0]), h / (region[3] - region[1])))
+        centre = np.array([(w - 1) / 2, (h - 1) / 2]) - f * (region[:2] + region[2:]) / 2
+        return f, centre
+
+    f0, c0 = fitted(both, max)  # the image inside the region in both directions
+    f1, c1 = fitted(around, min)  # the region inside the image in both directions
+    a = float(np.clip(alpha, 0.0, 1.0))
+    f, c = (1 - a) * f0 + a * f1, (1 - a) * c0 + a * c1
+    return np.array([[f, 0.0, c[0]], [0.0, f, c[1]], [0.0, 0.0, 1.0]])
+
+
 def rectify_pair(
     event: CameraCalibration,
     frame: CameraCalibration,
     alpha: float = 0.0,
     size: tuple[int, int] | None = None,
+    each_camera: bool = True,
 ) -> StereoRectification:
     """Rectify an event camera / frame camera pair (``cv2.stereoRectify``).
 
     Args:
         alpha: 0 keeps only valid pixels, 1 keeps all source pixels (OpenCV's free scaling).
         size: rectified image size ``(width, height)``; default the event camera's resolution.
+        each_camera: the rectified intrinsics from each camera's own image size
+            (:func:`_each_camera_K`, the default). ``cv2.stereoRectify`` (False: its
+            intrinsics, as before 2026-12-25) takes one size for both, the event camera's, so a
+            frame camera of another size (M3ED: 1280x800 beside 1280x720) counts as cropped to
+            it and the crop is tighter than needed: at ``alpha`` 0 it kept 80 % of the event
+            camera's pixels on the M3ED rig, 94 % from each camera's own size.
     """
     T_frame_event = frame.T_this_other(event)
     R = np.ascontiguousarray(T_frame_event[:3, :3])
@@ -176,6 +242,8 @@ def rectify_pair(
     K_rect = P1[:, :3].copy()
     # P2[:, 3] = K_rect @ t_rect: the rectified translation from event to frame camera.
     t_rect = np.linalg.solve(P2[:, :3], P2[:, 3])
+    if each_camera:
+        K_rect = _each_camera_K(event, frame, R1, R2, alpha, size)
     axis = DisparityAxis(int(np.argmax(np.abs(t_rect[:2]))))
     # u_frame = u_event + f * t_axis / Z, so d = f * b / Z when d = -sign(t_axis) * (u_e - u_f).
     sign = -1 if t_rect[axis] > 0 else 1

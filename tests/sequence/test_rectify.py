@@ -101,3 +101,37 @@ def test_aligned_rig_has_no_baseline(rig):
     event, _ = rig
     with pytest.raises(CalibrationError, match="no stereo baseline"):
         rectify_pair(event, dataclasses.replace(event, name="ovc/left"))
+
+
+def _share_inside(points: np.ndarray, size: tuple[int, int], tol: float = 1e-3) -> float:
+    w, h = size
+    x, y = points[:, 0], points[:, 1]
+    return float(
+        np.mean((x >= -0.5 - tol) & (x <= w - 0.5 + tol) & (y >= -0.5 - tol) & (y <= h - 0.5 + tol))
+    )
+
+
+def test_each_camera_rectification_fits_both_images_of_different_sizes():
+    """M3ED's pair: a 1280x800 frame camera beside the 1280x720 event camera. OpenCV takes one
+    image size for both, so the frame camera counts as 720 rows and the crop at ``alpha`` 0
+    leaves out a fifth of the event camera. From each camera's own size, every rectified pixel
+    is still inside both images, far more of the event camera is in view, and at ``alpha`` 1
+    every pixel of both images is in the rectified one."""
+    from evvo.tools.simulate.config import preset
+    from evvo.tools.simulate.rig import build_rig
+
+    event, frame = build_rig(preset("m3ed").rig)
+    in_view = {}
+    for each in (False, True):
+        rect = rectify_pair(event, frame, 0.0, each_camera=each)
+        w, h = rect.size
+        u, v = np.meshgrid(np.arange(w), np.arange(h))
+        pixels = np.column_stack([u.ravel(), v.ravel()]).astype(np.float64)
+        for cam, rc in ((event, rect.event), (frame, rect.frame)):
+            assert _share_inside(rc.unrectify_points(pixels[::7]), cam.resolution) == 1.0
+        in_view[each] = _share_inside(rect.event.rectify_points(_grid(event)), rect.size)
+    assert in_view[False] < 0.82 and in_view[True] > 0.92, in_view
+    whole = rectify_pair(event, frame, 1.0, each_camera=True)
+    for cam, rc in ((event, whole.event), (frame, whole.frame)):
+        assert _share_inside(rc.rectify_points(_grid(cam)), whole.size) == 1.0
+    assert whole.axis == DisparityAxis.v and whole.focal_px < rect.focal_px  # zoomed out
