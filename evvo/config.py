@@ -114,7 +114,11 @@ class DataConfig(_Section):
         True, description="decode LZF event chunks with liblzf when python-lzf is installed"
     )
     rectify_alpha: float = Field(
-        0.0, ge=-1.0, le=1.0, description="cv2.stereoRectify alpha: 0 valid pixels only, 1 all"
+        0.0,
+        ge=0.0,
+        le=1.0,
+        description="rectified crop: 0 valid pixels of both cameras only, 1 every pixel of both, "
+        "in between interpolated (as cv2.stereoRectify's alpha)",
     )
 
     @model_validator(mode="after")

@@ -280,7 +280,9 @@ class LearnedMatcher:
             )
             if c.near_check_min_margin is not None:
                 veto &= ~(score_at_learned >= score - c.near_check_min_margin)
-        self.num_checked += len(d)
+        answered = np.isfinite(d)  # no learned answer (no events): nothing to check
+        veto &= answered
+        self.num_checked += int(answered.sum())
         self.num_vetoed += int(veto.sum())
         self.last_check = {
             "learned_px": d.copy(),

@@ -106,6 +106,7 @@ def test_cross_field_check():
         ("- a\n- b\n", "must hold a mapping"),
         ("tracker:\n  patch_size_px: 2\n", "tracker.patch_size_px"),
         ("tracker:\n  patch_size_px: 15\n", "tracker.patch_size_px.*31"),
+        ("data:\n  rectify_alpha: -1\n", "data.rectify_alpha"),
     ],
 )
 def test_bad_files(tmp_path, text, message):

@@ -65,9 +65,11 @@ class RectifiedCamera:
 
     def maps(self) -> tuple[np.ndarray, np.ndarray]:
         """(map_u, map_v), each (H_rect, W_rect) float32: raw position of every rectified pixel
-        (``cv2.initUndistortRectifyMap``; built once)."""
+        (``cv2.initUndistortRectifyMap``; built once). A position within half a pixel outside
+        the raw image (inside its pixel area, outside its pixel centres) is moved onto the
+        border centre, so the bilinear sample does not blend in the black outside."""
         if self._maps is None:
-            self._maps = cv2.initUndistortRectifyMap(
+            map_u, map_v = cv2.initUndistortRectifyMap(
                 self.calib.K,
                 self.calib.distortion,
                 self.R_rect_cam,
@@ -75,6 +77,11 @@ class RectifiedCamera:
                 self.size,
                 cv2.CV_32FC1,
             )
+            w, h = self.calib.resolution
+            for m, n in ((map_u, w), (map_v, h)):
+                edge = (m >= -0.5) & (m <= n - 0.5)
+                np.clip(m, 0, n - 1, out=m, where=edge)
+            self._maps = (map_u, map_v)
         return self._maps
 
     def rectify_image(self, image: np.ndarray, interpolation: int = cv2.INTER_LINEAR) -> np.ndarray:
@@ -157,9 +164,9 @@ def _region_in_rectified(
         np.c_[xs, np.full(samples, -0.5)],
         np.c_[xs, np.full(samples, h - 0.5)],
     ]
+    # converged, not cv2's 5 iterations: those miss by pixels where the distortion is strong
     left, right, top, bottom = (
-        cv2.undistortPoints(e.reshape(-1, 1, 2), cam.K, cam.distortion, R=R_rect_cam).reshape(-1, 2)
-        for e in edges
+        undistort_points(e, cam.K, cam.distortion, R_rect_cam) for e in edges
     )
     inner = np.array([left[:, 0].max(), top[:, 1].max(), right[:, 0].min(), bottom[:, 1].min()])
     every = np.concatenate([left, right, top, bottom])

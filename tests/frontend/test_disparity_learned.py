@@ -327,6 +327,27 @@ def test_first_frame_sees_the_events_after_it_mirrored_in_time(held_out):
         assert t0 == 0 and np.all(events_1x[1] >= 0)
 
 
+def test_near_check_counts_only_features_with_a_learned_answer():
+    """A feature without a learned answer (no events in its strip: NaN) is neither checked nor
+    left out by the near check, even where the classical matcher finds a near surface."""
+    import types
+
+    import numpy as np
+
+    from evvo.config import EvvoConfig
+    from evvo.frontend.disparity_learned import LearnedMatcher
+
+    m = LearnedMatcher.__new__(LearnedMatcher)  # only the check's own state
+    m.config = EvvoConfig().disparity
+    m.num_checked = m.num_vetoed = 0
+    m._level = lambda frame, k: (None, None)
+    near = (np.array([40.0, 120.0]), np.array([0.95, 0.95]), np.array([0.95, np.nan]))
+    m.near_check = types.SimpleNamespace(scored=lambda *args, **kwargs: near)
+    d = m._checked_near(types.SimpleNamespace(t_us=0), np.zeros((2, 2)), np.array([40.0, np.nan]))
+    assert d[0] == 40.0 and np.isnan(d[1])
+    assert (m.num_checked, m.num_vetoed) == (1, 0)
+
+
 def test_near_check_leaves_out_learned_answers_that_miss_a_near_classical_match(held_out):
     """The near check (``disparity.near_check_min_px``) removes a learned disparity only where
     the classical matcher finds a near surface (at least the threshold, scored well enough) and

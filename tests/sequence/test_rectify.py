@@ -135,3 +135,30 @@ def test_each_camera_rectification_fits_both_images_of_different_sizes():
     for cam, rc in ((event, whole.event), (frame, whole.frame)):
         assert _share_inside(rc.rectify_points(_grid(cam)), whole.size) == 1.0
     assert whole.axis == DisparityAxis.v and whole.focal_px < rect.focal_px  # zoomed out
+
+
+def test_each_camera_rectification_with_strong_distortion_and_half_pixel_borders():
+    """Strong barrel distortion: the border points are undistorted to convergence (cv2's five
+    iterations miss the corners by pixels), so at ``alpha`` 1 every pixel of both images still
+    lands inside. At ``alpha`` 0 a constant image rectifies to that constant everywhere (a map
+    within half a pixel outside the pixel centres is moved onto the border, not blended with
+    the black outside)."""
+    from evvo.tools.simulate.config import preset
+    from evvo.tools.simulate.rig import build_rig
+
+    event, frame = build_rig(preset("m3ed").rig)
+    strong = dataclasses.replace(frame, distortion=np.array([-0.45, 0.15, 0.0004, -0.0002]))
+    whole = rectify_pair(event, strong, 1.0)
+    for cam, rc in ((event, whole.event), (strong, whole.frame)):
+        assert _share_inside(rc.rectify_points(_grid(cam)), whole.size) == 1.0
+    T = np.eye(4)
+    T[:3, 3] = [0.0, -0.07, 0.0]
+    k = np.array([-0.2, 0.05, 0.0, 0.0])
+    a, b = (
+        dataclasses.replace(event, distortion=k),
+        dataclasses.replace(event, name="ovc/left", distortion=k, T_pl_cam=T),
+    )
+    rect = rectify_pair(a, b, 0.0)
+    for rc in (rect.event, rect.frame):
+        w, h = rc.calib.resolution
+        assert rc.rectify_image(np.full((h, w), 200, np.uint8)).min() == 200
