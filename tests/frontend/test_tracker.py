@@ -233,8 +233,14 @@ def test_tracks_without_events_do_not_move():
     start = np.array([[32.0, 24.0], [100.0, 24.0]])  # events only around the first
     tracker.add(np.array([0, 1]), start, frame, 0)
     rng = np.random.default_rng(1)
+    kept = []
     for k in range(4):
         assert tracker.step(*_sparse_window(rng, 10_000 * k, n=200))
+        h, c = tracker.tracks.state.lstm
+        kept.append((h[1].clone(), c[1].clone(), h[0].clone()))
+    # after its first step (no state to keep yet) the eventless track keeps its state
+    assert all(torch.equal(kept[1][i], kept[3][i]) for i in (0, 1))
+    assert not torch.equal(kept[1][2], kept[3][2])  # the other one's moves on
     moved = np.linalg.norm(tracker.tracks.uv - start, axis=1)
     assert moved[0] > 1e-3 and moved[1] == 0.0, moved
     assert len(tracker.history[1]) == 5  # recorded at every step, in place
