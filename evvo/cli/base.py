@@ -104,6 +104,19 @@ def print_json(data: Any) -> None:
     typer.echo(json.dumps(data, indent=2, default=str))
 
 
+def result_printer(json_out: bool, as_text: Callable[[dict], None]) -> Callable[[dict], None]:
+    """What shows a command's result: as JSON with ``--json``, else ``as_text``. The evaluation
+    commands call it before they write ``--out``, so a failing write loses no figure."""
+
+    def show(result: dict) -> None:
+        if json_out:
+            print_json(result)
+        else:
+            as_text(result)
+
+    return show
+
+
 @app.callback()
 def _main(
     debug: Annotated[bool, typer.Option("--debug", help="show tracebacks and debug logs")] = False,

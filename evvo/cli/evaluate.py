@@ -21,6 +21,7 @@ from evvo.cli.base import (
     app,
     handle_errors,
     print_json,
+    result_printer,
     run_config,
     show_progress,
 )
@@ -290,19 +291,17 @@ def eval_tracks(
     from evvo.tools.evaluate.tracking import evaluate_tracks
 
     cfg = load_config(config_file, overrides or [])
-
-    def show(result: dict) -> None:  # before --out is written: a failing write loses nothing
-        if json_out:
-            print_json(result)
-            return
-        typer.echo(
-            f"{result['num_tracks']} GT tracks, {tracks} on {result['camera']}: expected feature "
-            f"age {result['expected_feature_age']:.3f}, feature age {result['feature_age']:.3f}, "
-            f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px); zero "
-            f"motion: expected feature age {result['zero_motion_expected_feature_age']:.3f}"
-        )
-
+    show = result_printer(json_out, lambda result: _print_tracks(result, tracks))
     evaluate_tracks(sequence, data_root, tracks, cfg.tracker, cfg.data.window_us, out, show)
+
+
+def _print_tracks(result: dict, tracks: str) -> None:
+    typer.echo(
+        f"{result['num_tracks']} GT tracks, {tracks} on {result['camera']}: expected feature "
+        f"age {result['expected_feature_age']:.3f}, feature age {result['feature_age']:.3f}, "
+        f"inlier ratio {result['inlier_ratio']:.3f} (means over thresholds 1..31 px); zero "
+        f"motion: expected feature age {result['zero_motion_expected_feature_age']:.3f}"
+    )
 
 
 def _eval_pipeline_tracks(
@@ -316,13 +315,7 @@ def _eval_pipeline_tracks(
     from evvo.tools.evaluate.pipeline_tracks import evaluate_pipeline_tracks
 
     show_bar = cfg.output.progress and show_progress(json_out)
-
-    def show(result: dict) -> None:  # before --out is written: a failing write loses nothing
-        if json_out:
-            print_json(result)
-        else:
-            _print_pipeline_tracks(result, slip_px)
-
+    show = result_printer(json_out, lambda result: _print_pipeline_tracks(result, slip_px))
     evaluate_pipeline_tracks(sequence, cfg, data_root, out, slip_px, show_bar, show)
 
 
@@ -395,13 +388,7 @@ def eval_disparity(
     if disparity not in ("learned", "classical"):
         raise ConfigError(f"--disparity '{disparity}': choose learned or classical")
     cfg = load_config(config_file, overrides or [])
-
-    def show(result: dict) -> None:  # before --out is written: a failing write loses nothing
-        if json_out:
-            print_json(result)
-        else:
-            _print_disparity(result, disparity)
-
+    show = result_printer(json_out, lambda result: _print_disparity(result, disparity))
     evaluate_disparity(sequence, data_root, disparity, cfg, out, points, show)
 
 
