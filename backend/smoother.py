@@ -158,6 +158,7 @@ class SlidingWindow:
         self._discarded = {}
         self._last_seen_s = {}
         self._last_keyframe = None
+        self._had_landmarks = False  # since the reset
 
     @property
     def is_empty(self) -> bool:
@@ -188,10 +189,16 @@ class SlidingWindow:
         xk = X(keyframe)
         values.insert(xk, to_pose3(guess_T_world_body))
         stamps[xk] = t_s
-        if self._last_keyframe is None:
+        # the keyframe that brings the first landmarks into the window (since its reset) gets
+        # the prior too: the weak between factor from a keyframe without landmarks (the first
+        # frame, before any depth) would be all that holds the map where it is, and the whole
+        # window (poses and landmarks together, which no other factor resists) drifted by
+        # tens of cm (docs/benchmarks.md, 'The window's anchor')
+        first_map = not self._had_landmarks and len(new.ids) > 0
+        if self._last_keyframe is None or (first_map and self.config.anchor_first_map):
             prior = gtsam.noiseModel.Diagonal.Sigmas(PRIOR_SIGMAS)
             graph.add(gtsam.PriorFactorPose3(xk, to_pose3(guess_T_world_body), prior))
-        else:
+        if self._last_keyframe is not None:
             k_prev, _ = self._last_keyframe
             relative = invert_se3(self.state.poses[k_prev]) @ guess_T_world_body
             between = gtsam.noiseModel.Diagonal.Sigmas(BETWEEN_SIGMAS)
@@ -203,6 +210,7 @@ class SlidingWindow:
             if j in self.state.landmarks:
                 continue
             values.insert(L(j), np.asarray(p, np.float64))
+            self._had_landmarks = True
             graph.add(self._range_factor(xk, j, r, s))
             self.state.landmarks[j] = np.asarray(p, np.float64)
         if ranges is not None:

@@ -90,6 +90,7 @@ backend:
   new_landmark_check_px: null
   between_frames_event_weight: 0.0
   motion_prior_fraction: 0.6
+  anchor_first_map: true
   min_landmarks: 12
   max_jump_m: 1.0
   max_jump_deg: 30.0

@@ -491,6 +491,12 @@ class BackendConfig(_Section):
         "keyframe poses, whose position and rotation sigmas are this fraction of the motion it "
         "extrapolates (plus 0.05 m and 2 deg per second); null: PnP alone",
     )
+    anchor_first_map: bool = Field(
+        True,
+        description="the keyframe that brings the first landmarks into the window (the first map, "
+        "after keyframes without a depth; after a reset) gets a pose prior, as the window's "
+        "first keyframe does; false: only the weak between factor from the keyframe before",
+    )
     min_landmarks: int = Field(
         12, ge=4, description="fewer in view -> a keyframe, where retired tracks may get landmarks"
     )

@@ -254,3 +254,36 @@ def _pose_error_after_one_keyframe(iterations: int) -> float:
 def test_more_smoother_iterations_converge_further_from_a_poor_guess():
     one, three = _pose_error_after_one_keyframe(1), _pose_error_after_one_keyframe(3)
     assert three < 0.5 * one and three < 0.01, (one, three)
+
+
+def _first_map_translation_sigma_m(anchor: bool) -> float:
+    """Translation sigma (m) of the keyframe that brings the window's first landmarks, after a
+    keyframe without any (the first frame, before a depth): 30 landmarks seen there."""
+    from evvo.backend.geometry import project_pinhole, transform_points
+    from evvo.backend.smoother import X, NewLandmarks, Observations, PinholeCamera, SlidingWindow
+    from evvo.config import BackendConfig
+    from evvo.sequence.calib import invert_se3
+
+    K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
+    window = SlidingWindow(
+        {"cam": PinholeCamera(K, np.eye(4))}, BackendConfig(anchor_first_map=anchor)
+    )
+    window.update(0, 0.0, np.eye(4), [], NewLandmarks.empty())
+    rng = np.random.default_rng(2)
+    n = 30
+    points = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(4, 8, n)])
+    ids = np.arange(n)
+    T1 = se3_exp(np.array([0.0, 0.02, 0.0, 0.1, 0.0, 0.05]))
+    uv, _ = project_pinhole(K, transform_points(invert_se3(T1), points))
+    ranges = np.linalg.norm(points - T1[:3, 3], axis=1)
+    new = NewLandmarks(ids, points.copy(), ranges, 0.2 * ranges)
+    window.update(1, 0.04, T1, [Observations("cam", ids, uv)], new)
+    covariance = window._smoother.marginalCovariance(X(1))  # gtsam order: rotation, translation
+    return float(np.sqrt(np.diag(covariance)[3:].max()))
+
+
+def test_the_keyframe_of_the_first_map_is_anchored_not_left_on_a_weak_tether():
+    # without the anchor only the 0.5 m between factor from the landmark-less keyframe holds
+    # the map and every pose where they are: the whole window can drift (fresh m3ed 362)
+    assert _first_map_translation_sigma_m(True) < 0.002
+    assert _first_map_translation_sigma_m(False) > 0.3
