@@ -260,7 +260,7 @@ def _first_map_translation_sigma_m(anchor: bool) -> float:
     """Translation sigma (m) of the keyframe that brings the window's first landmarks, after a
     keyframe without any (the first frame, before a depth): 30 landmarks seen there."""
     from evvo.backend.geometry import project_pinhole, transform_points
-    from evvo.backend.smoother import X, NewLandmarks, Observations, PinholeCamera, SlidingWindow
+    from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow, X
     from evvo.config import BackendConfig
     from evvo.sequence.calib import invert_se3
 
