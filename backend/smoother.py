@@ -13,8 +13,10 @@ and landmarks ``l<j>`` (world points). Factors:
   (``backend.range_every_keyframe``) one more at each later keyframe that measures the
   landmark's depth again (:class:`Ranges`), so a long track's depth is the average of its
   measurements, not its first one;
-- a prior on the first pose (and on the first pose after a reset) and a weak between factor
-  from one keyframe to the next, so a keyframe that sees few landmarks stays determined.
+- a prior on the first pose (and on the first pose after a reset), and on the keyframe that
+  brings the window's first landmarks (``backend.anchor_first_map``: the first keyframe may
+  have none, a learned depth needs two frames), and a weak between factor from one keyframe
+  to the next, so a keyframe that sees few landmarks stays determined.
 
 Every observed landmark's timestamp is refreshed at each update; what leaves the lag is
 marginalised by the smoother, and :meth:`SlidingWindow.update` drops it from ``landmarks``, so
@@ -158,7 +160,10 @@ class SlidingWindow:
         self._discarded = {}
         self._last_seen_s = {}
         self._last_keyframe = None
-        self._had_landmarks = False  # since the reset
+        # a landmark was inserted since the reset (read in update() only; an update that fails
+        # after setting it is followed by a reset). A window emptied by the lag keeps it: at the
+        # defaults (keyframes at most 0.5 s apart, 1 s lag) a keyframe pose always remains
+        self._had_landmarks = False
 
     @property
     def is_empty(self) -> bool:

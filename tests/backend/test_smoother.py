@@ -256,9 +256,10 @@ def test_more_smoother_iterations_converge_further_from_a_poor_guess():
     assert three < 0.5 * one and three < 0.01, (one, three)
 
 
-def _first_map_translation_sigma_m(anchor: bool) -> float:
+def _first_map_translation_sigma_m(anchor: bool, after_reset: bool = False) -> float:
     """Translation sigma (m) of the keyframe that brings the window's first landmarks, after a
-    keyframe without any (the first frame, before a depth): 30 landmarks seen there."""
+    keyframe without any (the first frame, before a depth): 30 landmarks seen there;
+    ``after_reset``: in a window that had a map before its reset."""
     from evvo.backend.geometry import project_pinhole, transform_points
     from evvo.backend.smoother import NewLandmarks, Observations, PinholeCamera, SlidingWindow, X
     from evvo.config import BackendConfig
@@ -268,8 +269,14 @@ def _first_map_translation_sigma_m(anchor: bool) -> float:
     window = SlidingWindow(
         {"cam": PinholeCamera(K, np.eye(4))}, BackendConfig(anchor_first_map=anchor)
     )
-    window.update(0, 0.0, np.eye(4), [], NewLandmarks.empty())
     rng = np.random.default_rng(2)
+    if after_reset:
+        old = np.column_stack([rng.uniform(-2, 2, 8), rng.uniform(-1, 1, 8), rng.uniform(4, 8, 8)])
+        uv_old, _ = project_pinhole(K, old)
+        old_map = NewLandmarks(np.arange(100, 108), old, old[:, 2], 0.1 * old[:, 2])
+        window.update(0, 0.0, np.eye(4), [Observations("cam", old_map.ids, uv_old)], old_map)
+        window.reset()
+    window.update(0, 0.0, np.eye(4), [], NewLandmarks.empty())
     n = 30
     points = np.column_stack([rng.uniform(-3, 3, n), rng.uniform(-2, 2, n), rng.uniform(4, 8, n)])
     ids = np.arange(n)
@@ -287,3 +294,4 @@ def test_the_keyframe_of_the_first_map_is_anchored_not_left_on_a_weak_tether():
     # the map and every pose where they are: the whole window can drift (fresh m3ed 362)
     assert _first_map_translation_sigma_m(True) < 0.002
     assert _first_map_translation_sigma_m(False) > 0.3
+    assert _first_map_translation_sigma_m(True, after_reset=True) < 0.002
