@@ -231,9 +231,13 @@ class HybridTracker:
         self._advance_split(x, y, ts, p, t0_us, t1_us, cells)
         return t1_us
 
+    def _patch_events(self, cells) -> np.ndarray:
+        """(N,) events in each track's patch, from :func:`patch_cells`' output."""
+        return np.bincount(cells[0], minlength=len(self.tracks))
+
     def _median_patch_events(self, cells) -> float:
-        """Events in the median track's patch, from :func:`patch_cells`' output."""
-        return float(np.median(np.bincount(cells[0], minlength=len(self.tracks))))
+        """Events in the median track's patch."""
+        return float(np.median(self._patch_events(cells)))
 
     def _substeps(self, window_us: int, t_us_events: np.ndarray, cells) -> int:
         """Network steps for a window: enough that each sees at most ``max_step_motion_px`` of
@@ -275,7 +279,7 @@ class HybridTracker:
         """One network step on the events of [t0_us, t1_us), given their patch cells; tracks
         whose patch holds no event stay where they are, with their recurrent state."""
         t = self.tracks
-        empty = np.bincount(cells[0], minlength=len(t)) == 0
+        empty = self._patch_events(cells) == 0
         if empty.all():  # a sub-step without events (a split window)
             self._record(t1_us)
             return
