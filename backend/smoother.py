@@ -5,11 +5,12 @@ and landmarks ``l<j>`` (world points). Factors:
 
 - a projection factor (``GenericProjectionFactorCal3_S2`` with the camera's ``body_P_sensor``,
   Huber kernel) per observation, in any camera of the rig;
-- a range factor (``RangeFactor3D``, Huber kernel) when a landmark is created, from the depth
-  the disparity module (or GT) gave, which fixes the scale; with ``backend.range_model:
-  inverse_range`` the same measurement as a Gaussian in ``1 / range`` (a ``CustomFactor``),
-  which is how a disparity's error maps to depth: a disparity 1 px too small pushes a far point
-  much farther than one 1 px too large pulls it nearer; optionally
+- a range factor (Huber kernel) when a landmark is created, from the depth the disparity
+  module (or GT) gave, which fixes the scale: by default (``backend.range_model:
+  inverse_range``) a Gaussian in ``1 / range`` (a ``CustomFactor``), which is how a
+  disparity's error maps to depth: a disparity 1 px too small pushes a far point much farther
+  than one 1 px too large pulls it nearer; ``range`` gives gtsam's ``RangeFactor3D``, a
+  Gaussian in range; optionally
   (``backend.range_every_keyframe``) one more at each later keyframe that measures the
   landmark's depth again (:class:`Ranges`), so a long track's depth is the average of its
   measurements, not its first one;

@@ -82,7 +82,7 @@ backend:
   keyframe_new_track_fraction: null
   range_every_keyframe: false
   range_huber_k: 1.345
-  range_model: range
+  range_model: inverse_range
   max_range_sigma_fraction: null
   triangulate_max_rel_sigma: null
   triangulate_when_better: false

@@ -438,7 +438,7 @@ class BackendConfig(_Section):
         1.345, ge=0, description="Huber kernel on range factors, in sigmas (0: plain Gaussian)"
     )
     range_model: RangeModel = Field(
-        RangeModel.range,
+        RangeModel.inverse_range,
         strict=False,
         description="range: Gaussian in range; inverse_range: Gaussian in 1 / range (the "
         "disparity's own error model: lenient towards far, strict towards near)",

@@ -97,7 +97,9 @@ def _slide_behind_window(
     """A landmark with a nearly unknown depth (sigma 80 m at 5 m, as a far point's disparity
     gives) that a later range measurement pulls along its ray through the camera that saw it:
     three keyframes on a rig whose camera is offset from the body; with ``discard`` the
-    landmark is discarded (an outlier) once pulled, before the third. Returns the window."""
+    landmark is discarded (an outlier) once pulled, before the third. The range factors are
+    Gaussians in range (``range_model="range"``): the scenario's numbers (the 12 m pull that
+    puts the landmark 2 m behind the first camera) were built on them. Returns the window."""
     from evvo.backend.geometry import project_pinhole, transform_points
     from evvo.backend.smoother import (
         NewLandmarks,
@@ -113,7 +115,7 @@ def _slide_behind_window(
         monkeypatch.setattr(SlidingWindow, "_retire_behind", lambda self: np.zeros(0, np.int64))
     K = np.array([[256.0, 0, 160], [0, 256, 90], [0, 0, 1]])
     T_body_cam = se3_exp(np.array([0.02, 0.0, 0.0, 0.0, -0.07, 0.0]))  # 7 cm above, tilted
-    config = BackendConfig(smoother=smoother, factorization=factorization)
+    config = BackendConfig(smoother=smoother, factorization=factorization, range_model="range")
     window = SlidingWindow({"cam": PinholeCamera(K, T_body_cam)}, config)
     rng = np.random.default_rng(0)
     n = 30
