@@ -47,6 +47,7 @@ disparity:
   mirror_first_window: true
   first_frame_max_rel_sigma: null
   gt_relative_sigma: 0.01
+  gt_fill_px: 6
   gt_noise_px: 0.0
   learned_sigma_px: 1.5
   learned_sigma_scale: 2.0

@@ -269,6 +269,15 @@ class DisparityConfig(_Section):
     gt_relative_sigma: float = Field(
         0.01, gt=0, le=1, description="depth sigma of --disparity gt, relative to the depth"
     )
+    gt_fill_px: int = Field(
+        6,
+        ge=0,
+        le=50,
+        description="--disparity gt from the GT depth maps: a pixel without data takes its "
+        "nearest sample within this many pixels where the samples around it lie on one surface "
+        "(real M3ED maps are lidar, with data at under 1 % of the pixels; a dense simulated map "
+        "is unchanged); 0: no fill, px of the map",
+    )
     gt_noise_px: float = Field(
         0.0,
         ge=0,

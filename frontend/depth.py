@@ -5,12 +5,16 @@ M3ED files, whose depth GT is lidar) it is looked up in the event camera's GT de
 feature's ray in its camera is sampled at candidate depths, moved with the GT poses into the
 event camera at the depth map's time, and the first depth where the ray meets the mapped surface
 is interpolated between the bracketing candidates; it must lie on the mapped surface (not on a
-jump at an occluding edge), else NaN. The learned
+jump at an occluding edge), else NaN. A real M3ED map is lidar, data at under 1 % of its
+pixels: a pixel without data takes its nearest sample within ``disparity.gt_fill_px`` where
+the samples around it lie on one surface (:func:`fill_sparse_depth`); a dense simulated map is
+read as it is. The learned
 and classical disparity modules give depth as ``f * baseline / disparity``.
 """
 
 from __future__ import annotations
 
+import cv2
 import numpy as np
 
 from evvo.backend.geometry import transform_points
@@ -22,6 +26,7 @@ from evvo.sequence.m3ed import Sequence
 
 CANDIDATES_M = np.geomspace(0.2, 200.0, 160)
 SURFACE_TOLERANCE = 0.02  # relative: a crossing off the surface is a depth edge
+FILL_SPREAD = 0.1  # relative: a sparse map's window with more depth spread holds an edge
 # the camera of the GT depth maps and GT poses (M3ED's layout), whichever event camera runs
 MAP_CAMERA = "prophesee/left"
 
@@ -35,6 +40,7 @@ class GTDepth:
         sequence's GT poses; ``eval-tracks --pipeline`` passes the simulation's exact ones)."""
         self.seq = seq
         self.relative_sigma = config.disparity.gt_relative_sigma
+        self.fill_px = config.disparity.gt_fill_px
         self._depth = seq.depth_gt
         self._poses = seq.pose_gt if poses is None else poses
         self._cache: tuple[int, np.ndarray] | None = None
@@ -62,7 +68,7 @@ class GTDepth:
         if not (self._poses.covers(np.array([t_us, t_map])).all()):
             return np.full(len(uv_px), np.nan)
         if self._cache is None or self._cache[0] != k:
-            self._cache = (k, self._depth[k])
+            self._cache = (k, fill_sparse_depth(self._depth[k], self.fill_px))
         depth_map = self._cache[1]
         T_world_ev_t, T_world_ev_map = self._poses.interpolate(np.array([t_us, t_map]))
         T_ev_cam = self.seq.transform(MAP_CAMERA, camera)
@@ -89,6 +95,37 @@ class GTDepth:
         check = pixel_values(depth_map, ev.project(p_check), p_check[:, 2])
         consistent = np.abs(check - p_check[:, 2]) <= SURFACE_TOLERANCE * p_check[:, 2]
         return np.where(has & consistent, z, np.nan)
+
+
+def fill_sparse_depth(depth_m: np.ndarray, radius_px: int) -> np.ndarray:
+    """``depth_m`` (H, W) with each pixel that has no data (not finite, or not > 0) given its
+    nearest sample within ``radius_px``, where the samples of the square window around it lie
+    on one surface (spread at most ``FILL_SPREAD`` of the nearest): across an occluding edge,
+    or where a lidar map shows background points through a foreground's gaps, it stays
+    without data, as the ray's surface check leaves a dense map's edges. Pixels with data keep
+    theirs (a dense map comes back as it is); inf where there is none. ``radius_px`` 0: no
+    fill."""
+    valid = np.isfinite(depth_m) & (depth_m > 0)
+    if radius_px <= 0 or valid.all() or not valid.any():
+        return depth_m
+    _, label = cv2.distanceTransformWithLabels(
+        (~valid).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE,
+        labelType=cv2.DIST_LABEL_PIXEL,
+    )  # fmt: skip
+    samples = np.concatenate([[np.inf], depth_m[valid]]).astype(np.float32)  # raster order
+    nearest = samples[label]
+    rows, cols = np.nonzero(valid)
+    row_of = np.concatenate([[0], rows])[label]
+    col_of = np.concatenate([[0], cols])[label]
+    grid_r, grid_c = np.indices(depth_m.shape)
+    near = np.hypot(row_of - grid_r, col_of - grid_c) <= radius_px
+    window = np.ones((2 * radius_px + 1,) * 2, np.uint8)
+    none = np.float32(1e30)  # finite: OpenCV's erosion pads with FLT_MAX, not inf
+    lo = cv2.erode(np.where(valid, depth_m, none).astype(np.float32), window)
+    hi = cv2.dilate(np.where(valid, depth_m, 0).astype(np.float32), window)
+    one_surface = hi <= lo * (1 + FILL_SPREAD)
+    filled = np.where(near & one_surface, nearest, np.float32(np.inf))
+    return np.where(valid, depth_m, filled).astype(np.float32)
 
 
 def pixel_values(image: np.ndarray, uv: np.ndarray, z: np.ndarray | None = None) -> np.ndarray:

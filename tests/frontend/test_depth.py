@@ -41,3 +41,62 @@ def test_depth_from_the_maps_matches_the_gt_tracks(stereo_sequence, event_camera
     # was sampled elsewhere (up to 44 % off)
     assert np.nanmax(relative) < 0.03
     assert np.nanmedian(relative) < 0.001
+
+
+def test_fill_sparse_depth_takes_the_nearest_sample_on_one_surface():
+    from evvo.frontend.depth import fill_sparse_depth
+
+    depth = np.full((12, 16), np.inf, np.float32)
+    depth[5, 5], depth[5, 7], depth[0, 0] = 3.0, 2.0, np.nan  # an edge: 3 m behind 2 m
+    depth[10, 10], depth[10, 12] = 4.0, 4.2  # one surface
+    filled = fill_sparse_depth(depth, 2)
+    assert filled[5, 5] == 3.0 and filled[5, 7] == 2.0  # data kept
+    assert filled[4, 4] == 3.0  # 1.4 px from one sample, the other out of its window
+    assert np.isinf(filled[5, 6])  # between the two surfaces: no data
+    assert filled[9, 10] == 4.0 and filled[10, 13] == np.float32(4.2)  # the nearer sample
+    assert np.isinf(filled[2, 5]) and np.isinf(filled[0, 0]) and np.isinf(filled[5, 10])
+    assert np.isinf(filled[3, 3])  # 2.8 px away: beyond the radius
+    dense = np.ones((4, 4), np.float32)
+    assert fill_sparse_depth(dense, 2) is dense
+    assert np.isinf(fill_sparse_depth(depth, 0)[3, 3])
+
+
+def test_gt_depth_from_a_lidar_like_sparse_map_needs_the_fill(stereo_sequence, monkeypatch):
+    """Real M3ED maps hold data at under 1 % of their pixels: the tiny sequence's dense maps
+    thinned to a grid of samples (every 8th row, every 4th column) give almost no feature a
+    depth unfilled, and with the fill the features off the depth edges one close to the dense
+    map's."""
+    from evvo.sequence.groundtruth import DepthGroundTruth
+
+    read = DepthGroundTruth.__getitem__
+
+    def lidar_like(self, index):
+        dense = read(self, index)
+        sparse = np.full_like(dense, np.inf)
+        sparse[::8, ::4] = dense[::8, ::4]
+        return sparse
+
+    def depths(fill_px, thin):
+        with monkeypatch.context() as patch:
+            if thin:
+                patch.setattr(DepthGroundTruth, "__getitem__", lidar_like)
+            with Sequence.open(str(stereo_sequence)) as seq:
+                gt = TracksGroundTruth(seq.paths.tracks_gt)
+                config = load_config(None, [f"disparity.gt_fill_px={fill_px}"])
+                depth = GTDepth(seq, config)
+                z = []
+                for i in range(len(gt)):
+                    track = gt.track(i)
+                    if track.visible["ovc/left"][0]:
+                        uv = track.uv["ovc/left"][:1].astype(np.float64)
+                        z.append(depth.from_maps("ovc/left", uv, int(track.t_us[0]))[0])
+        return np.array(z)
+
+    dense = depths(0, thin=False)
+    unfilled, filled = depths(0, thin=True), depths(6, thin=True)  # 6: the default
+    assert np.isfinite(dense).mean() > 0.9
+    assert np.isfinite(unfilled).mean() < 0.1
+    # the rest lie within 6 px of a depth edge (the fill leaves those without data)
+    assert np.isfinite(filled).mean() > 0.35
+    relative = np.abs(filled - dense) / dense
+    assert np.nanmedian(relative) < 0.03 and np.nanmax(relative) < 0.1
