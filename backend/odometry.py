@@ -153,6 +153,7 @@ class Odometry:
         self._track_landmark: dict[int, int] = {}
         self._range_rel_sigma: dict[int, float] = {}  # landmark -> range sigma / range at creation
         self._retired_tracks: set[int] = set()
+        self._births: dict[int, tuple[int, str, float, float]] = {}  # for take_births()
         self._next_landmark = 0
         self._ref: KeyframeRef | None = None
         self._history = _History()
@@ -169,6 +170,12 @@ class Odometry:
     def landmarks(self) -> dict[int, np.ndarray]:
         """Live landmarks: id -> world point (3,)."""
         return self.window.state.landmarks
+
+    def take_births(self) -> dict[int, tuple[int, str, float, float]]:
+        """The landmarks made since the last call: id -> (t_us, camera, u, v), the keyframe,
+        the camera and the undistorted pixel (px) of the track each was made for."""
+        out, self._births = self._births, {}
+        return out
 
     def process(
         self,
@@ -414,6 +421,8 @@ class Odometry:
         for tid, j in zip(track_ids[new_idx].tolist(), new.ids.tolist(), strict=True):
             self._track_landmark[tid] = j
             self._retired_tracks.discard(tid)
+        for j, (u, v) in zip(new.ids.tolist(), uv_px[new_idx].tolist(), strict=True):
+            self._births[j] = (t_us, camera, u, v)
         self.counts.landmarks_created += len(new.ids) - n_kept
         self._reject_outliers(k, obs)
         # ended tracks never come back: keep the maps as small as the current tracks

@@ -2,8 +2,10 @@
 
 - ``trajectory.tum``: every step's pose (:class:`~evvo.tools.evaluate.trajectory.TumWriter`);
 - ``keyframes.tum``: each keyframe's final estimate, written when it leaves the window;
-- ``landmarks.ply``: each landmark's final position, kept in a side file while the run goes on
-  and turned into a binary PLY at the end.
+- ``landmarks.ply``: each landmark's final position and its birth (the keyframe time, the
+  camera and the undistorted pixel of the track it was made for: ``evvo eval-landmarks`` looks
+  its GT point up there), kept in a side file while the run goes on and turned into a binary
+  PLY at the end (:data:`LANDMARK_DTYPE`; viewers read x y z and skip the rest).
 
 :func:`output_lock` keeps a second run from writing into the same folder at the same time (the
 two would interleave their streamed files). :func:`prepare_out_dir` creates and checks an
@@ -24,6 +26,15 @@ from evvo.errors import ConfigError, OutputError
 from evvo.tools.evaluate.trajectory import TumWriter
 
 LOCK = ".evvo-run.lock"
+# one landmarks.ply vertex: the final world point (m), the birth time (s, as the TUM files), the
+# birth camera (an index into the header's "comment cameras:" line) and the undistorted pixel
+# there (px, the camera's K)
+_LANDMARK_FIELDS = [("x", "<f4"), ("y", "<f4"), ("z", "<f4"), ("t_s", "<f8"), ("u", "<f4")]
+LANDMARK_DTYPE = np.dtype([*_LANDMARK_FIELDS, ("v", "<f4"), ("camera", "u1")])
+_PLY_TYPES = {"float": "<f4", "float32": "<f4", "double": "<f8", "float64": "<f8"} | {
+    "uchar": "u1", "uint8": "u1", "char": "i1", "int8": "i1", "short": "<i2", "int16": "<i2",
+    "ushort": "<u2", "uint16": "<u2", "int": "<i4", "int32": "<i4", "uint": "<u4", "uint32": "<u4",
+}  # fmt: skip
 
 
 @contextmanager
@@ -75,50 +86,84 @@ def _lock_holder(path: Path) -> int | str | None:
 
 class LandmarkSink:
     """Collects landmark estimates; those that leave the window go to disk for good, except
-    the ones the backend rejected (``write=False``: only counted, no file)."""
+    the ones the backend rejected (``write=False``: only counted, no file). ``cameras``: the
+    rig's camera names, in the order the births' camera indices refer to."""
 
-    def __init__(self, path: Path, write: bool = True):
+    def __init__(self, path: Path, write: bool = True, cameras=()):
         self.path = path
+        self.cameras = list(cameras)
         self._side = path.with_name(path.name + ".partial")
         self._file = self._side.open("wb") if write else None
         if not write:
             path.unlink(missing_ok=True)  # an earlier run's file in this folder is not ours
         self._live: dict[int, np.ndarray] = {}
+        self._births: dict[int, tuple[float, int, float, float]] = {}
         self.count = 0
 
-    def update(self, live: dict[int, np.ndarray], rejected=frozenset()) -> None:
+    def update(self, live: dict[int, np.ndarray], rejected=frozenset(), births=None) -> None:
         """``live``: the window's landmarks now; the ones no longer there are final, unless
         ``rejected`` (ids whose estimate the backend says is not final since the last call:
-        :meth:`SlidingWindow.take_rejected`; they are dropped)."""
+        :meth:`SlidingWindow.take_rejected`; they are dropped). ``births``: id -> (t_us,
+        camera name, u, v) of the landmarks made since the last call
+        (:meth:`Odometry.take_births`)."""
+        for j, (t_us, camera, u, v) in (births or {}).items():
+            self._births[j] = (t_us * 1e-6, self._camera_index(camera), u, v)
         gone = {j: self._live.pop(j) for j in [j for j in self._live if j not in live]}
-        self._dump([p for j, p in gone.items() if j not in rejected])
+        self._dump({j: p for j, p in gone.items() if j not in rejected})
         self._live.update({j: p.copy() for j, p in live.items()})
+        self._births = {j: b for j, b in self._births.items() if j in self._live}
 
     def close(self) -> Path | None:
-        """Write ``landmarks.ply`` (binary little-endian float32 x y z); None without a file."""
-        self._dump(list(self._live.values()))
+        """Write ``landmarks.ply`` (:func:`write_ply_landmarks`); None without a file."""
+        self._dump(self._live)
         self._live.clear()
         if self._file is None:
             return None
         self._file.close()
-        points = np.fromfile(self._side, dtype="<f4").reshape(-1, 3)
-        header = (
-            "ply\nformat binary_little_endian 1.0\ncomment evvo landmarks, world frame = the "
-            f"left event camera at the first processed time, m\nelement vertex {len(points)}\n"
-            "property float x\nproperty float y\nproperty float z\nend_header\n"
-        )
-        with self.path.open("wb") as f:
-            f.write(header.encode("ascii"))
-            f.write(points.astype("<f4").tobytes())
+        rows = np.fromfile(self._side, dtype=LANDMARK_DTYPE)
+        write_ply_landmarks(self.path, rows, self.cameras)
         self._side.unlink()
         return self.path
 
-    def _dump(self, points: list[np.ndarray]) -> None:
-        finite = [p for p in points if np.all(np.isfinite(p))]
-        if finite:
-            if self._file is not None:
-                self._file.write(np.asarray(finite, "<f4").tobytes())
-            self.count += len(finite)
+    def _camera_index(self, camera: str) -> int:
+        if camera not in self.cameras:
+            self.cameras.append(camera)
+        return self.cameras.index(camera)
+
+    def _dump(self, points: dict[int, np.ndarray]) -> None:
+        finite = [j for j, p in points.items() if np.all(np.isfinite(p))]
+        if not finite:
+            return
+        if self._file is not None:
+            rows = np.zeros(len(finite), LANDMARK_DTYPE)
+            p = np.array([points[j] for j in finite])
+            rows["x"], rows["y"], rows["z"] = p[:, 0], p[:, 1], p[:, 2]
+            no_birth = (np.nan, 0, np.nan, np.nan)
+            birth = [self._births.pop(j, no_birth) for j in finite]
+            rows["t_s"], rows["camera"], rows["u"], rows["v"] = zip(*birth, strict=True)
+            self._file.write(rows.tobytes())
+        self.count += len(finite)
+
+
+def write_ply_landmarks(path: Path, rows: np.ndarray, cameras) -> Path:
+    """A binary little-endian PLY of ``rows`` (:data:`LANDMARK_DTYPE`), the camera names in a
+    ``comment cameras:`` line."""
+    rows = np.asarray(rows, LANDMARK_DTYPE)
+    kinds = {"<f4": "float", "<f8": "double", "|u1": "uchar"}
+    properties = "".join(
+        f"property {kinds[LANDMARK_DTYPE[name].str]} {name}\n" for name in LANDMARK_DTYPE.names
+    )
+    header = (
+        "ply\nformat binary_little_endian 1.0\ncomment evvo landmarks, world frame = the "
+        "left event camera at the first processed time, m; t_s: birth time, s; u v: undistorted "
+        "pixel at birth in camera (index into cameras)\n"
+        f"comment cameras: {' '.join(cameras)}\nelement vertex {len(rows)}\n{properties}"
+        "end_header\n"
+    )
+    with Path(path).open("wb") as f:
+        f.write(header.encode("ascii"))
+        f.write(rows.tobytes())
+    return Path(path)
 
 
 class KeyframeSink:
@@ -164,11 +209,39 @@ class KeyframeSink:
 
 def read_ply_points(path: Path) -> np.ndarray:
     """(N, 3) float32 points of a binary PLY written by :class:`LandmarkSink`."""
-    data = Path(path).read_bytes()
-    end = data.index(b"end_header\n") + len(b"end_header\n")
-    header = data[:end].decode("ascii").splitlines()
-    count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
-    return np.frombuffer(data[end:], dtype="<f4").reshape(count, 3)
+    rows, _ = read_ply_landmarks(path)
+    return np.column_stack([rows["x"], rows["y"], rows["z"]]).astype(np.float32)
+
+
+def read_ply_landmarks(path: Path) -> tuple[np.ndarray, list[str]]:
+    """(N,) :data:`LANDMARK_DTYPE` rows of a binary little-endian PLY with float x y z (the
+    births NaN where the file has none: an older evvo's), and the camera names.
+
+    Raises:
+        OutputError: not such a PLY (one line naming the file).
+    """
+    path = Path(path)
+    try:
+        data = path.read_bytes()
+        end = data.index(b"end_header\n") + len(b"end_header\n")
+        header = data[:end].decode("ascii").splitlines()
+        if header[0] != "ply" or "binary_little_endian" not in header[1]:
+            raise ValueError("not a binary little-endian PLY")
+        count = next(int(line.split()[2]) for line in header if line.startswith("element vertex"))
+        fields = [line.split()[1:] for line in header if line.startswith("property ")]
+        dtype = np.dtype([(name, _PLY_TYPES[kind]) for kind, name in fields])
+        stored = np.frombuffer(data[end : end + count * dtype.itemsize], dtype)
+        if len(stored) != count or not {"x", "y", "z"} <= set(dtype.names):
+            raise ValueError(f"{count} vertices with x y z expected")
+    except (OSError, ValueError, KeyError, IndexError, StopIteration, UnicodeDecodeError) as err:
+        raise OutputError(f"{path}: not a landmarks PLY ({err})") from None
+    rows = np.zeros(count, LANDMARK_DTYPE)
+    rows["t_s"] = rows["u"] = rows["v"] = np.nan
+    for name in LANDMARK_DTYPE.names:
+        if name in dtype.names:
+            rows[name] = stored[name]
+    cameras = next((line.split()[2:] for line in header if line.startswith("comment cameras:")), [])
+    return rows, cameras
 
 
 def prepare_out_dir(out_dir: Path | str | None) -> Path | None:

@@ -207,7 +207,7 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
         keyframes_only_at_frames = keyframes_at_frames_only(config)
         steps = track_steps(seq, config, t0, t1, matcher)
         trajectory = TumWriter(out_dir / TRAJECTORY, "event camera pose: t tx ty tz qx qy qz qw")
-        landmarks = LandmarkSink(out_dir / LANDMARKS, config.output.write_landmarks)
+        landmarks = LandmarkSink(out_dir / LANDMARKS, config.output.write_landmarks, cameras)
         keyframes = KeyframeSink(out_dir / KEYFRAMES, config.output.write_keyframes)
         keyframe_times: dict[int, int] = {}
         if recorder is not None:
@@ -256,7 +256,9 @@ def _run(sequence, config, out_dir: Path, data_root, progress, recorder) -> dict
                 if pose.is_keyframe:
                     keyframe_times[odometry.keyframes[-1][0]] = step.t_us
                     keyframes.update(keyframe_times, odometry.window.state.poses)
-                    landmarks.update(odometry.landmarks, odometry.window.take_rejected())
+                    landmarks.update(
+                        odometry.landmarks, odometry.window.take_rejected(), odometry.take_births()
+                    )
                     keyframe_times = {k: keyframe_times[k] for k in odometry.window.state.poses}
                 if recorder is not None:
                     recorder.log_step(step, pose, odometry)

@@ -1,9 +1,11 @@
-"""Output sinks: keyframes.tum written as keyframes leave the window."""
+"""Output sinks: keyframes.tum written as keyframes leave the window, landmarks.ply."""
 
 import numpy as np
+import pytest
 
 from evvo.backend.geometry import se3_exp
 from evvo.backend.odometry import StepPose
+from evvo.errors import OutputError
 from evvo.outputs import KeyframeSink
 from evvo.tools.evaluate.trajectory import read_tum
 
@@ -44,3 +46,33 @@ def test_rejected_landmarks_are_not_written_as_final(tmp_path):
     points = read_ply_points(tmp_path / "landmarks.ply")
     np.testing.assert_allclose(points, [[1.0, 0, 5], [3.5, 0, 5]])
     assert sink.count == 2
+
+
+def test_landmarks_carry_their_birth_and_old_files_still_read(tmp_path):
+    """Each written landmark keeps the keyframe time, camera and pixel it was born with; a
+    PLY with x y z only (an older evvo's) reads with NaN births."""
+    from evvo.outputs import LandmarkSink, read_ply_landmarks, read_ply_points
+
+    sink = LandmarkSink(tmp_path / "landmarks.ply", cameras=["prophesee/left", "ovc/left"])
+    births = {1: (1_000_000, "ovc/left", 10.5, 20.25), 2: (1_500_000, "prophesee/left", 3.0, 4.0)}
+    sink.update({1: np.array([1.0, 0, 5]), 2: np.array([2.0, 0, 5])}, births=births)
+    sink.update({2: np.array([2.5, 0, 5])})  # 1 final
+    sink.close()
+    rows, cameras = read_ply_landmarks(tmp_path / "landmarks.ply")
+    assert cameras == ["prophesee/left", "ovc/left"]
+    np.testing.assert_allclose(rows["t_s"], [1.0, 1.5])
+    assert rows["camera"].tolist() == [1, 0]
+    np.testing.assert_allclose(np.column_stack([rows["u"], rows["v"]]), [[10.5, 20.25], [3, 4]])
+    np.testing.assert_allclose(
+        read_ply_points(tmp_path / "landmarks.ply"), [[1, 0, 5], [2.5, 0, 5]]
+    )
+    old = tmp_path / "old.ply"
+    header = "ply\nformat binary_little_endian 1.0\nelement vertex 1\n"
+    header += "property float x\nproperty float y\nproperty float z\nend_header\n"
+    old.write_bytes(header.encode() + np.array([[1, 2, 3]], "<f4").tobytes())
+    rows, cameras = read_ply_landmarks(old)
+    assert cameras == [] and np.isnan(rows["t_s"]).all()
+    np.testing.assert_allclose(read_ply_points(old), [[1, 2, 3]])
+    old.write_bytes(b"not a ply")
+    with pytest.raises(OutputError, match="not a landmarks PLY"):
+        read_ply_landmarks(old)

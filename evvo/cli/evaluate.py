@@ -1,4 +1,4 @@
-"""``evvo eval``, ``eval-batch``, ``eval-tracks`` and ``eval-disparity``."""
+"""``evvo eval``, ``eval-batch``, ``eval-tracks``, ``eval-disparity`` and ``eval-landmarks``."""
 
 from __future__ import annotations
 
@@ -432,3 +432,66 @@ def _print_disparity(result: dict, disparity: str) -> None:
             flat = f" {r['pe4_flat']:5.3f}" if "pe4_flat" in r else "     -"
             on_edge = f" {r['edge_share']:5.2f}{flat}" if "edge_share" in r else ""
             typer.echo(line + (median if sigma else "") + on_edge)
+
+
+@app.command(name="eval-landmarks")
+@handle_errors
+def eval_landmarks(
+    run: Annotated[Path, typer.Option("--run", help="an `evvo run` output folder")],
+    sequence: Annotated[
+        str | None,
+        typer.Option(
+            "--sequence", "-s", help="the run's sequence (default: the one its run.json names)"
+        ),
+    ] = None,
+    data_root: DataRootOpt = None,
+    bin_s: Annotated[
+        float, typer.Option("--bin", help="width of the birth-time bins of the report, s")
+    ] = 0.25,
+    out: Annotated[
+        Path | None,
+        typer.Option(
+            "--out",
+            help="write landmarks.json (the report), landmark_errors.csv (per landmark: birth "
+            "time, GT and estimated depth, offsets in its camera and in the world) and "
+            "landmarks.png; checked before the work, written after the result is printed",
+        ),
+    ] = None,
+    json_out: JsonOpt = False,
+) -> None:
+    """A run's landmarks against the GT depth maps: each landmark's depth in the camera it was
+    born in (the run's own pose of that keyframe) against the GT depth at its pixel, signed
+    (short or long of the scene: a disparity bias reads here as a scale error), and its offset
+    in the GT world (origin-aligned: with the drift up to its birth); overall, per GT range
+    and per birth time."""
+    from evvo.tools.evaluate.landmarks import evaluate_run_landmarks
+
+    show = result_printer(json_out, _print_landmarks)
+    evaluate_run_landmarks(run, sequence, data_root, out, bin_s, show)
+
+
+def _print_landmarks(result: dict) -> None:
+    typer.echo(
+        f"{result['sequence']}: {result['num_landmarks']} landmarks, {result['num_with_gt']} "
+        "with a GT depth at their birth pixel"
+    )
+    if not result["num"]:
+        return
+    typer.echo(
+        f"  depth in the birth camera: median {100 * result['depth_rel_error_median']:+.2f} % "
+        f"(|.| median {100 * result['depth_rel_error_abs_median']:.2f} %, p90 "
+        f"{100 * result['depth_rel_error_abs_p90']:.2f} %), {100 * result['share_short']:.0f} % "
+        f"short; offset median {result['offset_cam_median_m']:.3f} m in the camera, "
+        f"{result['offset_world_median_m']:.3f} m in the world (RMSE "
+        f"{result['offset_world_rmse_m']:.3f} m)"
+    )
+    for title, key, unit in (("GT range", "by_gt_range_m", "m"), ("born", "by_birth_time_s", "s")):
+        typer.echo(f"  by {title}:")
+        for row in result[key]:
+            lo, hi = row["range_m" if key == "by_gt_range_m" else "t_s"]
+            span = f"{lo:g}-{hi:g} {unit}" if hi is not None else f">= {lo:g} {unit}"
+            depth = 100 * row["depth_rel_error_median"]
+            typer.echo(
+                f"    {span:>14}: {row['num']:4d}  depth {depth:+6.2f} %  world offset "
+                f"{row['offset_world_median_m']:.3f} m"
+            )
