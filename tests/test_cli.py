@@ -248,3 +248,30 @@ def test_run_summary_without_sequence_time_and_with_failures_past_the_listed_one
     text = format_run(result, tmp_path)
     assert "no sequence time processed" in text and "struggled: 1003 pnp" in text
     assert "(trajectory.tum, run.json)" in text
+
+
+def test_a_reader_that_closes_the_pipe_ends_the_command_quietly():
+    """`evvo ... | head`: the reader goes away before the output ends; the command stops with
+    141 (as for SIGPIPE) and no 'internal error' line."""
+    import subprocess
+    import sys
+
+    script = (
+        "import typer\n"
+        "from evvo.cli.base import handle_errors\n"
+        "app = typer.Typer()\n"
+        "@app.command()\n"
+        "@handle_errors\n"
+        "def speak():\n"
+        "    while True:\n"
+        "        typer.echo('x' * 1000)\n"
+        "app()\n"
+    )
+    proc = subprocess.Popen(
+        [sys.executable, "-c", script], stdout=subprocess.PIPE, stderr=subprocess.PIPE
+    )
+    proc.stdout.readline()
+    proc.stdout.close()  # as head does after its lines
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 141, err
+    assert b"internal error" not in err and b"Traceback" not in err, err

@@ -9,6 +9,7 @@ from __future__ import annotations
 import functools
 import json
 import logging
+import os
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -88,6 +89,11 @@ def handle_errors(func: F) -> F:
             raise typer.Exit(130) from None
         except (typer.Exit, typer.Abort):
             raise
+        except BrokenPipeError:
+            # the reader of stdout went away (`evvo ... | head`): nothing more to tell it, and
+            # the interpreter's own flush at exit must not fail again; 141 as for SIGPIPE
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+            raise typer.Exit(141) from None
         except Exception as err:
             _fail(RuntimeError(f"internal error: {type(err).__name__}: {err}"), 1)
 
