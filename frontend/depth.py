@@ -6,9 +6,10 @@ feature's ray in its camera is sampled at candidate depths, moved with the GT po
 event camera at the depth map's time, and the first depth where the ray meets the mapped surface
 is interpolated between the bracketing candidates; it must lie on the mapped surface (not on a
 jump at an occluding edge), else NaN. A real M3ED map is lidar, data at under 1 % of its
-pixels: a pixel without data takes its nearest sample within ``disparity.gt_fill_px`` where
-the samples around it lie on one surface (:func:`fill_sparse_depth`); a dense simulated map is
-read as it is. The learned
+pixels: there a pixel without data takes its nearest sample within ``disparity.gt_fill_px``
+where the samples around it lie on one surface (:func:`fill_sparse_depth`; a filled depth can
+be off by up to 10 % on a slanted surface, more than ``gt_relative_sigma``); a dense simulated
+map is read as it is. The learned
 and classical disparity modules give depth as ``f * baseline / disparity``.
 """
 
@@ -27,6 +28,7 @@ from evvo.sequence.m3ed import Sequence
 CANDIDATES_M = np.geomspace(0.2, 200.0, 160)
 SURFACE_TOLERANCE = 0.02  # relative: a crossing off the surface is a depth edge
 FILL_SPREAD = 0.1  # relative: a sparse map's window with more depth spread holds an edge
+SPARSE_MAP_FRACTION = 0.5  # a map with data at fewer of its pixels is sparse (lidar): filled
 # the camera of the GT depth maps and GT poses (M3ED's layout), whichever event camera runs
 MAP_CAMERA = "prophesee/left"
 
@@ -98,15 +100,17 @@ class GTDepth:
 
 
 def fill_sparse_depth(depth_m: np.ndarray, radius_px: int) -> np.ndarray:
-    """``depth_m`` (H, W) with each pixel that has no data (not finite, or not > 0) given its
-    nearest sample within ``radius_px``, where the samples of the square window around it lie
-    on one surface (spread at most ``FILL_SPREAD`` of the nearest): across an occluding edge,
-    or where a lidar map shows background points through a foreground's gaps, it stays
-    without data, as the ray's surface check leaves a dense map's edges. Pixels with data keep
-    theirs (a dense map comes back as it is); inf where there is none. ``radius_px`` 0: no
-    fill."""
+    """``depth_m`` (H, W), if sparse (data at fewer than ``SPARSE_MAP_FRACTION`` of its
+    pixels: a lidar map), with each pixel that has no data (not finite, or not > 0) given its
+    nearest sample (OpenCV's labelled distance transform: nearest to a fraction of a pixel)
+    within ``radius_px``, where the samples of the square window around it lie on one surface
+    (spread at most ``FILL_SPREAD`` of the nearest): across an occluding edge, or where a
+    lidar map shows background points through a foreground's gaps, it stays without data, as
+    the ray's surface check leaves a dense map's edges. Pixels with data keep theirs; inf
+    where there is none. A dense map (a simulated one, where only the sky may lack data)
+    comes back as it is; ``radius_px`` 0: no fill."""
     valid = np.isfinite(depth_m) & (depth_m > 0)
-    if radius_px <= 0 or valid.all() or not valid.any():
+    if radius_px <= 0 or not valid.any() or valid.mean() >= SPARSE_MAP_FRACTION:
         return depth_m
     _, label = cv2.distanceTransformWithLabels(
         (~valid).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE,

@@ -10,6 +10,7 @@ import functools
 import json
 import logging
 import os
+import select
 import sys
 from collections.abc import Callable
 from pathlib import Path
@@ -89,15 +90,31 @@ def handle_errors(func: F) -> F:
             raise typer.Exit(130) from None
         except (typer.Exit, typer.Abort):
             raise
-        except BrokenPipeError:
-            # the reader of stdout went away (`evvo ... | head`): nothing more to tell it, and
-            # the interpreter's own flush at exit must not fail again; 141 as for SIGPIPE
-            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
-            raise typer.Exit(141) from None
+        except BrokenPipeError as err:
+            if not _stdout_closed():
+                _fail(RuntimeError(f"internal error: BrokenPipeError: {err}"), 1)
+            raise typer.Exit(141) from None  # as for SIGPIPE
         except Exception as err:
             _fail(RuntimeError(f"internal error: {type(err).__name__}: {err}"), 1)
 
     return wrapper  # type: ignore[return-value]
+
+
+def _stdout_closed() -> bool:
+    """Whether stdout's reader went away (`evvo ... | head`: the pipe reports an error when
+    polled); then stdout goes to /dev/null, so the interpreter's own flush at exit does not
+    fail again. A broken pipe elsewhere (a worker's) leaves stdout open: False."""
+    try:
+        fd = sys.stdout.fileno()
+    except (AttributeError, ValueError, OSError):  # not a real file (a notebook, a test runner)
+        return False
+    if hasattr(select, "poll"):
+        poller = select.poll()
+        poller.register(fd, select.POLLOUT)
+        if not any(event & (select.POLLERR | select.POLLHUP) for _, event in poller.poll(0)):
+            return False
+    os.dup2(os.open(os.devnull, os.O_WRONLY), fd)
+    return True
 
 
 def show_progress(json_out: bool) -> bool:

@@ -47,16 +47,19 @@ def test_fill_sparse_depth_takes_the_nearest_sample_on_one_surface():
     from evvo.frontend.depth import fill_sparse_depth
 
     depth = np.full((12, 16), np.inf, np.float32)
-    depth[5, 5], depth[5, 7], depth[0, 0] = 3.0, 2.0, np.nan  # an edge: 3 m behind 2 m
+    depth[5, 5], depth[5, 7] = 3.0, 2.0  # an edge: 3 m behind 2 m
+    depth[0, 0], depth[0, 1], depth[1, 0] = 5.0, np.nan, 0.0  # NaN and 0 hold no data
     depth[10, 10], depth[10, 12] = 4.0, 4.2  # one surface
     filled = fill_sparse_depth(depth, 2)
     assert filled[5, 5] == 3.0 and filled[5, 7] == 2.0  # data kept
     assert filled[4, 4] == 3.0  # 1.4 px from one sample, the other out of its window
     assert np.isinf(filled[5, 6])  # between the two surfaces: no data
     assert filled[9, 10] == 4.0 and filled[10, 13] == np.float32(4.2)  # the nearer sample
-    assert np.isinf(filled[2, 5]) and np.isinf(filled[0, 0]) and np.isinf(filled[5, 10])
+    assert filled[0, 1] == 5.0 and filled[1, 0] == 5.0
+    assert np.isinf(filled[2, 5]) and np.isinf(filled[5, 10])
     assert np.isinf(filled[3, 3])  # 2.8 px away: beyond the radius
     dense = np.ones((4, 4), np.float32)
+    dense[0, 0] = np.inf  # a dense map (a simulated one's sky) is not filled
     assert fill_sparse_depth(dense, 2) is dense
     assert np.isinf(fill_sparse_depth(depth, 0)[3, 3])
 

@@ -1,8 +1,10 @@
 """A run's landmarks against the GT depth: how far each one's depth is off, and since when.
 
 Each landmark of ``landmarks.ply`` carries where it was born: the keyframe time, the camera
-and the (undistorted) pixel of the track it was made for. Its GT point is that pixel's ray at
-the GT depth (the GT depth maps, through the GT poses: :meth:`GTDepth.from_maps`). Two errors:
+and the (undistorted) pixel of the track it was made for (a landmark kept across a window
+restart is made again there, so it is born at the restart's keyframe). Its GT point is that
+pixel's ray at the GT depth (the GT depth maps, through the GT poses:
+:meth:`GTDepth.from_maps`). Two errors:
 
 - **in its camera**: the landmark's final estimate moved into its birth camera by the run's
   own final pose of that keyframe (``keyframes.tum``, else ``trajectory.tum``), against the GT
@@ -78,6 +80,7 @@ def evaluate_run_landmarks(
     which camera is the body and how the GT depth is looked up. With ``out_dir`` also writes
     :func:`write_outputs`' files; ``on_result`` gets the report before they are written."""
     run_dir = Path(run_dir)
+    _check_bin(bin_s)
     out_dir = prepare_out_dir(out_dir)
     run = _read_run(run_dir)
     if sequence is None:
@@ -101,8 +104,7 @@ def evaluate_run_landmarks(
 def landmark_report(errors: LandmarkErrors, counts: dict, bin_s: float = 0.25) -> dict:
     """``counts``, the overall figures (:func:`_stats`), and the same per GT range bin
     (``by_gt_range_m``) and per birth-time bin of ``bin_s`` (``by_birth_time_s``)."""
-    if not (np.isfinite(bin_s) and bin_s > 0):
-        raise ConfigError(f"--bin {bin_s}: must be a number > 0 (seconds)")
+    _check_bin(bin_s)
     report = {**counts, **_stats(errors)}
     z = errors.z_gt_m
     report["by_gt_range_m"] = []
@@ -119,6 +121,11 @@ def landmark_report(errors: LandmarkErrors, counts: dict, bin_s: float = 0.25) -
             bounds = [t0 + b * bin_s, t0 + (b + 1) * bin_s]
             report["by_birth_time_s"].append({"t_s": bounds, **_stats(_select(errors, which == b))})
     return report
+
+
+def _check_bin(bin_s: float) -> None:
+    if not (np.isfinite(bin_s) and bin_s > 0):
+        raise ConfigError(f"--bin {bin_s}: must be a number > 0 (seconds)")
 
 
 def _read_run(run_dir: Path) -> dict:
@@ -178,15 +185,18 @@ def landmark_errors(
     T_gtw_body0 = seq.pose_gt.interpolate(np.array([t_first_us]))[0] @ T_map_body
     T_gtw_estw = T_gtw_body0 @ invert_se3(poses.T_world_cam[0])
     depth = GTDepth(seq, config)
+    views = {
+        i: (name, seq.calibration(name), seq.transform(body, name))
+        for i, name in enumerate(cameras)
+    }
     parts = []
-    for index, camera in enumerate(cameras):
-        mine = landmarks[landmarks["camera"] == index]
-        if not len(mine):
-            continue
-        calib = seq.calibration(camera)
-        T_body_cam = seq.transform(body, camera)
-        for t_s in np.unique(mine["t_s"]).tolist():
-            at = mine[mine["t_s"] == t_s]
+    for t_s in np.unique(landmarks["t_s"]).tolist():  # time first: GTDepth caches one map
+        born = landmarks[landmarks["t_s"] == t_s]
+        for index in np.unique(born["camera"]).tolist():
+            if index not in views:
+                raise OutputError(f"{path}: a landmark's camera index {index} is not in its header")
+            camera, calib, T_body_cam = views[index]
+            at = born[born["camera"] == index]
             parts.append(
                 _errors_at(
                     at, t_s, camera, calib, T_body_cam, T_map_body, poses, T_gtw_estw, depth, seq
