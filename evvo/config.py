@@ -273,10 +273,10 @@ class DisparityConfig(_Section):
         6,
         ge=0,
         le=50,
-        description="--disparity gt from the GT depth maps: a pixel without data takes its "
-        "nearest sample within this many pixels where the samples around it lie on one surface "
-        "(real M3ED maps are lidar, with data at under 1 % of the pixels; a dense simulated map "
-        "is unchanged); 0: no fill, px of the map",
+        description="--disparity gt from the GT depth maps: on a sparse map (data at under half "
+        "its pixels) a pixel without data takes its nearest sample within this many pixels "
+        "where the samples around it lie on one surface (real M3ED maps are lidar, with data at "
+        "under 1 % of the pixels; a dense simulated map is unchanged); 0: no fill, px of the map",
     )
     gt_noise_px: float = Field(
         0.0,
