@@ -125,6 +125,13 @@ class TrainDisparityConfig(BaseModel):
         False,
         description="train only the error-scale head on init_checkpoint's frozen weights",
     )
+    relative_floor_px: float | None = Field(
+        None,
+        gt=0,
+        description="the L1 term relative to the disparity: each sample's error weighted by "
+        "1 / max(GT disparity, this), normalised to a mean weight of 1, so a small (far) "
+        "disparity's error weighs as its depth error does; None: plain L1, px",
+    )
     iterations: int = Field(3000, gt=0)
     batch_frames: int = Field(4, gt=0)
     lr: float = Field(1e-3, gt=0)
@@ -337,26 +344,40 @@ def _batch(
 
 class _Loss(torch.nn.Module):
     """The training loss as a module (one ``DistributedDataParallel`` forward per iteration):
-    (loss to minimise, L1 error px). The loss is the L1 error, plus the Laplace negative
-    log-likelihood ``|e| / b + log b`` of the detached error with the ``uncertainty`` head (the
-    NLL alone when only the head trains)."""
+    (loss to minimise, L1 error px). The loss is the L1 error (with ``relative_floor_px``,
+    each sample's weighted by ``1 / max(d, floor)``, the weights normalised to mean 1: a
+    relative error, as the depth's), plus the Laplace negative log-likelihood ``|e| / b +
+    log b`` of the detached error with the ``uncertainty`` head (the NLL alone when only the
+    head trains)."""
 
-    def __init__(self, net: DisparityNet, d_min: float, head_only: bool = False):
+    def __init__(
+        self,
+        net: DisparityNet,
+        d_min: float,
+        head_only: bool = False,
+        relative_floor_px: float | None = None,
+    ):
         super().__init__()
         self.net = net
         self.d_min = d_min
         self.head_only = head_only
+        self.relative_floor_px = relative_floor_px
 
     def forward(self, template, strip, target, groups):
         device = next(self.net.parameters()).device
         template, strip, target = template.to(device), strip.to(device), target.to(device)
         out, scale = self.net.predict(template, strip, groups.to(device))
         l1 = torch.nn.functional.l1_loss(self.d_min + out, target)
+        fit = l1
+        if self.relative_floor_px is not None:
+            weight = 1.0 / target.clamp(min=self.relative_floor_px)
+            weight = weight / weight.mean()
+            fit = (weight * (self.d_min + out - target).abs()).mean()
         if scale is None:
-            return l1, l1
+            return fit, l1
         error = (self.d_min + out.detach() - target).abs()
         nll = (error / scale + torch.log(scale)).mean()
-        return (nll if self.head_only else l1 + nll), l1
+        return (nll if self.head_only else fit + nll), l1
 
 
 def _init_weights(cfg: TrainDisparityConfig) -> DisparityNet:
@@ -424,7 +445,7 @@ def train_disparity(
         first, elapsed = resume_from(ckpt, resume, opt, rng)
         if ctx.rank:  # the checkpoint holds rank 0's stream: the others draw afresh
             rng = np.random.default_rng([cfg.seed, ctx.rank, first])
-    model = ctx.wrap(_Loss(net, cfg.d_min, cfg.train_only_uncertainty))
+    model = ctx.wrap(_Loss(net, cfg.d_min, cfg.train_only_uncertainty, cfg.relative_floor_px))
     started = time.perf_counter() - elapsed  # a resumed run's times go on from its checkpoint's
     header = ["iteration", "loss", "l1_px", "wall_s"]
     resume_at = first if ckpt is not None else None

@@ -698,3 +698,33 @@ def test_training_data_needs_a_seed(tmp_path):
         path.write_text(text)
         with pytest.raises(ConfigError, match=f"config key '{key}'"):
             load_train_config(path)
+
+
+def test_the_relative_l1_weighs_a_small_disparitys_error_as_its_depth_error():
+    """relative_floor_px: the same 1 px error costs more on a 2 px (far) disparity than on a
+    20 px (near) one; the reported L1 stays plain px."""
+    import torch
+
+    from evvo.tools.train.disparity import _Loss
+
+    class Fixed(torch.nn.Module):
+        def __init__(self, out):
+            super().__init__()
+            self.w = torch.nn.Parameter(torch.zeros(1))
+            self.out = out
+
+        def predict(self, template, strip, groups):
+            return self.out + 0 * self.w, None
+
+    target = torch.tensor([2.0, 20.0])
+    far_off = Fixed(torch.tensor([3.0, 20.0]))  # 1 px off on the far point
+    near_off = Fixed(torch.tensor([2.0, 21.0]))  # 1 px off on the near point
+    none = torch.zeros(2)
+    for net in (far_off, near_off):
+        fit, l1 = _Loss(net, 0.0)(none, none, target, none)
+        assert float(fit) == float(l1) == 0.5
+    fit_far, l1_far = _Loss(far_off, 0.0, relative_floor_px=1.0)(none, none, target, none)
+    fit_near, _ = _Loss(near_off, 0.0, relative_floor_px=1.0)(none, none, target, none)
+    assert float(l1_far) == 0.5
+    # weights 1/2 and 1/20, normalised to mean 1: 20/11 and 2/11
+    assert float(fit_far) == pytest.approx(10 / 11) and float(fit_near) == pytest.approx(1 / 11)
