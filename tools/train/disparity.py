@@ -309,7 +309,8 @@ def _batch(
     samples: DisparitySamples, frames: np.ndarray, rng: np.random.Generator | None, margin: int
 ):
     """Template, strip cropped to 2P rows (P: the template side), target offset from the crop's
-    d_min, groups.
+    d_min, groups, and each crop's offset ``k`` (the target plus ``k`` is the sample's own
+    disparity from d_min).
 
     Training (``rng``): the crop starts ``k`` rows off centre (k in [-margin, margin], targets
     kept inside the range), so the disparity is not predictable from the position alone, and the
@@ -339,16 +340,17 @@ def _batch(
         torch.from_numpy(strip),
         torch.from_numpy(target.astype(np.float32)),
         groups,
+        torch.from_numpy(k.astype(np.float32)),
     )
 
 
 class _Loss(torch.nn.Module):
     """The training loss as a module (one ``DistributedDataParallel`` forward per iteration):
     (loss to minimise, L1 error px). The loss is the L1 error (with ``relative_floor_px``,
-    each sample's weighted by ``1 / max(d, floor)``, the weights normalised to mean 1: a
-    relative error, as the depth's), plus the Laplace negative log-likelihood ``|e| / b +
-    log b`` of the detached error with the ``uncertainty`` head (the NLL alone when only the
-    head trains)."""
+    each sample's weighted by ``1 / max(d, floor)`` for its own disparity ``d`` (not the
+    crop's target), the weights normalised to mean 1: a relative error, as the depth's), plus
+    the Laplace negative log-likelihood ``|e| / b + log b`` of the detached error with the
+    ``uncertainty`` head (the NLL alone when only the head trains)."""
 
     def __init__(
         self,
@@ -363,14 +365,15 @@ class _Loss(torch.nn.Module):
         self.head_only = head_only
         self.relative_floor_px = relative_floor_px
 
-    def forward(self, template, strip, target, groups):
+    def forward(self, template, strip, target, groups, shift):
         device = next(self.net.parameters()).device
         template, strip, target = template.to(device), strip.to(device), target.to(device)
         out, scale = self.net.predict(template, strip, groups.to(device))
         l1 = torch.nn.functional.l1_loss(self.d_min + out, target)
         fit = l1
-        if self.relative_floor_px is not None:
-            weight = 1.0 / target.clamp(min=self.relative_floor_px)
+        if self.relative_floor_px is not None:  # by the sample's disparity, not the crop's
+            disparity = self.d_min + target + shift.to(device)
+            weight = 1.0 / disparity.clamp(min=self.relative_floor_px)
             weight = weight / weight.mean()
             fit = (weight * (self.d_min + out - target).abs()).mean()
         if scale is None:
@@ -491,7 +494,7 @@ def validate(net: DisparityNet, samples: DisparitySamples, cfg: TrainDisparityCo
     net.eval()
     preds, scales = [], []
     for f in samples.frames:
-        template, strip, _, groups = _batch(samples, np.array([f]), None, cfg.shift_px)
+        template, strip, _, groups, _ = _batch(samples, np.array([f]), None, cfg.shift_px)
         device = next(net.parameters()).device
         pred, scale = net.predict(template.to(device), strip.to(device), groups.to(device))
         preds.append(cfg.d_min + pred.cpu().numpy())
