@@ -53,6 +53,7 @@ disparity:
   learned_sigma_scale: 2.0
   max_sigma_px: null
   learned_downsample: null
+  learned_strip_offset_px: 0.0
   learned_refine: true
   refine_checkpoint: null
   classical_sigma_px: 0.5

@@ -314,6 +314,15 @@ class DisparityConfig(_Section):
         "networks trained at 280 px: 1 on demo, 3 at M3ED's 1280 px width, focal about 1080 "
         "px; a network trained at full resolution needs 1)",
     )
+    learned_strip_offset_px: float = Field(
+        0.0,
+        ge=0,
+        le=15,
+        description="the learned module's (first) pass looks at disparities from this many px "
+        "below the network's trained range start (px of the image it sees): a far point's "
+        "small disparity then lies inside the strip, not at its edge, where the network "
+        "answers too large; the largest disparity it can answer is this much smaller",
+    )
     learned_refine: bool = Field(
         True,
         description="on a downsampled pair (learned_downsample > 1), a second pass at full "

@@ -201,7 +201,8 @@ class LearnedMatcher:
         self.window_us = getattr(self.net, "trained_window_us", None) or (
             self.config.event_window_us or NARROW_EVENT_WINDOW_US
         )
-        self.d_min = getattr(self.net, "trained_d_min", 0.0)  # px of the image the net sees
+        # px of the image the net sees; below its trained start by learned_strip_offset_px
+        self.d_min = getattr(self.net, "trained_d_min", 0.0) - self.config.learned_strip_offset_px
         self.events = seq.events(config.data.event_camera)
         trained = getattr(self.net, "trained_downsample", 1)
         report = log.warning if trained != self.downsample else log.info

@@ -439,3 +439,38 @@ def test_bfloat16_learned_disparity_comes_back_as_float64_near_float32(held_out)
     assert both.mean() > 0.8
     assert np.median(np.abs(d16 - d32)[both]) < 0.3  # px
     assert not np.array_equal(d16, d32)
+
+
+def test_a_strip_offset_moves_the_strip_not_the_answers(held_out):
+    """disparity.learned_strip_offset_px starts the strip that many px lower; the answers are
+    still disparities (the offset is taken back out): at a demo scene's corners they agree
+    with those without it to well under the offset, and with the GT as well as before."""
+    import cv2
+    import numpy as np
+
+    from evvo.config import load_config
+    from evvo.frontend.depth import GTDepth, GTDisparity
+    from evvo.frontend.disparity_learned import LearnedMatcher
+    from evvo.sequence.m3ed import Sequence
+
+    offset = 4.0
+    with Sequence.open(held_out) as seq:
+        answers, errors = {}, {}
+        for off in (0.0, offset):
+            config = load_config(None, [f"disparity.learned_strip_offset_px={off}"])
+            rect = seq.rectification(config.data.event_camera, config.data.frame_camera)
+            matcher = LearnedMatcher(seq, config, rect)
+            assert matcher.d_min == -off
+            gt = GTDisparity(
+                GTDepth(seq, config), rect, config.data.event_camera, config.data.frame_camera
+            )
+            frame = seq.frames(config.data.frame_camera)[5]
+            image = rect.frame.rectify_image(frame.image)
+            corners = cv2.goodFeaturesToTrack(image, 60, 0.01, 8, blockSize=5)
+            uv = corners.reshape(-1, 2).astype(np.float64)
+            answers[off], _ = matcher(frame, uv)
+            errors[off] = np.abs(answers[off] - gt.at("frame", uv, frame.t_us))
+    both = np.isfinite(answers[0.0]) & np.isfinite(answers[offset])
+    assert both.sum() > 20
+    assert np.median(np.abs(answers[offset] - answers[0.0])[both]) < 0.25 * offset
+    assert np.nanmedian(errors[offset]) < np.nanmedian(errors[0.0]) + 0.5
