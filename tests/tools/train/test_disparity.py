@@ -722,16 +722,18 @@ def test_the_relative_l1_weighs_a_small_disparitys_error_as_its_depth_error():
     none = torch.zeros(2)
     for net in (far_off, near_off):
         fit, l1 = _Loss(net, 0.0)(none, none, target, none, none)
-        assert float(fit) == float(l1) == 0.5
+        assert float(fit.detach()) == float(l1.detach()) == 0.5
     relative = {"relative_floor_px": 1.0}
     fit_far, l1_far = _Loss(far_off, 0.0, **relative)(none, none, target, none, none)
     fit_near, _ = _Loss(near_off, 0.0, **relative)(none, none, target, none, none)
-    assert float(l1_far) == 0.5
+    assert float(l1_far.detach()) == 0.5
     # weights 1/2 and 1/20, normalised to mean 1: 20/11 and 2/11
-    assert float(fit_far) == pytest.approx(10 / 11) and float(fit_near) == pytest.approx(1 / 11)
+    assert float(fit_far.detach()) == pytest.approx(10 / 11) and float(
+        fit_near.detach()
+    ) == pytest.approx(1 / 11)
     # a crop shifted by k = -1 shows the far point at target 2 - 1: still weighted as 2 px
     shifted = Fixed(torch.tensor([2.0, 20.0]))  # 1 px off the shifted target 1
     fit, _ = _Loss(shifted, 0.0, **relative)(
         none, none, torch.tensor([1.0, 20.0]), none, torch.tensor([1.0, 0.0])
     )
-    assert float(fit) == pytest.approx(10 / 11)
+    assert float(fit.detach()) == pytest.approx(10 / 11)
