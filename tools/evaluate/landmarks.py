@@ -164,6 +164,9 @@ def landmark_errors(
     have a GT point, and the counts ``num_landmarks``, ``num_with_birth`` (files written before
     landmarks carried their birth have none), ``num_with_gt``."""
     run_dir = Path(run_dir)
+    for name, gt in (("depth maps", seq.depth_gt), ("poses", seq.pose_gt)):
+        if gt is None:
+            raise GroundTruthError(f"{seq.name}: evaluating landmarks needs the GT {name}")
     path = run_dir / "landmarks.ply"
     if not path.is_file():
         raise OutputError(f"{path}: no such file (a run with output.write_landmarks=false?)")
@@ -176,8 +179,6 @@ def landmark_errors(
     landmarks = landmarks[born]
     body = config.data.event_camera
     poses = _run_poses(run_dir)
-    if seq.pose_gt is None:
-        raise GroundTruthError(f"{seq.name}: evaluating landmarks needs the GT poses")
     T_map_body = seq.transform(MAP_CAMERA, body)
     t_first_us = round(poses.t_s[0] * 1e6)
     if not seq.pose_gt.covers(np.array([t_first_us]))[0]:

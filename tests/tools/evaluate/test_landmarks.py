@@ -104,3 +104,15 @@ def test_bad_run_folders_give_one_line_errors(gt_run, tmp_path):
     (old / "landmarks.ply").unlink()
     result = _eval(old)
     assert result.exit_code == 2 and "landmarks.ply: no such file" in result.output
+
+
+def test_a_sequence_without_depth_gt_is_a_one_line_error(gt_run, tmp_path):
+    import shutil
+
+    root, run = gt_run
+    bare = tmp_path / "bare"
+    shutil.copytree(root / "side", bare / "side")
+    (bare / "side" / "side_depth_gt.h5").unlink()
+    result = _eval(run, "-s", "m3ed/side", "--data-root", str(bare))
+    assert result.exit_code == 2 and "needs the GT depth maps" in result.output
+    assert isinstance(result.exception, SystemExit)
