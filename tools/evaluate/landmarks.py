@@ -30,6 +30,7 @@ from pathlib import Path
 import numpy as np
 from pydantic import ValidationError
 
+from evvo.backend.geometry import transform_points
 from evvo.config import EvvoConfig, load_config
 from evvo.errors import ConfigError, GroundTruthError, OutputError
 from evvo.frontend.depth import MAP_CAMERA, GTDepth
@@ -239,11 +240,10 @@ def _errors_at(at, t_s, camera, calib, T_body_cam, T_map_body, poses, T_gtw_estw
         return None
     p_est_w = np.column_stack([at["x"], at["y"], at["z"]]).astype(np.float64)[ok]
     p_gt_cam = rays[ok] * z_gt[ok, None]
-    T_cam_estw = invert_se3(T_estw_body @ T_body_cam)
-    p_est_cam = p_est_w @ T_cam_estw[:3, :3].T + T_cam_estw[:3, 3]
+    p_est_cam = transform_points(invert_se3(T_estw_body @ T_body_cam), p_est_w)
     T_gtw_cam = seq.pose_gt.interpolate(np.array([t_us]))[0] @ T_map_body @ T_body_cam
-    p_gt_w = p_gt_cam @ T_gtw_cam[:3, :3].T + T_gtw_cam[:3, 3]
-    p_est_gtw = p_est_w @ T_gtw_estw[:3, :3].T + T_gtw_estw[:3, 3]
+    p_gt_w = transform_points(T_gtw_cam, p_gt_cam)
+    p_est_gtw = transform_points(T_gtw_estw, p_est_w)
     n = int(ok.sum())
     return LandmarkErrors(
         np.full(n, t_s), z_gt[ok], p_est_cam[:, 2], p_est_cam - p_gt_cam, p_est_gtw - p_gt_w

@@ -369,17 +369,15 @@ class _Loss(torch.nn.Module):
         device = next(self.net.parameters()).device
         template, strip, target = template.to(device), strip.to(device), target.to(device)
         out, scale = self.net.predict(template, strip, groups.to(device))
-        l1 = torch.nn.functional.l1_loss(self.d_min + out, target)
-        fit = l1
+        error = (self.d_min + out - target).abs()
+        l1 = fit = error.mean()
         if self.relative_floor_px is not None:  # by the sample's disparity, not the crop's
             disparity = self.d_min + target + shift.to(device)
             weight = 1.0 / disparity.clamp(min=self.relative_floor_px)
-            weight = weight / weight.mean()
-            fit = (weight * (self.d_min + out - target).abs()).mean()
+            fit = (weight / weight.mean() * error).mean()
         if scale is None:
             return fit, l1
-        error = (self.d_min + out.detach() - target).abs()
-        nll = (error / scale + torch.log(scale)).mean()
+        nll = (error.detach() / scale + torch.log(scale)).mean()
         return (nll if self.head_only else fit + nll), l1
 
 
