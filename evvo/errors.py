@@ -34,7 +34,7 @@ class GroundTruthError(SequenceError):
 
 class OutputError(EvvoError):
     """An output folder or file cannot be written (a file in the way, no permission, a full
-    disk); names the path."""
+    disk), or a run's record cannot be read back; names the path."""
 
 
 class TrackingError(EvvoError):

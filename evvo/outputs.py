@@ -15,6 +15,7 @@ output folder before long work, :func:`writing_to` turns a failed write into a o
 
 from __future__ import annotations
 
+import json
 import os
 from collections.abc import Iterator
 from contextlib import contextmanager
@@ -24,6 +25,8 @@ import numpy as np
 
 from evvo.errors import ConfigError, OutputError
 from evvo.tools.evaluate.trajectory import TumWriter
+
+RUN_INFO = "run.json"  # a run folder's record: config, counts, timings, status
 
 LOCK = ".evvo-run.lock"
 # one landmarks.ply vertex: the final world point (m), the birth time (s, as the TUM files), the
@@ -275,3 +278,38 @@ def writing_to(out_dir: Path, what: str = "the outputs") -> Iterator[None]:
     except OSError as err:
         where = err.filename or out_dir
         raise OutputError(f"{where}: cannot write {what} ({err.strerror or err})") from None
+
+
+def read_run_info(run_dir: Path, need_sequence: bool = True) -> dict:
+    """The ``run.json`` of the run folder ``run_dir``, its keys that readers use checked:
+    ``sequence`` (a string, required with ``need_sequence``), ``data_root`` (a string or
+    null), ``status`` (a string), ``realtime_factor`` (a number or null).
+
+    Raises:
+        OutputError: no such folder or file, not JSON, or a key of the wrong type (one line).
+    """
+    run_dir = Path(run_dir)
+    path = run_dir / RUN_INFO
+    if not run_dir.is_dir():
+        raise OutputError(f"{run_dir}: run folder not found")
+    try:
+        info = json.loads(path.read_text())
+    except FileNotFoundError:
+        raise OutputError(f"{path}: not found (a run folder holds run.json)") from None
+    except (OSError, UnicodeDecodeError, json.JSONDecodeError) as err:
+        what = "not valid JSON" if isinstance(err, ValueError) else f"cannot be read ({err})"
+        raise OutputError(f"{path}: {what}") from None
+    if not isinstance(info, dict):
+        raise OutputError(f"{path}: not a run record (no JSON object)")
+    if need_sequence and "sequence" not in info:
+        raise OutputError(f"{path}: missing key 'sequence'")
+    for key, kind, what in (
+        ("sequence", str, "a string"),
+        ("data_root", str, "a string"),
+        ("status", str, "a string"),
+        ("realtime_factor", int | float, "a number"),
+    ):
+        value = info.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, kind)):
+            raise OutputError(f"{path}: '{key}' must be {what}")
+    return info

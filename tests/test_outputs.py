@@ -76,3 +76,34 @@ def test_landmarks_carry_their_birth_and_old_files_still_read(tmp_path):
     old.write_bytes(b"not a ply")
     with pytest.raises(OutputError, match="not a landmarks PLY"):
         read_ply_landmarks(old)
+
+
+def test_run_info_reader_checks_the_keys_readers_use(tmp_path):
+    import json
+
+    import pytest
+
+    from evvo.errors import OutputError
+    from evvo.outputs import read_run_info
+
+    with pytest.raises(OutputError, match="run folder not found"):
+        read_run_info(tmp_path / "none")
+    with pytest.raises(OutputError, match="run.json: not found"):
+        read_run_info(tmp_path)
+    path = tmp_path / "run.json"
+    for text, message in (
+        ("{", "not valid JSON"),
+        ("[1]", "no JSON object"),
+        ("{}", "missing key 'sequence'"),
+        ('{"sequence": 3}', "'sequence' must be a string"),
+        ('{"sequence": "s", "realtime_factor": true}', "'realtime_factor' must be a number"),
+        ('{"sequence": "s", "data_root": 1}', "'data_root' must be a string"),
+        ('{"sequence": "s", "status": 0}', "'status' must be a string"),
+    ):
+        path.write_text(text)
+        with pytest.raises(OutputError, match=message):
+            read_run_info(tmp_path)
+    path.write_text(json.dumps({"status": "ok", "realtime_factor": 2}))
+    assert read_run_info(tmp_path, need_sequence=False)["realtime_factor"] == 2
+    path.write_text(json.dumps({"sequence": "m3ed/x", "data_root": None, "realtime_factor": 1.5}))
+    assert read_run_info(tmp_path)["sequence"] == "m3ed/x"

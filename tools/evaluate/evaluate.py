@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from evvo.errors import EvvoError
-from evvo.outputs import prepare_out_dir
+from evvo.outputs import RUN_INFO, prepare_out_dir, read_run_info
 from evvo.sequence.calib import invert_se3
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
@@ -23,7 +23,6 @@ from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError, read_tum
 log = logging.getLogger(__name__)
 
 RUN_TRAJECTORY = "trajectory.tum"
-RUN_INFO = "run.json"
 # part of a saved result's resume key: 2 = path_length_m over the reference's whole path
 # between the first and last pair (before: through the paired stamps only)
 # 3 = the estimate also interpolated across gaps up to --max-gap (more GT stamps)
@@ -236,7 +235,7 @@ def evaluate_run(run_dir: Path, out_dir: Path, data_root: Path | None, options: 
     entry["error"] = None
     run_error = None
     try:
-        info = _read_run_info(run_dir)
+        info = read_run_info(run_dir)
         entry["sequence"] = info["sequence"]
         entry["realtime_factor"] = info.get("realtime_factor")
         run_error = _run_failure(info)
@@ -311,30 +310,6 @@ def _saved_entry(run_dir: Path, run_out: Path, options: dict) -> dict | None:
     return None
 
 
-def _read_run_info(run_dir: Path) -> dict:
-    path = run_dir / RUN_INFO
-    if not run_dir.is_dir():
-        raise TrajectoryError(f"{run_dir}: run folder not found")
-    try:
-        info = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise TrajectoryError(f"{path}: not found (a run folder holds run.json)") from None
-    except (json.JSONDecodeError, UnicodeDecodeError):
-        raise TrajectoryError(f"{path}: not valid JSON") from None
-    if not isinstance(info, dict) or "sequence" not in info:
-        raise TrajectoryError(f"{path}: missing key 'sequence'")
-    if not isinstance(info["sequence"], str):
-        raise TrajectoryError(f"{path}: 'sequence' must be a string")
-    rtf = info.get("realtime_factor")
-    if rtf is not None and (isinstance(rtf, bool) or not isinstance(rtf, int | float)):
-        raise TrajectoryError(f"{path}: 'realtime_factor' must be a number")
-    if info.get("data_root") is not None and not isinstance(info["data_root"], str):
-        raise TrajectoryError(f"{path}: 'data_root' must be a string")
-    if "status" in info and not isinstance(info["status"], str):
-        raise TrajectoryError(f"{path}: 'status' must be a string")
-    return info
-
-
 def _output_name(run_dir: Path) -> str:
     """A folder name unique to the resolved run path (two runs named ``a`` do not collide)."""
     resolved = Path(run_dir).resolve()
@@ -365,7 +340,7 @@ def _sequence_of(key: str, run_dir: Path) -> str | None:
     if key.startswith("sequence:"):
         return key.removeprefix("sequence:")
     try:
-        return _read_run_info(run_dir)["sequence"]
+        return read_run_info(run_dir)["sequence"]
     except EvvoError:
         return None
 

@@ -34,7 +34,7 @@ from evvo.backend.geometry import transform_points
 from evvo.config import EvvoConfig, load_config
 from evvo.errors import ConfigError, GroundTruthError, OutputError
 from evvo.frontend.depth import MAP_CAMERA, GTDepth
-from evvo.outputs import prepare_out_dir, read_ply_landmarks, writing_to
+from evvo.outputs import prepare_out_dir, read_ply_landmarks, read_run_info, writing_to
 from evvo.sequence.calib import invert_se3
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError, read_tum
@@ -83,7 +83,7 @@ def evaluate_run_landmarks(
     run_dir = Path(run_dir)
     _check_bin(bin_s)
     out_dir = prepare_out_dir(out_dir)
-    run = _read_run(run_dir)
+    run = read_run_info(run_dir, need_sequence=False)
     if sequence is None:
         sequence = run.get("sequence")
         if not sequence:
@@ -127,19 +127,6 @@ def landmark_report(errors: LandmarkErrors, counts: dict, bin_s: float = 0.25) -
 def _check_bin(bin_s: float) -> None:
     if not (np.isfinite(bin_s) and bin_s > 0):
         raise ConfigError(f"--bin {bin_s}: must be a number > 0 (seconds)")
-
-
-def _read_run(run_dir: Path) -> dict:
-    path = run_dir / "run.json"
-    try:
-        run = json.loads(path.read_text())
-    except FileNotFoundError:
-        raise OutputError(f"{path}: no such file (not an evvo run folder?)") from None
-    except (OSError, ValueError) as err:
-        raise OutputError(f"{path}: cannot be read ({err})") from None
-    if not isinstance(run, dict):
-        raise OutputError(f"{path}: not a run.json (no object)")
-    return run
 
 
 def _run_config(run: dict, run_dir: Path) -> EvvoConfig:

@@ -90,7 +90,12 @@ class TrainDisparityConfig(BaseModel):
     preset: DisparityPreset = DisparityPreset.cpu
     data: DisparityDataConfig = Field(default_factory=DisparityDataConfig)
     window_us: int = Field(20_000, gt=0, description="events before the frame, us")
-    d_min: float = Field(0.0, ge=0, description="smallest disparity of the strip, px")
+    d_min: float = Field(
+        0.0,
+        description="smallest disparity of the strip, px; negative: the strip starts below "
+        "zero disparity, so a far point's small disparity lies inside it, not at its edge (the "
+        "checkpoint records it and the pipeline's strip starts there)",
+    )
     num_bins: int = Field(5, gt=0)
     peak_prior: bool = Field(
         False, description="the head refines the soft-argmax of the correlation (DisparityNet)"
@@ -150,6 +155,8 @@ class TrainDisparityConfig(BaseModel):
     def _shift_inside_the_range(self) -> TrainDisparityConfig:
         if self.shift_px >= self.patch:
             raise ValueError(f"shift_px must be below the template side ({self.patch} px)")
+        if not -(self.patch - 2) <= self.d_min:
+            raise ValueError(f"d_min must be at least {-(self.patch - 2)} px (a strip holding 0)")
         return self
 
     @model_validator(mode="after")
@@ -383,7 +390,8 @@ class _Loss(torch.nn.Module):
 
 def _init_weights(cfg: TrainDisparityConfig) -> DisparityNet:
     """The weights of ``init_checkpoint``, checked against the config: a fine-tuning run must
-    keep the network's variant and its inputs."""
+    keep the network's variant and its inputs (the strip's start may move, but not under a
+    frozen network: train_only_uncertainty)."""
     ckpt = read_checkpoint(cfg.init_checkpoint, FORMAT, "disparity")
     trained = ckpt.get("config", {})
     wanted = {
@@ -396,6 +404,9 @@ def _init_weights(cfg: TrainDisparityConfig) -> DisparityNet:
     defaults = {"num_bins": 5, "peak_prior": False, "window_us": 20_000, "d_min": 0.0}
     for key, value in wanted.items():
         was = ckpt["preset"] if key == "preset" else trained.get(key, defaults[key])
+        if key == "d_min" and was != value and not cfg.train_only_uncertainty:
+            log.info("the strip moves from d_min %s to %s px: the network learns it", was, value)
+            continue
         if was != value:
             raise ConfigError(
                 f"init_checkpoint {cfg.init_checkpoint} was trained with {key}={was}, "

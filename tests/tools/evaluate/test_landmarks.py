@@ -85,7 +85,7 @@ def test_bad_run_folders_give_one_line_errors(gt_run, tmp_path):
     empty = tmp_path / "empty"
     empty.mkdir()
     result = _eval(empty)
-    assert result.exit_code == 2 and "run.json: no such file" in result.output
+    assert result.exit_code == 2 and "run.json: not found" in result.output
     assert isinstance(result.exception, SystemExit)  # handled: one line, no traceback
     result = _eval(run, "--bin", "0")
     assert result.exit_code == 2 and "--bin 0.0: must be a number > 0" in result.output
