@@ -740,8 +740,8 @@ def test_the_relative_l1_weighs_a_small_disparitys_error_as_its_depth_error():
 
 
 def test_a_fine_tune_may_move_the_strip_start_but_not_under_a_frozen_network():
-    """configs/train_disparity_demo_low_strip_short_cpu.yaml starts the demo network's strip
-    4 px below zero disparity; the checkpoint records it, the pipeline's strip starts there."""
+    """configs/train_disparity_demo_low_strip_cpu.yaml starts the demo network's strip 4 px
+    below zero disparity, on the demo network's own data; a frozen network cannot move it."""
     from pathlib import Path
 
     from pydantic import ValidationError
@@ -750,10 +750,10 @@ def test_a_fine_tune_may_move_the_strip_start_but_not_under_a_frozen_network():
     from evvo.tools.train.disparity import TrainDisparityConfig, _init_weights, load_train_config
 
     root = Path(__file__).resolve().parents[3]
-    cfg = load_train_config(root / "configs" / "train_disparity_demo_low_strip_short_cpu.yaml")
-    control = load_train_config(root / "configs" / "train_disparity_demo_control_short_cpu.yaml")
-    assert cfg.d_min == -4.0 and control.d_min == 0.0
-    assert cfg.model_copy(update={"d_min": 0.0}) == control  # the same run but for the strip
+    cfg = load_train_config(root / "configs" / "train_disparity_demo_low_strip_cpu.yaml")
+    demo = load_train_config(root / "configs" / "train_disparity_demo_more_cpu.yaml")
+    assert cfg.d_min == -4.0 and demo.d_min == 0.0
+    assert cfg.data == demo.data  # the data the demo network was trained on
     assert _init_weights(cfg).trained_d_min == 0.0  # from the d_min 0 weights: allowed
     frozen = cfg.model_copy(update={"train_only_uncertainty": True})
     with pytest.raises(ConfigError, match="trained with d_min=0.0, the config says -4.0"):
