@@ -26,6 +26,7 @@ from evvo.sequence.rectify import rectify_pair
 from evvo.sequence.writer import M3EDWriter, write_pose_gt
 from evvo.tools.simulate.config import RigKind, SimulationConfig
 from evvo.tools.simulate.esim import EventGenerator, draw_sensor, log_intensity
+from evvo.tools.simulate.imu import imu_samples
 from evvo.tools.simulate.motion import SinusoidMotion
 from evvo.tools.simulate.render import Renderer
 from evvo.tools.simulate.rig import build_rig, build_right_cameras
@@ -299,6 +300,12 @@ def simulate(cfg: SimulationConfig, out_root: Path, progress: bool = False) -> S
                     if detection is not None:
                         detections.append(detection)
             writer.set_frame_times(frame_t)
+            # noise-free IMU in the frame camera's frame; an addition nothing reads, so
+            # SIMULATOR_VERSION (the cache key) stays: a cached sequence may lack it
+            writer.add_imu(
+                *imu_samples(sim.motion.poses, sim.T_event_frame, sim.duration_us),
+                sim.T_event_frame,
+            )
         num_events = appenders[0].num_events
     except BaseException:
         tmp_path.unlink(missing_ok=True)  # never leave a half-written file behind
