@@ -318,10 +318,11 @@ class DisparityConfig(_Section):
         0.0,
         ge=0,
         le=15,
-        description="the learned module's (first) pass looks at disparities from this many px "
-        "below the network's trained range start (px of the image it sees): a far point's "
-        "small disparity then lies inside the strip, not at its edge, where the network "
-        "answers too large; the largest disparity it can answer is this much smaller",
+        description="opt-in: the learned module's (first) pass looks at disparities from this "
+        "many px below the network's trained range start (px of the image it sees), which "
+        "lowers the answers the network cannot place (its bias at small disparities; no gain "
+        "on the unseen demo seeds: docs/benchmarks.md); the largest disparity it can answer is "
+        "this much smaller",
     )
     learned_refine: bool = Field(
         True,

@@ -6,6 +6,7 @@ from __future__ import annotations
 from pathlib import Path
 
 from evvo.config import load_config
+from evvo.outputs import TRAJECTORY
 from evvo.pipeline import run_pipeline
 
 # (tracks, disparity): GT reference, KLT with GT depth, and the default (KLT + classical)
@@ -25,7 +26,7 @@ def run_demo(out_dir: Path, cache_dir: Path | None = None, progress: bool = Fals
         cfg = load_config(None, [f"tracker.mode={tracks}", f"disparity.method={disparity}"])
         run_dir = Path(out_dir) / f"{tracks}-{disparity}"
         info = run_pipeline(str(data), cfg, run_dir, progress=progress)
-        evaluation = evaluate_files(run_dir / "trajectory.tum", sequence=str(data))
+        evaluation = evaluate_files(run_dir / TRAJECTORY, sequence=str(data))
         report = write_outputs(evaluation, run_dir / "eval", f"demo, {tracks} + {disparity}")
         rows.append(
             {

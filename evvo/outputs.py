@@ -26,7 +26,11 @@ import numpy as np
 from evvo.errors import ConfigError, OutputError
 from evvo.tools.evaluate.trajectory import TumWriter
 
-RUN_INFO = "run.json"  # a run folder's record: config, counts, timings, status
+# the files of a run folder
+RUN_INFO = "run.json"  # the run's record: config, counts, timings, status
+TRAJECTORY = "trajectory.tum"
+KEYFRAMES = "keyframes.tum"
+LANDMARKS = "landmarks.ply"
 
 LOCK = ".evvo-run.lock"
 # one landmarks.ply vertex: the final world point (m), the birth time (s, as the TUM files), the

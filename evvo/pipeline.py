@@ -26,7 +26,15 @@ from evvo.errors import ConfigError, EvvoError, SequenceError
 from evvo.frontend.depth import depth_source, disparity_matcher, matcher_counts
 from evvo.frontend.features import max_features, quality_level
 from evvo.frontend.track_sources import track_steps
-from evvo.outputs import RUN_INFO, KeyframeSink, LandmarkSink, output_lock
+from evvo.outputs import (
+    KEYFRAMES,
+    LANDMARKS,
+    RUN_INFO,
+    TRAJECTORY,
+    KeyframeSink,
+    LandmarkSink,
+    output_lock,
+)
 from evvo.progress import ProgressBar
 from evvo.resources import library_versions, peak_rss_mb
 from evvo.sequence.calib import undistort_points
@@ -35,9 +43,6 @@ from evvo.tools.evaluate.trajectory import TumWriter
 
 log = logging.getLogger(__name__)
 
-TRAJECTORY = "trajectory.tum"
-KEYFRAMES = "keyframes.tum"
-LANDMARKS = "landmarks.ply"
 INTERRUPTED = "interrupted (Ctrl-C)"  # run.json's error of an interrupted run
 
 

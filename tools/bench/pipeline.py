@@ -14,6 +14,7 @@ from pathlib import Path
 
 from evvo.config import load_config
 from evvo.errors import EvvoError
+from evvo.outputs import RUN_INFO, TRAJECTORY
 from evvo.pipeline import run_pipeline
 from evvo.tools.evaluate.evaluate import evaluate_files
 from evvo.tools.simulate.config import build_config
@@ -71,7 +72,7 @@ def run_pipeline_benchmark(
             run_dir = Path(work_dir) / seq_dir / f"{tracks}-{disparity}"
             info = run_pipeline(str(data), cfg, run_dir)
             try:
-                ev = evaluate_files(run_dir / "trajectory.tum", sequence=str(data)).to_dict()
+                ev = evaluate_files(run_dir / TRAJECTORY, sequence=str(data)).to_dict()
                 error = None
             except EvvoError as err:  # e.g. a trajectory that never moved: no ATE, keep going
                 nan = float("nan")
@@ -181,7 +182,7 @@ def run_in_subprocess(data: Path, run_dir: Path, args: tuple[str, ...] = ()) -> 
 
     cmd = [sys.executable, "-m", "evvo.cli", "run", "-s", str(data), "-o", str(run_dir), *args]
     done = subprocess.run(cmd, capture_output=True, text=True)
-    info_path = Path(run_dir) / "run.json"
+    info_path = Path(run_dir) / RUN_INFO
     if done.returncode != 0 or not info_path.is_file():
         tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
         raise EvvoError(f"evvo run {' '.join(args)} failed ({done.returncode}): {tail}")

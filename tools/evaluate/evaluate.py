@@ -10,7 +10,7 @@ from pathlib import Path
 import numpy as np
 
 from evvo.errors import EvvoError
-from evvo.outputs import RUN_INFO, prepare_out_dir, read_run_info
+from evvo.outputs import RUN_INFO, TRAJECTORY, prepare_out_dir, read_run_info
 from evvo.sequence.calib import invert_se3
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.distributed.executors import ExecutorConfig, Job, JobFailure, run_jobs
@@ -22,7 +22,6 @@ from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError, read_tum
 
 log = logging.getLogger(__name__)
 
-RUN_TRAJECTORY = "trajectory.tum"
 # part of a saved result's resume key: 2 = path_length_m over the reference's whole path
 # between the first and last pair (before: through the paired stamps only)
 # 3 = the estimate also interpolated across gaps up to --max-gap (more GT stamps)
@@ -244,7 +243,7 @@ def evaluate_run(run_dir: Path, out_dir: Path, data_root: Path | None, options: 
         if not sequence.startswith("m3ed/") and not Path(sequence).is_absolute():
             sequence = str((run_dir / sequence).resolve())  # a path relative to the run folder
         evaluation = evaluate_files(
-            run_dir / RUN_TRAJECTORY, sequence=sequence, data_root=root, **options
+            run_dir / TRAJECTORY, sequence=sequence, data_root=root, **options
         )
         report = write_outputs(evaluation, out_dir, title=str(info["sequence"]))
         entry.update(
@@ -289,7 +288,7 @@ def _resume_key(run_dir: Path, options: dict) -> dict:
     """What a saved result depends on: the run, its files' times and the evaluation options."""
     stamps = {
         name: (run_dir / name).stat().st_mtime_ns
-        for name in (RUN_TRAJECTORY, RUN_INFO)
+        for name in (TRAJECTORY, RUN_INFO)
         if (run_dir / name).exists()
     }
     return {

@@ -34,7 +34,16 @@ from evvo.backend.geometry import transform_points
 from evvo.config import EvvoConfig, load_config
 from evvo.errors import ConfigError, GroundTruthError, OutputError
 from evvo.frontend.depth import MAP_CAMERA, GTDepth
-from evvo.outputs import prepare_out_dir, read_ply_landmarks, read_run_info, writing_to
+from evvo.outputs import (
+    KEYFRAMES,
+    LANDMARKS,
+    RUN_INFO,
+    TRAJECTORY,
+    prepare_out_dir,
+    read_ply_landmarks,
+    read_run_info,
+    writing_to,
+)
 from evvo.sequence.calib import invert_se3
 from evvo.sequence.m3ed import Sequence
 from evvo.tools.evaluate.trajectory import Trajectory, TrajectoryError, read_tum
@@ -87,7 +96,7 @@ def evaluate_run_landmarks(
     if sequence is None:
         sequence = run.get("sequence")
         if not sequence:
-            raise ConfigError(f"{run_dir / 'run.json'}: names no sequence: give --sequence")
+            raise ConfigError(f"{run_dir / RUN_INFO}: names no sequence: give --sequence")
         if data_root is None:
             data_root = run.get("data_root")
     config = _run_config(run, run_dir)
@@ -139,9 +148,7 @@ def _run_config(run: dict, run_dir: Path) -> EvvoConfig:
         camera = (
             (data or {}).get("data", {}).get("event_camera") if isinstance(data, dict) else None
         )
-        log.warning(
-            "%s: its config does not validate here, using the defaults", run_dir / "run.json"
-        )
+        log.warning("%s: its config does not validate here, using the defaults", run_dir / RUN_INFO)
         return load_config(None, [f"data.event_camera={camera}"] if camera else [])
 
 
@@ -155,16 +162,16 @@ def landmark_errors(
     for name, gt in (("depth maps", seq.depth_gt), ("poses", seq.pose_gt)):
         if gt is None:
             raise GroundTruthError(f"{seq.name}: evaluating landmarks needs the GT {name}")
-    path = run_dir / "landmarks.ply"
+    path = run_dir / LANDMARKS
     if not path.is_file():
         raise OutputError(f"{path}: no such file (a run with output.write_landmarks=false?)")
     landmarks, cameras = read_ply_landmarks(path)
     counts = {"num_landmarks": len(landmarks)}
-    born = np.isfinite(landmarks["t_s"])
-    counts["num_with_birth"] = int(born.sum())
-    if len(landmarks) and not born.any():
+    has_birth = np.isfinite(landmarks["t_s"])
+    counts["num_with_birth"] = int(has_birth.sum())
+    if len(landmarks) and not has_birth.any():
         raise OutputError(f"{path}: its landmarks carry no birth (written by an older evvo)")
-    landmarks = landmarks[born]
+    landmarks = landmarks[has_birth]
     body = config.data.event_camera
     poses = _run_poses(run_dir)
     T_map_body = seq.transform(MAP_CAMERA, body)
@@ -240,10 +247,10 @@ def _errors_at(at, t_s, camera, calib, T_body_cam, T_map_body, poses, T_gtw_estw
 def _run_poses(run_dir: Path) -> Trajectory:
     """The run's final keyframe poses and, between them, its step poses, one per stamp."""
     try:
-        steps = read_tum(run_dir / "trajectory.tum")
+        steps = read_tum(run_dir / TRAJECTORY)
     except TrajectoryError as err:
         raise OutputError(str(err)) from None
-    path = run_dir / "keyframes.tum"
+    path = run_dir / KEYFRAMES
     if not path.is_file():
         return steps
     try:

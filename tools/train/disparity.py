@@ -94,7 +94,8 @@ class TrainDisparityConfig(BaseModel):
         0.0,
         description="smallest disparity of the strip, px; negative: the strip starts below "
         "zero disparity, so a far point's small disparity lies inside it, not at its edge (the "
-        "checkpoint records it and the pipeline's strip starts there)",
+        "checkpoint records it and the pipeline's strip starts there; tried at -4 on the demo "
+        "network, not kept: docs/benchmarks.md)",
     )
     num_bins: int = Field(5, gt=0)
     peak_prior: bool = Field(
